@@ -82,7 +82,9 @@ pub struct PhysicsConfig {
 
 impl Default for PhysicsConfig {
     fn default() -> Self {
-        Self { dt_s: 0.005, decimation: 4, solver_iterations: 2, pgs_iterations: 1, stabilization_iterations: 1 }
+        // One solver iteration with one stabilization pass: stable for standing, walking and falls
+        // in the physics tests, and about half the cost of two (BENCHMARKS.md).
+        Self { dt_s: 0.005, decimation: 4, solver_iterations: 1, pgs_iterations: 1, stabilization_iterations: 1 }
     }
 }
 

@@ -390,15 +390,19 @@ impl G1Env {
         self.apply_pushes();
         let mut forbidden_contact = false;
         let mut foot_contact = [false; 2];
+        let mut sane = true;
         for _ in 0..self.cfg.physics.decimation {
-            self.world.substep(&targets, &self.gains);
+            sane = self.world.substep(&targets, &self.gains);
+            if !sane {
+                break;
+            }
             let contacts = self.world.ground_contacts(self.cfg.physics.dt_s);
             forbidden_contact |= contacts.iter().any(|(p, _)| self.contact_part_mask[*p]);
             foot_contact = [0, 1].map(|f| contacts.iter().any(|(p, force)| *p == self.foot_parts[f] && force.z > 1.0));
         }
         self.step_in_episode += 1;
 
-        if !self.state_is_sane() {
+        if !sane || !self.state_is_sane() {
             self.n_diverged += 1;
             return self.finish(0.0, EndReason::Diverged);
         }

@@ -40,6 +40,8 @@ pub struct G1World {
     multibody: MultibodyIndex,
     /// Degree-of-freedom index of each joint in the multibody's generalized coordinates.
     dof_idx: [usize; N_JOINTS],
+    /// Link index of each joint's child in the multibody.
+    link_ids: [usize; N_JOINTS],
     /// Joint axis in the child link frame.
     local_axes: [Vector; N_JOINTS],
     effort_limits: [f32; N_JOINTS],
@@ -151,6 +153,7 @@ impl G1World {
             links,
             multibody,
             dof_idx: [0; N_JOINTS],
+            link_ids: [0; N_JOINTS],
             local_axes,
             effort_limits,
             ground_collider,
@@ -163,11 +166,11 @@ impl G1World {
 
     /// Sets armature, self-contacts and the initial joint angles, then places the links.
     fn init_multibody(&mut self, robot: &RobotDescription, q: &[f32; N_JOINTS]) {
-        let link_ids: Vec<usize> = self
-            .links
-            .iter()
-            .map(|h| self.world.multibody_joints.rigid_body_link(*h).expect("every leg link is in the multibody").id)
-            .collect();
+        for j in 0..N_JOINTS {
+            self.link_ids[j] =
+                self.world.multibody_joints.rigid_body_link(self.links[j]).expect("every leg link is in the multibody").id;
+        }
+        let link_ids = self.link_ids;
         let mb = self.world.multibody_joints.get_multibody_mut(self.multibody).expect("the robot's multibody exists");
         mb.set_self_contacts_enabled(true);
         for (j, id) in link_ids.iter().enumerate() {
@@ -190,10 +193,7 @@ impl G1World {
     /// Joint angles in policy order, radians.
     pub fn joint_positions(&self) -> [f32; N_JOINTS] {
         let mb = self.multibody();
-        std::array::from_fn(|j| {
-            let id = self.world.multibody_joints.rigid_body_link(self.links[j]).map(|l| l.id).unwrap_or(0);
-            mb.link(id).map(|l| l.joint().coords()[3]).unwrap_or(f32::NAN)
-        })
+        std::array::from_fn(|j| mb.link(self.link_ids[j]).map(|l| l.joint().coords()[3]).unwrap_or(f32::NAN))
     }
 
     /// Joint velocities in policy order, rad/s.
@@ -203,7 +203,14 @@ impl G1World {
     }
 
     /// One physics substep: explicit, clamped PD towards `targets`, then the rapier step.
-    pub fn substep(&mut self, targets: &[f32; N_JOINTS], gains: &PdGains) {
+    ///
+    /// Returns `false`, without stepping, if the state is no longer finite, and also if rapier
+    /// panicked on a degenerate state: a diverged world is reported, never allowed to take the
+    /// process down (the env rebuilds it at the reset that follows).
+    pub fn substep(&mut self, targets: &[f32; N_JOINTS], gains: &PdGains) -> bool {
+        if !self.is_finite() {
+            return false;
+        }
         let q = self.joint_positions();
         let qd = self.joint_velocities();
         for h in std::iter::once(self.base).chain(self.links) {
@@ -217,7 +224,8 @@ impl G1World {
             self.last_torques[j] = torque;
             self.apply_joint_torque(j, torque);
         }
-        self.world.step();
+        let world = &mut self.world;
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| world.step())).is_ok() && self.is_finite()
     }
 
     /// Applies a torque about joint `j`'s axis: +torque on the child link, -torque on its parent.
@@ -358,7 +366,8 @@ impl G1World {
     }
 }
 
-fn configure_solver(params: &mut IntegrationParameters, physics: &PhysicsConfig, dynamics: &DynamicsParams) {
+/// Applies the physics settings and the episode's contact stiffness to rapier's parameters.
+pub fn configure_solver(params: &mut IntegrationParameters, physics: &PhysicsConfig, dynamics: &DynamicsParams) {
     params.dt = physics.dt_s;
     params.num_solver_iterations = physics.solver_iterations;
     params.num_internal_pgs_iterations = physics.pgs_iterations;
@@ -398,7 +407,7 @@ fn robot_collider(shape: &ColliderShape, dynamics: &DynamicsParams, own: Group, 
 
 /// Robot and ground both carry the sampled coefficients with the `Average` rule, so the value
 /// rapier combines is exactly the sampled one whatever the pair.
-pub(crate) fn with_contact_material(builder: ColliderBuilder, dynamics: &DynamicsParams) -> ColliderBuilder {
+pub fn with_contact_material(builder: ColliderBuilder, dynamics: &DynamicsParams) -> ColliderBuilder {
     builder
         .friction(dynamics.friction)
         .friction_combine_rule(CoefficientCombineRule::Average)
@@ -406,7 +415,8 @@ pub(crate) fn with_contact_material(builder: ColliderBuilder, dynamics: &Dynamic
         .restitution_combine_rule(CoefficientCombineRule::Average)
 }
 
-fn insert_ground(world: &mut PhysicsWorld, ground: &Ground, dynamics: &DynamicsParams) -> ColliderHandle {
+/// Inserts the ground (a fixed body) with the episode's contact material.
+pub fn insert_ground(world: &mut PhysicsWorld, ground: &Ground, dynamics: &DynamicsParams) -> ColliderHandle {
     let body = world.bodies.insert(RigidBodyBuilder::fixed());
     let builder = with_contact_material(ground.collider_builder(), dynamics)
         .collision_groups(InteractionGroups::new(GROUND_GROUP, Group::ALL, InteractionTestMode::And));
