@@ -26,7 +26,11 @@ fn check(ok: bool, field: &str, value: impl std::fmt::Display, allowed: &str) ->
     if ok {
         Ok(())
     } else {
-        Err(ConfigError { field: field.into(), value: value.to_string(), allowed: allowed.into() })
+        Err(ConfigError {
+            field: field.into(),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        })
     }
 }
 
@@ -84,17 +88,48 @@ impl Default for PhysicsConfig {
     fn default() -> Self {
         // One solver iteration with one stabilization pass: stable for standing, walking and falls
         // in the physics tests, and about half the cost of two (BENCHMARKS.md).
-        Self { dt_s: 0.005, decimation: 4, solver_iterations: 1, pgs_iterations: 1, stabilization_iterations: 1 }
+        Self {
+            dt_s: 0.005,
+            decimation: 4,
+            solver_iterations: 1,
+            pgs_iterations: 1,
+            stabilization_iterations: 1,
+        }
     }
 }
 
 impl PhysicsConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check(self.dt_s > 0.0 && self.dt_s <= 0.02, "physics.dt_s", self.dt_s, "(0, 0.02]")?;
-        check((1..=20).contains(&self.decimation), "physics.decimation", self.decimation, "1..=20")?;
-        check((1..=16).contains(&self.solver_iterations), "physics.solver_iterations", self.solver_iterations, "1..=16")?;
-        check((1..=8).contains(&self.pgs_iterations), "physics.pgs_iterations", self.pgs_iterations, "1..=8")?;
-        check(self.stabilization_iterations <= 8, "physics.stabilization_iterations", self.stabilization_iterations, "0..=8")
+        check(
+            self.dt_s > 0.0 && self.dt_s <= 0.02,
+            "physics.dt_s",
+            self.dt_s,
+            "(0, 0.02]",
+        )?;
+        check(
+            (1..=20).contains(&self.decimation),
+            "physics.decimation",
+            self.decimation,
+            "1..=20",
+        )?;
+        check(
+            (1..=16).contains(&self.solver_iterations),
+            "physics.solver_iterations",
+            self.solver_iterations,
+            "1..=16",
+        )?;
+        check(
+            (1..=8).contains(&self.pgs_iterations),
+            "physics.pgs_iterations",
+            self.pgs_iterations,
+            "1..=8",
+        )?;
+        check(
+            self.stabilization_iterations <= 8,
+            "physics.stabilization_iterations",
+            self.stabilization_iterations,
+            "0..=8",
+        )
     }
 }
 
@@ -153,8 +188,22 @@ pub struct LegPose {
 impl LegPose {
     /// The 12 joint angles in policy order.
     pub fn joint_angles(&self) -> [f32; 12] {
-        let l = [self.hip_pitch, self.hip_roll, self.hip_yaw, self.knee, self.ankle_pitch, self.ankle_roll];
-        let r = [self.hip_pitch, -self.hip_roll, -self.hip_yaw, self.knee, self.ankle_pitch, -self.ankle_roll];
+        let l = [
+            self.hip_pitch,
+            self.hip_roll,
+            self.hip_yaw,
+            self.knee,
+            self.ankle_pitch,
+            self.ankle_roll,
+        ];
+        let r = [
+            self.hip_pitch,
+            -self.hip_roll,
+            -self.hip_yaw,
+            self.knee,
+            self.ankle_pitch,
+            -self.ankle_roll,
+        ];
         let mut q = [0.0; 12];
         q[..6].copy_from_slice(&l);
         q[6..].copy_from_slice(&r);
@@ -187,11 +236,30 @@ impl Default for ActuationConfig {
     fn default() -> Self {
         Self {
             preset: "train".into(),
-            kp: GroupValues { hip_pitch: 100.0, hip_roll: 100.0, hip_yaw: 100.0, knee: 150.0, ankle: 40.0 },
-            kd: GroupValues { hip_pitch: 2.0, hip_roll: 2.0, hip_yaw: 2.0, knee: 4.0, ankle: 2.0 },
+            kp: GroupValues {
+                hip_pitch: 100.0,
+                hip_roll: 100.0,
+                hip_yaw: 100.0,
+                knee: 150.0,
+                ankle: 40.0,
+            },
+            kd: GroupValues {
+                hip_pitch: 2.0,
+                hip_roll: 2.0,
+                hip_yaw: 2.0,
+                knee: 4.0,
+                ankle: 2.0,
+            },
             action_scale: 0.25,
             action_clip: 100.0,
-            default_pose: LegPose { hip_pitch: -0.1, hip_roll: 0.0, hip_yaw: 0.0, knee: 0.3, ankle_pitch: -0.2, ankle_roll: 0.0 },
+            default_pose: LegPose {
+                hip_pitch: -0.1,
+                hip_roll: 0.0,
+                hip_yaw: 0.0,
+                knee: 0.3,
+                ankle_pitch: -0.2,
+                ankle_roll: 0.0,
+            },
             reset_height: 0.80,
         }
     }
@@ -199,11 +267,31 @@ impl Default for ActuationConfig {
 
 impl ActuationConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check(self.kp.all().iter().all(|&k| k > 0.0 && k < 5000.0), "actuation.kp", format!("{:?}", self.kp), "each in (0, 5000)")?;
-        check(self.kd.all().iter().all(|&k| (0.0..500.0).contains(&k)), "actuation.kd", format!("{:?}", self.kd), "each in [0, 500)")?;
-        check(self.action_scale > 0.0 && self.action_scale <= 2.0, "actuation.action_scale", self.action_scale, "(0, 2]")?;
+        check(
+            self.kp.all().iter().all(|&k| k > 0.0 && k < 5000.0),
+            "actuation.kp",
+            format!("{:?}", self.kp),
+            "each in (0, 5000)",
+        )?;
+        check(
+            self.kd.all().iter().all(|&k| (0.0..500.0).contains(&k)),
+            "actuation.kd",
+            format!("{:?}", self.kd),
+            "each in [0, 500)",
+        )?;
+        check(
+            self.action_scale > 0.0 && self.action_scale <= 2.0,
+            "actuation.action_scale",
+            self.action_scale,
+            "(0, 2]",
+        )?;
         check(self.action_clip > 0.0, "actuation.action_clip", self.action_clip, "> 0")?;
-        check(self.reset_height > 0.3 && self.reset_height < 1.5, "actuation.reset_height", self.reset_height, "(0.3, 1.5)")
+        check(
+            self.reset_height > 0.3 && self.reset_height < 1.5,
+            "actuation.reset_height",
+            self.reset_height,
+            "(0.3, 1.5)",
+        )
     }
 }
 
@@ -264,7 +352,12 @@ impl Default for TaskConfig {
 
 impl TaskConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check(self.episode_length_s > 0.0, "task.episode_length_s", self.episode_length_s, "> 0")?;
+        check(
+            self.episode_length_s > 0.0,
+            "task.episode_length_s",
+            self.episode_length_s,
+            "> 0",
+        )?;
         self.commands.validate()?;
         self.terminations.validate()?;
         self.pushes.validate()?;
@@ -324,9 +417,24 @@ impl CommandConfig {
         check_range(self.lin_vel_x, "task.commands.lin_vel_x", [-5.0, 5.0])?;
         check_range(self.lin_vel_y, "task.commands.lin_vel_y", [-5.0, 5.0])?;
         check_range(self.ang_vel_z, "task.commands.ang_vel_z", [-5.0, 5.0])?;
-        check((0.0..=1.0).contains(&self.heading_fraction), "task.commands.heading_fraction", self.heading_fraction, "[0, 1]")?;
-        check((0.0..=1.0).contains(&self.standing_fraction), "task.commands.standing_fraction", self.standing_fraction, "[0, 1]")?;
-        check(self.resample_s > 0.0, "task.commands.resample_s", self.resample_s, "> 0")
+        check(
+            (0.0..=1.0).contains(&self.heading_fraction),
+            "task.commands.heading_fraction",
+            self.heading_fraction,
+            "[0, 1]",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.standing_fraction),
+            "task.commands.standing_fraction",
+            self.standing_fraction,
+            "[0, 1]",
+        )?;
+        check(
+            self.resample_s > 0.0,
+            "task.commands.resample_s",
+            self.resample_s,
+            "> 0",
+        )
     }
 }
 
@@ -349,7 +457,9 @@ pub struct TerminationConfig {
 impl Default for TerminationConfig {
     fn default() -> Self {
         Self {
-            contact_parts: ["pelvis", "torso", "head", "left_thigh", "right_thigh"].map(String::from).to_vec(),
+            contact_parts: ["pelvis", "torso", "head", "left_thigh", "right_thigh"]
+                .map(String::from)
+                .to_vec(),
             min_base_height: 0.5,
             max_roll: 0.8,
             max_pitch: 1.0,
@@ -360,19 +470,48 @@ impl Default for TerminationConfig {
 
 /// Collider part names a termination rule may name.
 pub const CONTACT_PARTS: [&str; 11] = [
-    "pelvis", "torso", "head", "left_hip", "right_hip", "left_thigh", "right_thigh", "left_shin", "right_shin",
-    "left_linkage_brace", "right_linkage_brace",
+    "pelvis",
+    "torso",
+    "head",
+    "left_hip",
+    "right_hip",
+    "left_thigh",
+    "right_thigh",
+    "left_shin",
+    "right_shin",
+    "left_linkage_brace",
+    "right_linkage_brace",
 ];
 
 impl TerminationConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         for part in &self.contact_parts {
-            check(CONTACT_PARTS.contains(&part.as_str()), "task.terminations.contact_parts", part, &format!("{CONTACT_PARTS:?}"))?;
+            check(
+                CONTACT_PARTS.contains(&part.as_str()),
+                "task.terminations.contact_parts",
+                part,
+                &format!("{CONTACT_PARTS:?}"),
+            )?;
         }
-        check((0.0..1.5).contains(&self.min_base_height), "task.terminations.min_base_height", self.min_base_height, "[0, 1.5)")?;
+        check(
+            (0.0..1.5).contains(&self.min_base_height),
+            "task.terminations.min_base_height",
+            self.min_base_height,
+            "[0, 1.5)",
+        )?;
         check(self.max_roll > 0.0, "task.terminations.max_roll", self.max_roll, "> 0")?;
-        check(self.max_pitch > 0.0, "task.terminations.max_pitch", self.max_pitch, "> 0")?;
-        check(self.max_base_speed > 0.0, "task.terminations.max_base_speed", self.max_base_speed, "> 0")
+        check(
+            self.max_pitch > 0.0,
+            "task.terminations.max_pitch",
+            self.max_pitch,
+            "> 0",
+        )?;
+        check(
+            self.max_base_speed > 0.0,
+            "task.terminations.max_base_speed",
+            self.max_base_speed,
+            "> 0",
+        )
     }
 }
 
@@ -396,7 +535,14 @@ pub struct ObservationConfig {
 
 impl Default for ObservationConfig {
     fn default() -> Self {
-        Self { noise: true, lin_vel: 0.1, ang_vel: 0.2, gravity: 0.05, joint_pos: 0.01, joint_vel: 1.5 }
+        Self {
+            noise: true,
+            lin_vel: 0.1,
+            ang_vel: 0.2,
+            gravity: 0.05,
+            joint_pos: 0.01,
+            joint_vel: 1.5,
+        }
     }
 }
 
@@ -414,7 +560,11 @@ pub struct ResetConfig {
 
 impl Default for ResetConfig {
     fn default() -> Self {
-        Self { joint_noise: 0.05, random_yaw: true, stagger_first_episode: true }
+        Self {
+            joint_noise: 0.05,
+            random_yaw: true,
+            stagger_first_episode: true,
+        }
     }
 }
 
@@ -434,7 +584,12 @@ pub struct PushConfig {
 
 impl Default for PushConfig {
     fn default() -> Self {
-        Self { enabled: false, magnitude: [0.0, 0.0], scheduled_steps: vec![], interval_s: [5.0, 10.0] }
+        Self {
+            enabled: false,
+            magnitude: [0.0, 0.0],
+            scheduled_steps: vec![],
+            interval_s: [5.0, 10.0],
+        }
     }
 }
 
@@ -498,9 +653,18 @@ impl RandomizationConfig {
         check_range(self.kp_scale, "task.randomization.kp_scale", [0.05, 3.0])?;
         check_range(self.kd_scale, "task.randomization.kd_scale", [0.0, 3.0])?;
         check_range(self.restitution, "task.randomization.restitution", [0.0, 1.0])?;
-        check_range(self.contact_stiffness_hz, "task.randomization.contact_stiffness_hz", [5.0, 500.0])?;
+        check_range(
+            self.contact_stiffness_hz,
+            "task.randomization.contact_stiffness_hz",
+            [5.0, 500.0],
+        )?;
         let [lo, hi] = self.delay_steps;
-        check(lo <= hi && hi <= MAX_DELAY_STEPS, "task.randomization.delay_steps", format!("{:?}", self.delay_steps), &format!("[lo, hi] with 0 <= lo <= hi <= {MAX_DELAY_STEPS}"))
+        check(
+            lo <= hi && hi <= MAX_DELAY_STEPS,
+            "task.randomization.delay_steps",
+            format!("{:?}", self.delay_steps),
+            &format!("[lo, hi] with 0 <= lo <= hi <= {MAX_DELAY_STEPS}"),
+        )
     }
 }
 
@@ -543,10 +707,30 @@ impl Default for TerrainConfig {
 
 impl TerrainConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check(self.tile_size_m >= 2.0 && self.tile_size_m <= 50.0, "task.terrain.tile_size_m", self.tile_size_m, "[2, 50]")?;
-        check(self.cell_size_m >= 0.02 && self.cell_size_m <= 0.5, "task.terrain.cell_size_m", self.cell_size_m, "[0.02, 0.5]")?;
-        check((1..=50).contains(&self.n_levels), "task.terrain.n_levels", self.n_levels, "1..=50")?;
-        check(self.max_start_level < self.n_levels, "task.terrain.max_start_level", self.max_start_level, "< n_levels")
+        check(
+            self.tile_size_m >= 2.0 && self.tile_size_m <= 50.0,
+            "task.terrain.tile_size_m",
+            self.tile_size_m,
+            "[2, 50]",
+        )?;
+        check(
+            self.cell_size_m >= 0.02 && self.cell_size_m <= 0.5,
+            "task.terrain.cell_size_m",
+            self.cell_size_m,
+            "[0.02, 0.5]",
+        )?;
+        check(
+            (1..=50).contains(&self.n_levels),
+            "task.terrain.n_levels",
+            self.n_levels,
+            "1..=50",
+        )?;
+        check(
+            self.max_start_level < self.n_levels,
+            "task.terrain.max_start_level",
+            self.max_start_level,
+            "< n_levels",
+        )
     }
 }
 
@@ -619,13 +803,43 @@ impl Default for RewardConfig {
 impl RewardConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         for (term, w) in &self.weights {
-            check(w.is_finite(), &format!("rewards.weights.{}", term.name()), w, "a finite number")?;
+            check(
+                w.is_finite(),
+                &format!("rewards.weights.{}", term.name()),
+                w,
+                "a finite number",
+            )?;
         }
-        check(self.tracking_lin_std > 0.0, "rewards.tracking_lin_std", self.tracking_lin_std, "> 0")?;
-        check(self.tracking_ang_std > 0.0, "rewards.tracking_ang_std", self.tracking_ang_std, "> 0")?;
-        check(self.gait_period_s > 0.0, "rewards.gait_period_s", self.gait_period_s, "> 0")?;
-        check((0.0..=1.0).contains(&self.stance_fraction), "rewards.stance_fraction", self.stance_fraction, "[0, 1]")?;
-        check((0.0..=1.0).contains(&self.soft_limit_fraction), "rewards.soft_limit_fraction", self.soft_limit_fraction, "[0, 1]")
+        check(
+            self.tracking_lin_std > 0.0,
+            "rewards.tracking_lin_std",
+            self.tracking_lin_std,
+            "> 0",
+        )?;
+        check(
+            self.tracking_ang_std > 0.0,
+            "rewards.tracking_ang_std",
+            self.tracking_ang_std,
+            "> 0",
+        )?;
+        check(
+            self.gait_period_s > 0.0,
+            "rewards.gait_period_s",
+            self.gait_period_s,
+            "> 0",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.stance_fraction),
+            "rewards.stance_fraction",
+            self.stance_fraction,
+            "[0, 1]",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.soft_limit_fraction),
+            "rewards.soft_limit_fraction",
+            self.soft_limit_fraction,
+            "[0, 1]",
+        )
     }
 }
 

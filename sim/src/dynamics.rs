@@ -15,7 +15,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Range, RandomizationConfig};
+use crate::config::{RandomizationConfig, Range};
 
 /// The five factors, in latent order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -35,7 +35,13 @@ pub enum Factor {
 
 impl Factor {
     /// All factors in latent order.
-    pub const ALL: [Factor; 5] = [Factor::Friction, Factor::Mass, Factor::Motor, Factor::Contact, Factor::Delay];
+    pub const ALL: [Factor; 5] = [
+        Factor::Friction,
+        Factor::Mass,
+        Factor::Motor,
+        Factor::Contact,
+        Factor::Delay,
+    ];
 
     /// Factor name.
     pub fn name(self) -> &'static str {
@@ -108,7 +114,11 @@ impl Default for DynamicsParams {
 }
 
 fn uniform(rng: &mut impl Rng, r: Range) -> f32 {
-    if r[0] < r[1] { rng.random_range(r[0]..=r[1]) } else { r[0] }
+    if r[0] < r[1] {
+        rng.random_range(r[0]..=r[1])
+    } else {
+        r[0]
+    }
 }
 
 impl DynamicsParams {
@@ -133,7 +143,11 @@ impl DynamicsParams {
         Self {
             friction: uniform(rng, cfg.friction),
             added_mass: uniform(rng, cfg.added_mass),
-            com_offset: [uniform(rng, cfg.com_offset), uniform(rng, cfg.com_offset), uniform(rng, cfg.com_offset)],
+            com_offset: [
+                uniform(rng, cfg.com_offset),
+                uniform(rng, cfg.com_offset),
+                uniform(rng, cfg.com_offset),
+            ],
             motor_strength: uniform(rng, cfg.motor_strength),
             kp_scale: uniform(rng, cfg.kp_scale),
             kd_scale: uniform(rng, cfg.kd_scale),
@@ -271,7 +285,10 @@ mod tests {
 
     #[test]
     fn normalization_maps_the_range_to_unit_interval_and_masks_pinned_factors() {
-        let cfg = RandomizationConfig { friction: [0.3, 2.0], ..Default::default() };
+        let cfg = RandomizationConfig {
+            friction: [0.3, 2.0],
+            ..Default::default()
+        };
         let mut p = DynamicsParams::nominal();
         p.friction = 0.3;
         let (n, m) = normalize_targets(&p.targets(), &cfg);

@@ -161,15 +161,23 @@ impl G1Env {
             let (mid, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0 * cfg.rewards.soft_limit_fraction);
             [mid - half, mid + half]
         });
-        let active_terms: Vec<(RewardTerm, f32)> =
-            cfg.rewards.weights.iter().filter(|(_, w)| **w != 0.0).map(|(t, w)| (*t, *w)).collect();
+        let active_terms: Vec<(RewardTerm, f32)> = cfg
+            .rewards
+            .weights
+            .iter()
+            .filter(|(_, w)| **w != 0.0)
+            .map(|(t, w)| (*t, *w))
+            .collect();
         let terrain_level = rng.random_range(0..=cfg.task.terrain.max_start_level);
         let terrain_kind = TileKind::ALL[(env_idx as usize) % TileKind::ALL.len()];
         let dynamics = DynamicsParams::nominal();
         let ground = Ground::Flat;
         let world = G1World::build(&robot, &cfg.physics, &dynamics, &ground, Pose::IDENTITY, &q_default);
         let parts = world.parts();
-        let contact_part_mask = parts.iter().map(|p| cfg.task.terminations.contact_parts.contains(&p.name)).collect();
+        let contact_part_mask = parts
+            .iter()
+            .map(|p| cfg.task.terminations.contact_parts.contains(&p.name))
+            .collect();
         let foot = |name: &str| parts.iter().position(|p| p.name == name).expect("the G1 has both feet");
         let foot_parts = [foot("left_foot"), foot("right_foot")];
         let time_limit = cfg.episode_steps();
@@ -277,18 +285,33 @@ impl G1Env {
     /// Starts a new episode: samples dynamics (then applies pins), rebuilds the world with
     /// them, samples the reset state and a command.
     pub fn reset(&mut self) {
-        self.dynamics = self.pins.apply(DynamicsParams::sample(&self.cfg.task.randomization, &mut self.rng));
+        self.dynamics = self
+            .pins
+            .apply(DynamicsParams::sample(&self.cfg.task.randomization, &mut self.rng));
         self.gains = PdGains::new(&self.cfg.actuation, &self.dynamics);
         if self.cfg.task.name == TaskName::Terrain {
-            let tile = HeightTile::generate(self.terrain_kind, self.terrain_level, &self.cfg.task.terrain, &mut self.rng);
+            let tile = HeightTile::generate(
+                self.terrain_kind,
+                self.terrain_level,
+                &self.cfg.task.terrain,
+                &mut self.rng,
+            );
             self.ground = Ground::Tile(Arc::new(tile));
         }
         let reset = &self.cfg.task.reset;
-        let yaw = if reset.random_yaw { self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI) } else { 0.0 };
+        let yaw = if reset.random_yaw {
+            self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI)
+        } else {
+            0.0
+        };
         let noise = reset.joint_noise;
         let q: [f32; N_JOINTS] = std::array::from_fn(|j| {
             let [lo, hi] = self.robot.links[j].limits;
-            let dq = if noise > 0.0 { self.rng.random_range(-noise..=noise) } else { 0.0 };
+            let dq = if noise > 0.0 {
+                self.rng.random_range(-noise..=noise)
+            } else {
+                0.0
+            };
             (self.q_default[j] + dq).clamp(lo, hi)
         });
         let height = self.cfg.actuation.reset_height + self.ground.height_at(0.0, 0.0);
@@ -301,7 +324,10 @@ impl G1Env {
         self.foot_contact_time = [0.0; 2];
         self.foot_air_time = [0.0; 2];
         self.spawn_xy = [0.0; 2];
-        self.stats = EpisodeStats { terms: vec![0.0; self.active_terms.len()], ..Default::default() };
+        self.stats = EpisodeStats {
+            terms: vec![0.0; self.active_terms.len()],
+            ..Default::default()
+        };
         self.resample_command();
         self.schedule_random_push();
         self.obs = self.observe();
@@ -309,8 +335,18 @@ impl G1Env {
 
     fn resample_command(&mut self) {
         let c = &self.cfg.task.commands;
-        let u = |rng: &mut ChaCha8Rng, r: [f32; 2]| if r[0] < r[1] { rng.random_range(r[0]..=r[1]) } else { r[0] };
-        self.command = [u(&mut self.rng, c.lin_vel_x), u(&mut self.rng, c.lin_vel_y), u(&mut self.rng, c.ang_vel_z)];
+        let u = |rng: &mut ChaCha8Rng, r: [f32; 2]| {
+            if r[0] < r[1] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
+        self.command = [
+            u(&mut self.rng, c.lin_vel_x),
+            u(&mut self.rng, c.lin_vel_y),
+            u(&mut self.rng, c.ang_vel_z),
+        ];
         self.heading_target = if self.rng.random::<f32>() < c.heading_fraction {
             Some(self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI))
         } else {
@@ -373,14 +409,23 @@ impl G1Env {
             self.fifo.pop_front();
         }
         let k = self.dynamics.delay_steps as usize;
-        if self.fifo.len() > k { self.fifo[self.fifo.len() - 1 - k] } else { [0.0; N_JOINTS] }
+        if self.fifo.len() > k {
+            self.fifo[self.fifo.len() - 1 - k]
+        } else {
+            [0.0; N_JOINTS]
+        }
     }
 
     /// Advances one control step with the policy's `action`.
     pub fn step(&mut self, action: &[f32]) -> StepOutcome {
         let clip = self.cfg.actuation.action_clip;
-        let action: [f32; N_JOINTS] =
-            std::array::from_fn(|j| if action[j].is_finite() { action[j].clamp(-clip, clip) } else { 0.0 });
+        let action: [f32; N_JOINTS] = std::array::from_fn(|j| {
+            if action[j].is_finite() {
+                action[j].clamp(-clip, clip)
+            } else {
+                0.0
+            }
+        });
         let prev_action = self.last_action;
         self.last_action = action;
         let applied = self.delayed_action(action);
@@ -398,7 +443,11 @@ impl G1Env {
             }
             let contacts = self.world.ground_contacts(self.cfg.physics.dt_s);
             forbidden_contact |= contacts.iter().any(|(p, _)| self.contact_part_mask[*p]);
-            foot_contact = [0, 1].map(|f| contacts.iter().any(|(p, force)| *p == self.foot_parts[f] && force.z > 1.0));
+            foot_contact = [0, 1].map(|f| {
+                contacts
+                    .iter()
+                    .any(|(p, force)| *p == self.foot_parts[f] && force.z > 1.0)
+            });
         }
         self.step_in_episode += 1;
 
@@ -414,12 +463,19 @@ impl G1Env {
         if let Some(reason) = end {
             return self.finish(reward, reason);
         }
-        if self.step_in_episode % (self.cfg.task.commands.resample_s / self.cfg.control_dt_s()).round() as u32 == 0 {
+        let resample_steps = ((self.cfg.task.commands.resample_s / self.cfg.control_dt_s()).round() as u32).max(1);
+        if self.step_in_episode.is_multiple_of(resample_steps) {
             self.resample_command();
         }
         self.update_heading_command();
         self.obs = self.observe();
-        StepOutcome { reward, terminated: false, truncated: false, final_obs: None, episode: None }
+        StepOutcome {
+            reward,
+            terminated: false,
+            truncated: false,
+            final_obs: None,
+            episode: None,
+        }
     }
 
     fn state_is_sane(&self) -> bool {
@@ -449,7 +505,12 @@ impl G1Env {
         }
     }
 
-    fn reward_inputs(&mut self, prev_action: [f32; N_JOINTS], foot_contact: [bool; 2], terminated: bool) -> RewardInputs {
+    fn reward_inputs(
+        &mut self,
+        prev_action: [f32; N_JOINTS],
+        foot_contact: [bool; 2],
+        terminated: bool,
+    ) -> RewardInputs {
         let dt = self.cfg.control_dt_s();
         let pose = self.world.base_pose();
         let v = self.world.base_linvel_world();
@@ -458,8 +519,8 @@ impl G1Env {
         let qd = self.world.joint_velocities();
         let qdd = std::array::from_fn(|j| (qd[j] - self.prev_qd[j]) / dt);
         self.prev_qd = qd;
-        for f in 0..2 {
-            if foot_contact[f] {
+        for (f, &in_contact) in foot_contact.iter().enumerate() {
+            if in_contact {
                 self.foot_contact_time[f] += dt;
                 self.foot_air_time[f] = 0.0;
             } else {
@@ -516,7 +577,10 @@ impl G1Env {
 
     fn accumulate_tracking(&mut self, inputs: &RewardInputs) {
         if self.step_in_episode as f32 * self.cfg.control_dt_s() >= 2.0 {
-            let e = [inputs.lin_vel_yaw[0] - inputs.command[0], inputs.lin_vel_yaw[1] - inputs.command[1]];
+            let e = [
+                inputs.lin_vel_yaw[0] - inputs.command[0],
+                inputs.lin_vel_yaw[1] - inputs.command[1],
+            ];
             self.stats.track_xy_sum += (e[0] * e[0] + e[1] * e[1]).sqrt();
             self.stats.track_yaw_sum += (inputs.ang_vel_world[2] - inputs.command[2]).abs();
             self.stats.track_n += 1;
@@ -524,7 +588,11 @@ impl G1Env {
     }
 
     fn finish(&mut self, reward: f32, reason: EndReason) -> StepOutcome {
-        let final_obs = if reason == EndReason::Diverged { [0.0; OBS_DIM] } else { self.observe() };
+        let final_obs = if reason == EndReason::Diverged {
+            [0.0; OBS_DIM]
+        } else {
+            self.observe()
+        };
         let p = self.world.base_pose().translation;
         let distance_m = ((p.x - self.spawn_xy[0]).powi(2) + (p.y - self.spawn_xy[1]).powi(2)).sqrt();
         let n = self.stats.track_n as f32;
@@ -532,9 +600,18 @@ impl G1Env {
             length: self.step_in_episode,
             reason,
             total_reward: self.stats.total,
-            terms: self.active_terms.iter().zip(&self.stats.terms).map(|((t, _), v)| (t.name(), *v)).collect(),
+            terms: self
+                .active_terms
+                .iter()
+                .zip(&self.stats.terms)
+                .map(|((t, _), v)| (t.name(), *v))
+                .collect(),
             tracking_error_xy: if n > 0.0 { self.stats.track_xy_sum / n } else { f32::NAN },
-            tracking_error_yaw: if n > 0.0 { self.stats.track_yaw_sum / n } else { f32::NAN },
+            tracking_error_yaw: if n > 0.0 {
+                self.stats.track_yaw_sum / n
+            } else {
+                f32::NAN
+            },
             distance_m: if distance_m.is_finite() { distance_m } else { 0.0 },
             dynamics: self.dynamics,
         };

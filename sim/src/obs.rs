@@ -55,7 +55,11 @@ pub fn write_obs(parts: &ObsParts, cfg: &ObservationConfig, rng: &mut impl Rng, 
     assert_eq!(out.len(), OBS_DIM, "observation buffer must be {OBS_DIM} long");
     let mut put = |range: std::ops::Range<usize>, src: &[f32], noise: f32, rng: &mut dyn rand::RngCore| {
         for (o, &s) in out[range].iter_mut().zip(src) {
-            *o = if cfg.noise && noise > 0.0 { s + rng.random_range(-noise..=noise) } else { s };
+            *o = if cfg.noise && noise > 0.0 {
+                s + rng.random_range(-noise..=noise)
+            } else {
+                s
+            };
         }
     };
     put(0..3, &parts.lin_vel, cfg.lin_vel, rng);
@@ -74,7 +78,10 @@ mod tests {
 
     #[test]
     fn layout_snapshot() {
-        let text: Vec<String> = OBS_LAYOUT.iter().map(|(n, r)| format!("{n}:{}..{}", r.start, r.end)).collect();
+        let text: Vec<String> = OBS_LAYOUT
+            .iter()
+            .map(|(n, r)| format!("{n}:{}..{}", r.start, r.end))
+            .collect();
         assert_eq!(
             text.join(" "),
             "base_lin_vel:0..3 base_ang_vel:3..6 projected_gravity:6..9 command:9..12 \
@@ -85,10 +92,17 @@ mod tests {
 
     #[test]
     fn noise_off_writes_exact_values_and_noise_on_stays_within_bounds() {
-        let parts = ObsParts { lin_vel: [1.0, 2.0, 3.0], command: [0.5, 0.0, 0.1], ..Default::default() };
+        let parts = ObsParts {
+            lin_vel: [1.0, 2.0, 3.0],
+            command: [0.5, 0.0, 0.1],
+            ..Default::default()
+        };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let mut out = [0.0; OBS_DIM];
-        let off = ObservationConfig { noise: false, ..Default::default() };
+        let off = ObservationConfig {
+            noise: false,
+            ..Default::default()
+        };
         write_obs(&parts, &off, &mut rng, &mut out);
         assert_eq!(&out[0..3], &[1.0, 2.0, 3.0]);
         write_obs(&parts, &ObservationConfig::default(), &mut rng, &mut out);

@@ -68,10 +68,31 @@ impl RewardTerm {
     pub const ALL: [RewardTerm; 25] = {
         use RewardTerm::*;
         [
-            TrackLinVelXyExp, TrackAngVelZExp, LinVelZL2, AngVelXyL2, DofTorquesL2, DofAccL2, ActionRateL2,
-            FeetAirTime, FlatOrientationL2, DofPosLimits, TerminationPenalty, FeetSlide, JointDeviationHip,
-            TrackingLinVel, TrackingAngVel, BaseHeight, DofAccAll, DofVel, TorquesAll, DofPosLimitsAll, Alive,
-            HipPos, ContactNoVel, FeetSwingHeight, Contact,
+            TrackLinVelXyExp,
+            TrackAngVelZExp,
+            LinVelZL2,
+            AngVelXyL2,
+            DofTorquesL2,
+            DofAccL2,
+            ActionRateL2,
+            FeetAirTime,
+            FlatOrientationL2,
+            DofPosLimits,
+            TerminationPenalty,
+            FeetSlide,
+            JointDeviationHip,
+            TrackingLinVel,
+            TrackingAngVel,
+            BaseHeight,
+            DofAccAll,
+            DofVel,
+            TorquesAll,
+            DofPosLimitsAll,
+            Alive,
+            HipPos,
+            ContactNoVel,
+            FeetSwingHeight,
+            Contact,
         ]
     };
 
@@ -176,15 +197,26 @@ impl RewardTerm {
             TrackingAngVel => ang_kernel(inp.ang_vel_base[2]),
             LinVelZL2 => inp.lin_vel_base[2].powi(2),
             AngVelXyL2 => sq(&inp.ang_vel_base[..2]),
-            DofTorquesL2 => (0..N_JOINTS).filter(|&j| hips_and_knees(j)).map(|j| inp.torques[j].powi(2)).sum(),
-            DofAccL2 => (0..N_JOINTS).filter(|&j| hips_and_knees(j)).map(|j| inp.qdd[j].powi(2)).sum(),
+            DofTorquesL2 => (0..N_JOINTS)
+                .filter(|&j| hips_and_knees(j))
+                .map(|j| inp.torques[j].powi(2))
+                .sum(),
+            DofAccL2 => (0..N_JOINTS)
+                .filter(|&j| hips_and_knees(j))
+                .map(|j| inp.qdd[j].powi(2))
+                .sum(),
             DofAccAll => sq(&inp.qdd),
             DofVel => sq(&inp.qd),
             TorquesAll => sq(&inp.torques),
-            ActionRateL2 => (0..N_JOINTS).map(|j| (inp.action[j] - inp.prev_action[j]).powi(2)).sum(),
+            ActionRateL2 => (0..N_JOINTS)
+                .map(|j| (inp.action[j] - inp.prev_action[j]).powi(2))
+                .sum(),
             FeetAirTime => feet_air_time(inp, cfg),
             FlatOrientationL2 => sq(&inp.projected_gravity[..2]),
-            DofPosLimits => (0..N_JOINTS).filter(|j| j % 6 >= 4).map(|j| limit_violation(inp, j)).sum(),
+            DofPosLimits => (0..N_JOINTS)
+                .filter(|j| j % 6 >= 4)
+                .map(|j| limit_violation(inp, j))
+                .sum(),
             DofPosLimitsAll => (0..N_JOINTS).map(|j| limit_violation(inp, j)).sum(),
             TerminationPenalty => f32::from(u8::from(inp.terminated)),
             FeetSlide => (0..2)
@@ -195,7 +227,10 @@ impl RewardTerm {
             BaseHeight => (inp.base_height - cfg.base_height_target).powi(2),
             Alive => 1.0,
             HipPos => [1, 2, 7, 8].iter().map(|&j| inp.q[j].powi(2)).sum(),
-            ContactNoVel => (0..2).filter(|&f| inp.foot_contact[f]).map(|f| sq(&inp.foot_vel[f])).sum(),
+            ContactNoVel => (0..2)
+                .filter(|&f| inp.foot_contact[f])
+                .map(|f| sq(&inp.foot_vel[f]))
+                .sum(),
             FeetSwingHeight => (0..2)
                 .filter(|&f| !inp.foot_contact[f])
                 .map(|f| (inp.foot_height[f] - cfg.swing_height_target).powi(2))
@@ -213,8 +248,13 @@ impl RewardTerm {
 /// Isaac Lab's `feet_air_time_positive_biped`: in single stance, the shorter current-mode time,
 /// capped at the threshold; zero when the command is (almost) standing.
 fn feet_air_time(inp: &RewardInputs, cfg: &RewardConfig) -> f32 {
-    let in_mode: [f32; 2] =
-        std::array::from_fn(|f| if inp.foot_contact[f] { inp.foot_contact_time[f] } else { inp.foot_air_time[f] });
+    let in_mode: [f32; 2] = std::array::from_fn(|f| {
+        if inp.foot_contact[f] {
+            inp.foot_contact_time[f]
+        } else {
+            inp.foot_air_time[f]
+        }
+    });
     let single_stance = inp.foot_contact[0] != inp.foot_contact[1];
     let cmd_norm = (inp.command[0].powi(2) + inp.command[1].powi(2)).sqrt();
     if !single_stance || cmd_norm <= 0.1 {
@@ -236,7 +276,11 @@ mod tests {
     #[test]
     fn perfect_tracking_gives_kernel_one_and_known_error_gives_known_value() {
         let cfg = RewardConfig::default();
-        let mut inp = RewardInputs { command: [0.5, 0.0, 0.0], lin_vel_yaw: [0.5, 0.0, 0.0], ..Default::default() };
+        let mut inp = RewardInputs {
+            command: [0.5, 0.0, 0.0],
+            lin_vel_yaw: [0.5, 0.0, 0.0],
+            ..Default::default()
+        };
         assert!((RewardTerm::TrackLinVelXyExp.value(&inp, &cfg) - 1.0).abs() < 1e-6);
         inp.lin_vel_yaw = [0.0, 0.0, 0.0];
         // exp(-0.25 / 0.25) = e^-1

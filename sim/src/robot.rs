@@ -169,8 +169,7 @@ impl RobotDescription {
 
     /// Parses and validates a description.
     pub fn from_toml(text: &str) -> Result<Self, SimError> {
-        let desc: Self =
-            toml::from_str(text).map_err(|e| SimError::Robot(format!("parse error: {e}")))?;
+        let desc: Self = toml::from_str(text).map_err(|e| SimError::Robot(format!("parse error: {e}")))?;
         desc.validate()?;
         Ok(desc)
     }
@@ -195,8 +194,17 @@ impl RobotDescription {
                 )));
             }
             let [lo, hi] = link.limits;
-            if !(lo < hi) || link.mass <= 0.0 || link.effort_limit <= 0.0 || link.armature < 0.0 {
-                return Err(SimError::Robot(format!("link `{}` has invalid limits or mass", link.name)));
+            if lo >= hi
+                || lo.is_nan()
+                || hi.is_nan()
+                || link.mass <= 0.0
+                || link.effort_limit <= 0.0
+                || link.armature < 0.0
+            {
+                return Err(SimError::Robot(format!(
+                    "link `{}` has invalid limits or mass",
+                    link.name
+                )));
             }
         }
         Ok(())
@@ -211,7 +219,11 @@ mod tests {
     fn g1_total_mass_matches_the_29_dof_reference() {
         let desc = RobotDescription::g1().expect("bundled description parses");
         // Unitree rev-1.0 29-DoF total mass (mjlab g1.xml / URDF): 33.341 kg.
-        assert!((desc.total_mass() - 33.341).abs() / 33.341 < 0.01, "{}", desc.total_mass());
+        assert!(
+            (desc.total_mass() - 33.341).abs() / 33.341 < 0.01,
+            "{}",
+            desc.total_mass()
+        );
     }
 
     #[test]

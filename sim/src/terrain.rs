@@ -33,7 +33,13 @@ pub enum TileKind {
 
 impl TileKind {
     /// All kinds, in curriculum column order.
-    pub const ALL: [TileKind; 5] = [Self::Rough, Self::SlopeUp, Self::SlopeDown, Self::StairsUp, Self::StairsDown];
+    pub const ALL: [TileKind; 5] = [
+        Self::Rough,
+        Self::SlopeUp,
+        Self::SlopeDown,
+        Self::StairsUp,
+        Self::StairsDown,
+    ];
 }
 
 /// The ground of one env.
@@ -63,7 +69,11 @@ pub struct HeightTile {
 impl HeightTile {
     /// Generates a tile of `kind` at `level` (0 = easiest).
     pub fn generate(kind: TileKind, level: u32, cfg: &TerrainConfig, rng: &mut impl Rng) -> Self {
-        let difficulty = if cfg.n_levels > 1 { level as f32 / (cfg.n_levels - 1) as f32 } else { 1.0 };
+        let difficulty = if cfg.n_levels > 1 {
+            level as f32 / (cfg.n_levels - 1) as f32
+        } else {
+            1.0
+        };
         let n = (cfg.tile_size_m / cfg.cell_size_m).round() as usize + 1;
         let half = cfg.tile_size_m / 2.0;
         let coord = |i: usize| i as f32 * cfg.cell_size_m - half;
@@ -94,7 +104,13 @@ impl HeightTile {
                 *h = rng.random_range(-amp / 2.0..=amp / 2.0);
             }
         }
-        Self { kind, level, n, size_m: cfg.tile_size_m, heights }
+        Self {
+            kind,
+            level,
+            n,
+            size_m: cfg.tile_size_m,
+            heights,
+        }
     }
 
     fn cell(&self) -> f32 {
@@ -141,8 +157,7 @@ impl Ground {
                     }
                 }
                 let scale = Vector::new(tile.size_m, 1.0, tile.size_m);
-                ColliderBuilder::heightfield(m, scale)
-                    .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+                ColliderBuilder::heightfield(m, scale).rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
             }
         }
     }

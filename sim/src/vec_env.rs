@@ -40,7 +40,13 @@ pub struct VecEnv {
 impl VecEnv {
     /// Creates `n_envs` envs for run `seed` on `n_threads` threads (env `i` uses stream
     /// `(seed, first_env_idx + i)`, so several processes can split one run's envs).
-    pub fn new(cfg: SimConfig, n_envs: usize, seed: u64, first_env_idx: u64, n_threads: usize) -> Result<Self, SimError> {
+    pub fn new(
+        cfg: SimConfig,
+        n_envs: usize,
+        seed: u64,
+        first_env_idx: u64,
+        n_threads: usize,
+    ) -> Result<Self, SimError> {
         cfg.validate()?;
         let robot = Arc::new(RobotDescription::g1()?);
         let cfg = Arc::new(cfg);
@@ -115,11 +121,22 @@ impl VecEnv {
 
     /// Steps every env with its slice of `actions` (`n_envs * ACT_DIM`).
     pub fn step(&mut self, actions: &[f32]) -> BatchStep {
-        assert_eq!(actions.len(), self.envs.len() * ACT_DIM, "actions must be n_envs * {ACT_DIM}");
+        assert_eq!(
+            actions.len(),
+            self.envs.len() * ACT_DIM,
+            "actions must be n_envs * {ACT_DIM}"
+        );
         let outcomes: Vec<_> = self.pool.install(|| {
-            self.envs.par_iter_mut().zip(actions.par_chunks(ACT_DIM)).map(|(env, a)| env.step(a)).collect()
+            self.envs
+                .par_iter_mut()
+                .zip(actions.par_chunks(ACT_DIM))
+                .map(|(env, a)| env.step(a))
+                .collect()
         });
-        let mut batch = BatchStep { obs: Vec::with_capacity(self.envs.len() * OBS_DIM), ..Default::default() };
+        let mut batch = BatchStep {
+            obs: Vec::with_capacity(self.envs.len() * OBS_DIM),
+            ..Default::default()
+        };
         for (i, (env, out)) in self.envs.iter().zip(outcomes).enumerate() {
             batch.obs.extend_from_slice(env.obs());
             batch.rewards.push(out.reward);

@@ -67,7 +67,11 @@ impl PdGains {
     pub fn new(actuation: &ActuationConfig, dynamics: &DynamicsParams) -> Self {
         let kp = std::array::from_fn(|j| actuation.kp.for_joint(j) * dynamics.kp_scale);
         let kd = std::array::from_fn(|j| actuation.kd.for_joint(j) * dynamics.kd_scale);
-        Self { kp, kd, strength: dynamics.motor_strength }
+        Self {
+            kp,
+            kd,
+            strength: dynamics.motor_strength,
+        }
     }
 }
 
@@ -109,7 +113,11 @@ impl G1World {
                 base,
                 &mut world.bodies,
             );
-            parts.push(Part { name: shape.name().to_string(), collider, body_idx: 0 });
+            parts.push(Part {
+                name: shape.name().to_string(),
+                collider,
+                body_idx: 0,
+            });
         }
 
         let mut links = [base; N_JOINTS];
@@ -117,8 +125,12 @@ impl G1World {
         let mut effort_limits = [0.0; N_JOINTS];
         for (j, link) in robot.links.iter().enumerate() {
             let left = j < 6;
-            let (own, other, side) = if left { (LEFT_GROUP, RIGHT_GROUP, "left") } else { (RIGHT_GROUP, LEFT_GROUP, "right") };
-            let parent = if j % 6 == 0 { base } else { links[j - 1] };
+            let (own, other, side) = if left {
+                (LEFT_GROUP, RIGHT_GROUP, "left")
+            } else {
+                (RIGHT_GROUP, LEFT_GROUP, "right")
+            };
+            let parent = if j.is_multiple_of(6) { base } else { links[j - 1] };
             let mprops = MassProperties::with_principal_inertia_frame(
                 vec3(link.com),
                 link.mass,
@@ -126,7 +138,10 @@ impl G1World {
                 quat(link.inertia_quat),
             );
             let body = world.bodies.insert(
-                RigidBodyBuilder::dynamic().pose(base_pose).can_sleep(false).additional_mass_properties(mprops),
+                RigidBodyBuilder::dynamic()
+                    .pose(base_pose)
+                    .can_sleep(false)
+                    .additional_mass_properties(mprops),
             );
             for shape in &link.colliders {
                 let collider = world.colliders.insert_with_parent(
@@ -134,7 +149,11 @@ impl G1World {
                     body,
                     &mut world.bodies,
                 );
-                parts.push(Part { name: format!("{side}_{}", shape.name()), collider, body_idx: 1 + j });
+                parts.push(Part {
+                    name: format!("{side}_{}", shape.name()),
+                    collider,
+                    body_idx: 1 + j,
+                });
             }
             local_axes[j] = vec3(link.axis);
             effort_limits[j] = link.effort_limit;
@@ -167,11 +186,19 @@ impl G1World {
     /// Sets armature, self-contacts and the initial joint angles, then places the links.
     fn init_multibody(&mut self, robot: &RobotDescription, q: &[f32; N_JOINTS]) {
         for j in 0..N_JOINTS {
-            self.link_ids[j] =
-                self.world.multibody_joints.rigid_body_link(self.links[j]).expect("every leg link is in the multibody").id;
+            self.link_ids[j] = self
+                .world
+                .multibody_joints
+                .rigid_body_link(self.links[j])
+                .expect("every leg link is in the multibody")
+                .id;
         }
         let link_ids = self.link_ids;
-        let mb = self.world.multibody_joints.get_multibody_mut(self.multibody).expect("the robot's multibody exists");
+        let mb = self
+            .world
+            .multibody_joints
+            .get_multibody_mut(self.multibody)
+            .expect("the robot's multibody exists");
         mb.set_self_contacts_enabled(true);
         for (j, id) in link_ids.iter().enumerate() {
             self.dof_idx[j] = mb.link(*id).expect("link ids come from the set").assembly_id();
@@ -193,7 +220,11 @@ impl G1World {
     /// Joint angles in policy order, radians.
     pub fn joint_positions(&self) -> [f32; N_JOINTS] {
         let mb = self.multibody();
-        std::array::from_fn(|j| mb.link(self.link_ids[j]).map(|l| l.joint().coords()[3]).unwrap_or(f32::NAN))
+        std::array::from_fn(|j| {
+            mb.link(self.link_ids[j])
+                .map(|l| l.joint().coords()[3])
+                .unwrap_or(f32::NAN)
+        })
     }
 
     /// Joint velocities in policy order, rad/s.
@@ -231,7 +262,11 @@ impl G1World {
     /// Applies a torque about joint `j`'s axis: +torque on the child link, -torque on its parent.
     fn apply_joint_torque(&mut self, j: usize, torque: f32) {
         let child = self.links[j];
-        let parent = if j % 6 == 0 { self.base } else { self.links[j - 1] };
+        let parent = if j.is_multiple_of(6) {
+            self.base
+        } else {
+            self.links[j - 1]
+        };
         let axis_world = self.world.bodies[child].rotation() * self.local_axes[j];
         self.world.bodies[child].add_torque(axis_world * torque, false);
         self.world.bodies[parent].add_torque(-axis_world * torque, false);
@@ -245,7 +280,11 @@ impl G1World {
     /// Adds `dv` (world frame, m/s) to the base's linear velocity. Rapier ignores `set_linvel` on
     /// an awake multibody root, so this writes the root's generalized velocity directly.
     pub fn push(&mut self, dv: Vector) {
-        let mb = self.world.multibody_joints.get_multibody_mut(self.multibody).expect("the robot's multibody exists");
+        let mb = self
+            .world
+            .multibody_joints
+            .get_multibody_mut(self.multibody)
+            .expect("the robot's multibody exists");
         let mut v = mb.generalized_velocity_mut();
         v[0] += dv.x;
         v[1] += dv.y;
@@ -275,13 +314,21 @@ impl G1World {
 
     /// Pose of body `body_idx` (0 = base, 1 + j = link of joint j).
     pub fn body_pose(&self, body_idx: usize) -> Pose {
-        let h = if body_idx == 0 { self.base } else { self.links[body_idx - 1] };
+        let h = if body_idx == 0 {
+            self.base
+        } else {
+            self.links[body_idx - 1]
+        };
         *self.world.bodies[h].position()
     }
 
     /// World velocity of the origin of body `body_idx`.
     pub fn body_linvel(&self, body_idx: usize) -> Vector {
-        let h = if body_idx == 0 { self.base } else { self.links[body_idx - 1] };
+        let h = if body_idx == 0 {
+            self.base
+        } else {
+            self.links[body_idx - 1]
+        };
         let rb = &self.world.bodies[h];
         rb.velocity_at_point(rb.translation())
     }
@@ -309,10 +356,18 @@ impl G1World {
             if !pair.has_any_active_contact() {
                 continue;
             }
-            let robot_collider = if pair.collider1 == self.ground_collider { pair.collider2 } else { pair.collider1 };
+            let robot_collider = if pair.collider1 == self.ground_collider {
+                pair.collider2
+            } else {
+                pair.collider1
+            };
             // The impulse acts along the normal from collider1 to collider2; flip it so that it
             // is the force of the ground on the robot.
-            let sign = if pair.collider1 == self.ground_collider { 1.0 } else { -1.0 };
+            let sign = if pair.collider1 == self.ground_collider {
+                1.0
+            } else {
+                -1.0
+            };
             if let Some(part_idx) = self.parts.iter().position(|p| p.collider == robot_collider) {
                 res.push((part_idx, pair.total_impulse() * (sign / dt_s)));
             }
@@ -322,7 +377,10 @@ impl G1World {
 
     /// Total mass of the robot as simulated, kg.
     pub fn total_mass(&self) -> f32 {
-        std::iter::once(self.base).chain(self.links).map(|h| self.world.bodies[h].mass()).sum()
+        std::iter::once(self.base)
+            .chain(self.links)
+            .map(|h| self.world.bodies[h].mass())
+            .sum()
     }
 
     /// Whole-robot centre of mass in the world.
@@ -342,7 +400,12 @@ impl G1World {
     pub fn effective_ground_coefficients(&self, part_idx: usize) -> (f32, f32) {
         let a = &self.world.colliders[self.parts[part_idx].collider];
         let b = &self.world.colliders[self.ground_collider];
-        let mu = CoefficientCombineRule::combine(a.friction(), b.friction(), a.friction_combine_rule(), b.friction_combine_rule());
+        let mu = CoefficientCombineRule::combine(
+            a.friction(),
+            b.friction(),
+            a.friction_combine_rule(),
+            b.friction_combine_rule(),
+        );
         let e = CoefficientCombineRule::combine(
             a.restitution(),
             b.restitution(),
@@ -395,10 +458,14 @@ fn base_mass_properties(robot: &RobotDescription, dynamics: &DynamicsParams) -> 
 fn robot_collider(shape: &ColliderShape, dynamics: &DynamicsParams, own: Group, filter: Group) -> ColliderBuilder {
     let builder = match shape {
         ColliderShape::Sphere { center, radius, .. } => ColliderBuilder::ball(*radius).translation(vec3(*center)),
-        ColliderShape::Capsule { a, b, radius, .. } => ColliderBuilder::capsule_from_endpoints(vec3(*a), vec3(*b), *radius),
-        ColliderShape::Box { center, half_extents: h, .. } => {
-            ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(vec3(*center))
+        ColliderShape::Capsule { a, b, radius, .. } => {
+            ColliderBuilder::capsule_from_endpoints(vec3(*a), vec3(*b), *radius)
         }
+        ColliderShape::Box {
+            center,
+            half_extents: h,
+            ..
+        } => ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(vec3(*center)),
     };
     with_contact_material(builder, dynamics)
         .density(0.0)
@@ -418,8 +485,11 @@ pub fn with_contact_material(builder: ColliderBuilder, dynamics: &DynamicsParams
 /// Inserts the ground (a fixed body) with the episode's contact material.
 pub fn insert_ground(world: &mut PhysicsWorld, ground: &Ground, dynamics: &DynamicsParams) -> ColliderHandle {
     let body = world.bodies.insert(RigidBodyBuilder::fixed());
-    let builder = with_contact_material(ground.collider_builder(), dynamics)
-        .collision_groups(InteractionGroups::new(GROUND_GROUP, Group::ALL, InteractionTestMode::And));
+    let builder = with_contact_material(ground.collider_builder(), dynamics).collision_groups(InteractionGroups::new(
+        GROUND_GROUP,
+        Group::ALL,
+        InteractionTestMode::And,
+    ));
     world.colliders.insert_with_parent(builder, body, &mut world.bodies)
 }
 
@@ -428,9 +498,16 @@ pub fn insert_ground(world: &mut PhysicsWorld, ground: &Ground, dynamics: &Dynam
 /// frame therefore sits exactly where the description puts it.
 fn revolute_joint(link: &crate::robot::LinkDescription) -> GenericJoint {
     let axis = vec3(link.axis);
-    let mut joint: GenericJoint = RevoluteJointBuilder::new(axis).limits(link.limits).contacts_enabled(false).build().into();
+    let mut joint: GenericJoint = RevoluteJointBuilder::new(axis)
+        .limits(link.limits)
+        .contacts_enabled(false)
+        .build()
+        .into();
     let axis_frame = joint.local_frame2.rotation;
-    joint.set_local_frame1(Pose::from_parts(vec3(link.parent_pos), quat(link.parent_quat) * axis_frame));
+    joint.set_local_frame1(Pose::from_parts(
+        vec3(link.parent_pos),
+        quat(link.parent_quat) * axis_frame,
+    ));
     joint.set_local_frame2(Pose::from_parts(Vector::ZERO, axis_frame));
     joint
 }

@@ -46,14 +46,25 @@ fn foot_loads(env: &mut G1Env, steps: usize) -> ([f32; 2], [f32; 2]) {
     let dt = 0.005;
     let feet: Vec<usize> = ["left_foot", "right_foot"]
         .iter()
-        .map(|n| env.world().parts().iter().position(|p| p.name == *n).expect("feet exist"))
+        .map(|n| {
+            env.world()
+                .parts()
+                .iter()
+                .position(|p| p.name == *n)
+                .expect("feet exist")
+        })
         .collect();
     let (mut f, mut y) = ([0.0; 2], [0.0; 2]);
     for _ in 0..steps {
         assert!(env.step(&[0.0; 12]).episode.is_none(), "robot must keep standing");
         let contacts = env.world().ground_contacts(dt);
         for side in 0..2 {
-            f[side] += contacts.iter().filter(|(p, _)| *p == feet[side]).map(|(_, v)| v.z).sum::<f32>() / steps as f32;
+            f[side] += contacts
+                .iter()
+                .filter(|(p, _)| *p == feet[side])
+                .map(|(_, v)| v.z)
+                .sum::<f32>()
+                / steps as f32;
             y[side] += env.world().body_pose(6 * (side + 1)).translation.y / steps as f32;
         }
     }
@@ -66,7 +77,10 @@ fn hold_preset_stands_for_the_full_20_s_and_the_time_limit_is_a_truncation() {
     assert_eq!(run_zero(&mut env, 999), None, "standing with zero action for 999 steps");
     assert!(env.world().base_pose().translation.z > 0.7);
     let last = env.step(&[0.0; 12]);
-    assert!(last.truncated && !last.terminated, "the 1000th step is a time-out, not a termination");
+    assert!(
+        last.truncated && !last.terminated,
+        "the 1000th step is a time-out, not a termination"
+    );
     assert_eq!(last.episode.map(|e| e.reason), Some(EndReason::TimeLimit));
 }
 
@@ -80,7 +94,14 @@ fn training_preset_with_zero_action_falls_and_ends_as_a_termination() {
 fn floating_world(robot: &RobotDescription, cfg: &SimConfig) -> G1World {
     let q0 = cfg.actuation.default_pose.joint_angles();
     let pose = Pose::from_translation(Vector::new(0.0, 0.0, 3.0));
-    let mut w = G1World::build(robot, &cfg.physics, &DynamicsParams::nominal(), &Ground::Flat, pose, &q0);
+    let mut w = G1World::build(
+        robot,
+        &cfg.physics,
+        &DynamicsParams::nominal(),
+        &Ground::Flat,
+        pose,
+        &q0,
+    );
     // The whole robot is in free fall, so the legs swing as if lifted and unloaded.
     w.physics_world_mut().gravity = Vector::ZERO;
     w
@@ -98,7 +119,11 @@ fn swing_left_leg(w: &mut G1World, cfg: &SimConfig) -> f32 {
         target[4] += 0.3 * (std::f32::consts::TAU * 2.0 * t).sin();
         w.substep(&target, &gains);
         let speed = w.joint_velocities().iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        max_speed = if speed.is_finite() { max_speed.max(speed) } else { f32::INFINITY };
+        max_speed = if speed.is_finite() {
+            max_speed.max(speed)
+        } else {
+            f32::INFINITY
+        };
     }
     max_speed
 }
@@ -125,19 +150,32 @@ fn a_lifted_leg_swings_under_pd_without_diverging_thanks_to_armature() {
 #[test]
 fn effective_friction_and_restitution_are_the_sampled_values() {
     for (mu, e) in [(0.1, 0.0), (1.0, 0.5), (1.7, 0.8)] {
-        let pins = DynamicsPins { friction: Some(mu), restitution: Some(e), ..Default::default() };
+        let pins = DynamicsPins {
+            friction: Some(mu),
+            restitution: Some(e),
+            ..Default::default()
+        };
         let env = env_with(config(HOLD), pins);
         for part in 0..env.world().parts().len() {
             let (mu_eff, e_eff) = env.world().effective_ground_coefficients(part);
-            assert!((mu_eff - mu).abs() < 1e-6 && (e_eff - e).abs() < 1e-6, "{mu_eff} {e_eff}");
+            assert!(
+                (mu_eff - mu).abs() < 1e-6 && (e_eff - e).abs() < 1e-6,
+                "{mu_eff} {e_eff}"
+            );
         }
     }
 }
 
 fn feet_slide_after_push(mu: f32) -> f32 {
-    let pins = DynamicsPins { friction: Some(mu), ..Default::default() };
+    let pins = DynamicsPins {
+        friction: Some(mu),
+        ..Default::default()
+    };
     let mut env = env_with(config(HOLD), pins);
-    env.set_eval_pushes(vec![PushEvent { step: 50, dv: [0.0, 1.0] }]);
+    env.set_eval_pushes(vec![PushEvent {
+        step: 50,
+        dv: [0.0, 1.0],
+    }]);
     env.reset();
     run_zero(&mut env, 50);
     let before = env.world().body_pose(6).translation;
@@ -150,25 +188,38 @@ fn feet_slide_after_push(mu: f32) -> f32 {
 fn the_same_sideways_push_slides_the_feet_farther_on_low_friction() {
     let slippery = feet_slide_after_push(0.1);
     let grippy = feet_slide_after_push(1.0);
-    assert!(slippery > 0.05 && slippery > 3.0 * grippy, "mu 0.1: {slippery} m, mu 1.0: {grippy} m");
+    assert!(
+        slippery > 0.05 && slippery > 3.0 * grippy,
+        "mu 0.1: {slippery} m, mu 1.0: {grippy} m"
+    );
 }
 
 #[test]
 fn ground_reaction_force_while_standing_equals_total_weight() {
     for added in [0.0, 5.0] {
-        let pins = DynamicsPins { added_mass: Some(added), ..Default::default() };
+        let pins = DynamicsPins {
+            added_mass: Some(added),
+            ..Default::default()
+        };
         let mut env = env_with(config(HOLD), pins);
         run_zero(&mut env, 100);
         let (f, _) = foot_loads(&mut env, 50);
         let weight = (33.341 + added) * 9.81;
-        assert!(((f[0] + f[1]) - weight).abs() / weight < 0.03, "added {added}: {} N vs {weight} N", f[0] + f[1]);
+        assert!(
+            ((f[0] + f[1]) - weight).abs() / weight < 0.03,
+            "added {added}: {} N vs {weight} N",
+            f[0] + f[1]
+        );
     }
 }
 
 #[test]
 fn a_lateral_com_offset_moves_the_centre_of_pressure_towards_it() {
     let cop = |offset_y: f32| {
-        let pins = DynamicsPins { com_offset: Some([0.0, offset_y, 0.0]), ..Default::default() };
+        let pins = DynamicsPins {
+            com_offset: Some([0.0, offset_y, 0.0]),
+            ..Default::default()
+        };
         let mut env = env_with(config(HOLD), pins);
         run_zero(&mut env, 100);
         let (f, y) = foot_loads(&mut env, 50);
@@ -185,7 +236,10 @@ fn motor_strength_half_halves_the_largest_torque() {
     let robot = RobotDescription::g1().expect("robot parses");
     let largest = |strength: f32| {
         let mut w = floating_world(&robot, &cfg);
-        let dynamics = DynamicsParams { motor_strength: strength, ..DynamicsParams::nominal() };
+        let dynamics = DynamicsParams {
+            motor_strength: strength,
+            ..DynamicsParams::nominal()
+        };
         let gains = PdGains::new(&cfg.actuation, &dynamics);
         let mut target = cfg.actuation.default_pose.joint_angles();
         target[3] += 2.0; // far beyond what 400 N m/rad can reach within the 139 N m limit
@@ -201,23 +255,34 @@ fn a_lower_kp_scale_increases_the_steady_state_error_under_gravity() {
     let knee_error = |kp_scale: f32| {
         let cfg = config(HOLD);
         let q0 = cfg.actuation.default_pose.joint_angles();
-        let pins = DynamicsPins { kp_scale: Some(kp_scale), ..Default::default() };
+        let pins = DynamicsPins {
+            kp_scale: Some(kp_scale),
+            ..Default::default()
+        };
         let mut env = env_with(cfg, pins);
         assert_eq!(run_zero(&mut env, 150), None, "kp x{kp_scale} still stands");
         (env.world().joint_positions()[3] - q0[3]).abs()
     };
     let (stiff, soft) = (knee_error(1.0), knee_error(0.7));
-    assert!(soft > 1.3 * stiff && stiff > 1e-4, "kp x1.0: {stiff} rad, kp x0.7: {soft} rad");
+    assert!(
+        soft > 1.3 * stiff && stiff > 1e-4,
+        "kp x1.0: {stiff} rad, kp x0.7: {soft} rad"
+    );
 }
 
 fn rebound_velocity(restitution: f32) -> f32 {
     let cfg = config(HOLD);
-    let dynamics = DynamicsParams { restitution, ..DynamicsParams::nominal() };
+    let dynamics = DynamicsParams {
+        restitution,
+        ..DynamicsParams::nominal()
+    };
     let mut world = PhysicsWorld::new();
     world.gravity = Vector::new(0.0, 0.0, -9.81);
     sim::world::configure_solver(&mut world.integration_parameters, &cfg.physics, &dynamics);
     sim::world::insert_ground(&mut world, &Ground::Flat, &dynamics);
-    let ball = world.bodies.insert(RigidBodyBuilder::dynamic().translation(Vector::new(0.0, 0.0, 0.6)));
+    let ball = world
+        .bodies
+        .insert(RigidBodyBuilder::dynamic().translation(Vector::new(0.0, 0.0, 0.6)));
     let collider = sim::world::with_contact_material(ColliderBuilder::ball(0.05), &dynamics);
     world.colliders.insert_with_parent(collider, ball, &mut world.bodies);
     let mut max_up: f32 = 0.0;
@@ -233,13 +298,20 @@ fn rebound_velocity_at_first_impact_grows_with_restitution() {
     let v = [0.2, 0.5, 0.8].map(rebound_velocity);
     let impact = (2.0f32 * 9.81 * 0.55).sqrt();
     assert!(v[0] < v[1] && v[1] < v[2], "{v:?}");
-    assert!((v[2] / impact - 0.8).abs() < 0.15, "e = 0.8 rebounds at {} of the impact speed", v[2] / impact);
+    assert!(
+        (v[2] / impact - 0.8).abs() < 0.15,
+        "e = 0.8 rebounds at {} of the impact speed",
+        v[2] / impact
+    );
 }
 
 #[test]
 fn softer_contacts_let_the_robot_sink_deeper() {
     let height = |hz: f32| {
-        let pins = DynamicsPins { contact_stiffness_hz: Some(hz), ..Default::default() };
+        let pins = DynamicsPins {
+            contact_stiffness_hz: Some(hz),
+            ..Default::default()
+        };
         let mut env = env_with(config(HOLD), pins);
         assert_eq!(run_zero(&mut env, 100), None, "{hz} Hz contacts still hold the robot");
         env.world().base_pose().translation.z
@@ -250,7 +322,10 @@ fn softer_contacts_let_the_robot_sink_deeper() {
 
 /// Knee angle over `steps` control steps after a step of the knee action at step 0.
 fn knee_response(delay: u32, action: f32, steps: usize) -> Vec<f32> {
-    let pins = DynamicsPins { delay_steps: Some(delay), ..Default::default() };
+    let pins = DynamicsPins {
+        delay_steps: Some(delay),
+        ..Default::default()
+    };
     let mut env = env_with(config(HOLD), pins);
     let mut a = [0.0; 12];
     a[3] = action;
@@ -297,7 +372,10 @@ fn a_nan_in_the_physics_ends_the_episode_without_penalty_and_is_counted() {
     assert_eq!(out.reward, 0.0);
     assert_eq!(out.episode.map(|e| e.reason), Some(EndReason::Diverged));
     assert_eq!(env.n_diverged(), 1);
-    assert!(env.obs().iter().all(|x| x.is_finite()), "the reset env observes finite values");
+    assert!(
+        env.obs().iter().all(|x| x.is_finite()),
+        "the reset env observes finite values"
+    );
     assert_eq!(run_zero(&mut env, 20), None, "the env keeps working after the reset");
 }
 

@@ -1,0 +1,179 @@
+//! The project's one configuration system: TOML presets layered over the defaults, then an
+//! optional file, then `--set key=value` overrides, validated once at start-up.
+//!
+//! Layer order: defaults, gains preset, rewards preset (replaces the whole `[rewards]` table,
+//! since presets differ in which terms exist), task preset, `--config FILE`, `--set`. An
+//! override of a key that does not exist is an error naming the keys that do.
+
+use anyhow::{Context, bail};
+use sim::SimConfig;
+use toml::{Table, Value};
+
+/// Embedded preset files: (kind, name, text).
+const PRESETS: &[(&str, &str, &str)] = &[
+    ("gains", "train", include_str!("../presets/gains/train.toml")),
+    ("gains", "hold", include_str!("../presets/gains/hold.toml")),
+    ("rewards", "isaaclab", include_str!("../presets/rewards/isaaclab.toml")),
+    ("rewards", "unitree", include_str!("../presets/rewards/unitree.toml")),
+    ("tasks", "flat", include_str!("../presets/tasks/flat.toml")),
+    ("tasks", "push", include_str!("../presets/tasks/push.toml")),
+    ("tasks", "randomized", include_str!("../presets/tasks/randomized.toml")),
+    ("tasks", "terrain", include_str!("../presets/tasks/terrain.toml")),
+];
+
+/// Which presets and overrides make up a run's configuration.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConfigArgs {
+    /// Task preset.
+    #[arg(long, default_value = "flat", value_parser = ["flat", "push", "randomized", "terrain"])]
+    pub task: String,
+    /// Actuation preset.
+    #[arg(long, default_value = "train", value_parser = ["train", "hold"])]
+    pub gains: String,
+    /// Reward preset.
+    #[arg(long, default_value = "isaaclab", value_parser = ["isaaclab", "unitree"])]
+    pub rewards: String,
+    /// A TOML file applied after the presets.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+    /// Overrides, e.g. `--set task.pushes.enabled=true` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+fn preset(kind: &str, name: &str) -> anyhow::Result<Table> {
+    let text = PRESETS
+        .iter()
+        .find(|(k, n, _)| *k == kind && *n == name)
+        .map(|(_, _, t)| *t)
+        .with_context(|| format!("no {kind} preset `{name}`"))?;
+    text.parse::<Table>().with_context(|| format!("{kind} preset `{name}`"))
+}
+
+/// Recursively overlays `top` onto `base`.
+fn merge(base: &mut Table, top: Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(Value::Table(b)), Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Sets `path` (dotted) to `raw` (a TOML value, or a bare string) in `table`.
+fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
+    let value = match format!("v = {raw}").parse::<Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or(Value::String(raw.into())),
+        Err(_) => Value::String(raw.into()),
+    };
+    let keys: Vec<&str> = path.split('.').collect();
+    let mut node = table;
+    for (i, key) in keys.iter().enumerate() {
+        let last = i + 1 == keys.len();
+        // Reward weights are a map: new terms may be added; everywhere else the key must exist.
+        let open_map = keys.get(i.wrapping_sub(1)) == Some(&"weights");
+        if !node.contains_key(*key) && !open_map {
+            let allowed: Vec<&String> = node.keys().collect();
+            bail!("unknown config key `{path}`: `{key}` is not one of {allowed:?}");
+        }
+        if last {
+            node.insert((*key).to_string(), value);
+            return Ok(());
+        }
+        node = match node.get_mut(*key) {
+            Some(Value::Table(t)) => t,
+            _ => bail!("config key `{path}`: `{key}` is a value, not a table"),
+        };
+    }
+    Ok(())
+}
+
+impl ConfigArgs {
+    /// Builds, validates and returns the resolved configuration.
+    pub fn resolve(&self) -> anyhow::Result<SimConfig> {
+        let mut table = Table::try_from(SimConfig::default()).context("serializing defaults")?;
+        merge(&mut table, preset("gains", &self.gains)?);
+        let mut rewards = preset("rewards", &self.rewards)?;
+        if let Some(r) = rewards.remove("rewards") {
+            table.insert("rewards".into(), r);
+        }
+        merge(&mut table, preset("tasks", &self.task)?);
+        if let Some(path) = &self.config {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            merge(
+                &mut table,
+                text.parse::<Table>()
+                    .with_context(|| format!("parsing {}", path.display()))?,
+            );
+        }
+        for o in &self.overrides {
+            let (k, v) = o
+                .split_once('=')
+                .with_context(|| format!("`--set {o}`: expected KEY=VALUE"))?;
+            set_path(&mut table, k.trim(), v.trim())?;
+        }
+        let cfg: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(task: &str, overrides: &[&str]) -> ConfigArgs {
+        ConfigArgs {
+            task: task.into(),
+            gains: "train".into(),
+            rewards: "unitree".into(),
+            config: None,
+            overrides: overrides.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+
+    #[test]
+    fn presets_and_overrides_layer_in_order() {
+        let cfg = args(
+            "randomized",
+            &["task.randomization.friction=[0.2, 0.9]", "physics.solver_iterations=2"],
+        )
+        .resolve()
+        .expect("valid");
+        assert_eq!(cfg.task.randomization.friction, [0.2, 0.9]);
+        assert_eq!(cfg.task.randomization.delay_steps, [0, 3]);
+        assert_eq!(cfg.physics.solver_iterations, 2);
+        assert_eq!(cfg.rewards.preset, "unitree");
+        assert!(
+            !cfg.rewards.weights.contains_key(&sim::reward::RewardTerm::FeetAirTime),
+            "rewards replace whole"
+        );
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_named() {
+        let err = args("flat", &["task.pushes.enabld=true"]).resolve().expect_err("typo");
+        assert!(format!("{err:#}").contains("enabled"), "{err:#}");
+        let err = args("flat", &["physics.solver_iterations=0"])
+            .resolve()
+            .expect_err("range");
+        assert!(format!("{err:#}").contains("physics.solver_iterations") && format!("{err:#}").contains("1..=16"));
+        let err = args("flat", &["task.name=\"moon\""]).resolve().expect_err("enum");
+        assert!(format!("{err:#}").contains("flat"), "{err:#}");
+    }
+
+    #[test]
+    fn every_preset_resolves() {
+        for (kind, name, _) in PRESETS {
+            let mut a = args("flat", &[]);
+            match *kind {
+                "gains" => a.gains = name.to_string(),
+                "rewards" => a.rewards = name.to_string(),
+                _ => a.task = name.to_string(),
+            }
+            a.resolve().unwrap_or_else(|e| panic!("{kind}/{name}: {e:#}"));
+        }
+    }
+}

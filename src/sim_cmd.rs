@@ -1,0 +1,197 @@
+//! `dynamite sim …`: rollouts with a zero or random policy, rendering, and the sim benchmark.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use sim::{ACT_DIM, SimConfig, VecEnv};
+
+use crate::config::ConfigArgs;
+
+/// The `sim` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum SimCommand {
+    /// Roll out envs with a zero or random policy; print episode summaries, write a JSONL trace.
+    Rollout(RolloutArgs),
+    /// Render a rollout as a GIF (side and front views) plus its last frame as PNG.
+    Render(RenderArgs),
+    /// Control steps per second for 1 and 64 envs, on 1 thread and on all.
+    Bench(BenchArgs),
+}
+
+/// The policy driving a rollout.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PolicyKind {
+    /// All-zero actions (hold the default pose).
+    Zero,
+    /// Uniform random actions in [-1, 1].
+    Random,
+}
+
+/// Arguments shared by rollouts and renders.
+#[derive(Debug, clap::Args)]
+pub struct RolloutArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Run seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Control steps (50 Hz).
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Number of envs.
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
+    /// Simulation threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Policy.
+    #[arg(long, value_enum, default_value_t = PolicyKind::Zero)]
+    policy: PolicyKind,
+    /// Output directory (default `runs/rollout-<task>-<seed>`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Arguments of `sim render`.
+#[derive(Debug, clap::Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    rollout: RolloutArgs,
+    /// Draw every n-th control step.
+    #[arg(long, default_value_t = 5)]
+    every: usize,
+}
+
+/// Arguments of `sim bench`.
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Control steps per measurement.
+    #[arg(long, default_value_t = 200)]
+    steps: usize,
+}
+
+/// Runs a `sim` subcommand.
+pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
+    match cmd {
+        SimCommand::Rollout(args) => rollout(&args, None).map(|_| ()),
+        SimCommand::Render(args) => crate::render::render(&args.rollout, args.every),
+        SimCommand::Bench(args) => bench(&args),
+    }
+}
+
+/// Creates the run directory and writes the resolved config into it.
+pub fn prepare_run_dir(dir: &Path, cfg: &SimConfig) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let text = toml::to_string_pretty(cfg).context("serializing config")?;
+    let tmp = dir.join("config.toml.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, dir.join("config.toml")).context("renaming config.toml")?;
+    Ok(())
+}
+
+impl RolloutArgs {
+    pub(crate) fn out_dir(&self, kind: &str) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/{kind}-{}-{}", self.config.task, self.seed)))
+    }
+}
+
+/// A callback that sees the env batch after each control step.
+pub type StepHook<'a> = dyn FnMut(usize, &VecEnv) + 'a;
+
+/// Runs the rollout; `on_step` (if any) sees the env batch after every control step.
+pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> anyhow::Result<VecEnv> {
+    let cfg = args.config.resolve()?;
+    let dir = args.out_dir("rollout");
+    prepare_run_dir(&dir, &cfg)?;
+    let mut venv = VecEnv::new(cfg, args.envs, args.seed, 0, args.threads)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0xAC710);
+    let mut trace = std::io::BufWriter::new(std::fs::File::create(dir.join("trace.jsonl"))?);
+    let mut episodes = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.jsonl"))?);
+    let mut actions = vec![0.0f32; args.envs * ACT_DIM];
+    for t in 0..args.steps {
+        if let PolicyKind::Random = args.policy {
+            actions.iter_mut().for_each(|a| *a = rng.random_range(-1.0..1.0));
+        }
+        let out = venv.step(&actions);
+        for (i, env) in venv.envs().iter().enumerate() {
+            let p = env.world().base_pose();
+            let line = serde_json::json!({
+                "t": t, "env": i, "base_pos": p.translation.to_array(), "base_quat_xyzw": p.rotation.to_array(),
+                "command": env.command(), "reward": out.rewards[i],
+                "terminated": out.terminated[i], "truncated": out.truncated[i], "obs": &env.obs()[..],
+            });
+            writeln!(trace, "{line}")?;
+        }
+        for (i, ep) in &out.episodes {
+            let terms: Vec<String> = ep.terms.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
+            println!(
+                "env {i} episode: length {} ({:.2} s) reason {:?} return {:.3} | {}",
+                ep.length,
+                ep.length as f32 * venv.config().control_dt_s(),
+                ep.reason,
+                ep.total_reward,
+                terms.join(" ")
+            );
+            writeln!(
+                episodes,
+                "{}",
+                serde_json::json!({ "env": i, "step": t, "episode": ep })
+            )?;
+        }
+        if let Some(f) = on_step.as_mut() {
+            f(t, &venv);
+        }
+    }
+    trace.flush()?;
+    episodes.flush()?;
+    println!(
+        "diverged episodes: {}; trace and episodes in {}",
+        venv.n_diverged(),
+        dir.display()
+    );
+    Ok(venv)
+}
+
+fn bench(args: &BenchArgs) -> anyhow::Result<()> {
+    let cfg = args.config.resolve()?;
+    let all = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    println!(
+        "sim bench: task {}, gains {}, dt {} s x {}, solver iterations {}, {} control steps per run",
+        args.config.task,
+        cfg.actuation.preset,
+        cfg.physics.dt_s,
+        cfg.physics.decimation,
+        cfg.physics.solver_iterations,
+        args.steps
+    );
+    for n_envs in [1usize, 64] {
+        for threads in [1usize, all] {
+            let mut venv = VecEnv::new(cfg.clone(), n_envs, 0, 0, threads)?;
+            let actions = vec![0.0f32; n_envs * ACT_DIM];
+            for _ in 0..10 {
+                venv.step(&actions);
+            }
+            let t0 = Instant::now();
+            let mut resets = 0;
+            for _ in 0..args.steps {
+                resets += venv.step(&actions).episodes.len();
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            let steps = (n_envs * args.steps) as f64;
+            println!(
+                "envs {n_envs:>3} threads {threads}: {:>8.0} control steps/s ({:>8.0} physics steps/s, {:>6.1} us/physics step/core, {resets} resets)",
+                steps / secs,
+                steps * cfg.physics.decimation as f64 / secs,
+                secs * 1e6 * threads as f64 / (steps * cfg.physics.decimation as f64)
+            );
+        }
+    }
+    Ok(())
+}
