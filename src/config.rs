@@ -6,8 +6,63 @@
 //! override of a key that does not exist is an error naming the keys that do.
 
 use anyhow::{Context, bail};
+use learner::PpoConfig;
+use policy::PolicyConfig;
+use serde::{Deserialize, Serialize};
 use sim::SimConfig;
 use toml::{Table, Value};
+
+/// Training-loop settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Run seed (envs, policy initialization, sampling, minibatch order).
+    pub seed: u64,
+    /// PPO iterations (the run stops at this or at `minutes`, whichever comes first).
+    pub iterations: u64,
+    /// Wall-clock budget in minutes (0: none).
+    pub minutes: f64,
+    /// Threads stepping the simulation.
+    pub sim_threads: usize,
+    /// Save a checkpoint every this many iterations.
+    pub checkpoint_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            iterations: 1500,
+            minutes: 0.0,
+            sim_threads: 2,
+            checkpoint_every: 50,
+        }
+    }
+}
+
+/// A run's whole configuration: the simulation, the model, PPO and the training loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    /// Simulation.
+    pub sim: SimConfig,
+    /// Model.
+    pub model: PolicyConfig,
+    /// PPO.
+    pub ppo: PpoConfig,
+    /// Training loop.
+    pub train: TrainConfig,
+}
+
+impl RunConfig {
+    /// The whole config as one TOML document (what `config.toml` in a run directory holds).
+    pub fn to_toml(&self) -> anyhow::Result<String> {
+        let mut table = Table::try_from(&self.sim)?;
+        table.insert("model".into(), Value::try_from(&self.model)?);
+        table.insert("ppo".into(), Value::try_from(&self.ppo)?);
+        table.insert("train".into(), Value::try_from(&self.train)?);
+        Ok(toml::to_string_pretty(&table)?)
+    }
+}
 
 /// Embedded preset files: (kind, name, text).
 const PRESETS: &[(&str, &str, &str)] = &[
@@ -91,9 +146,20 @@ fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
 }
 
 impl ConfigArgs {
-    /// Builds, validates and returns the resolved configuration.
+    /// Builds, validates and returns the resolved simulation configuration.
     pub fn resolve(&self) -> anyhow::Result<SimConfig> {
-        let mut table = Table::try_from(SimConfig::default()).context("serializing defaults")?;
+        Ok(self.resolve_run()?.sim)
+    }
+
+    /// Builds, validates and returns the resolved run configuration.
+    pub fn resolve_run(&self) -> anyhow::Result<RunConfig> {
+        let defaults = RunConfig {
+            sim: SimConfig::default(),
+            model: PolicyConfig::default(),
+            ppo: PpoConfig::default(),
+            train: TrainConfig::default(),
+        };
+        let mut table: Table = defaults.to_toml()?.parse().context("serializing defaults")?;
         merge(&mut table, preset("gains", &self.gains)?);
         let mut rewards = preset("rewards", &self.rewards)?;
         if let Some(r) = rewards.remove("rewards") {
@@ -114,9 +180,30 @@ impl ConfigArgs {
                 .with_context(|| format!("`--set {o}`: expected KEY=VALUE"))?;
             set_path(&mut table, k.trim(), v.trim())?;
         }
-        let cfg: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
-        cfg.validate()?;
-        Ok(cfg)
+        let take = |table: &mut Table, key: &str| table.remove(key).unwrap_or(Value::Table(Table::new()));
+        let model: PolicyConfig = take(&mut table, "model")
+            .try_into()
+            .context("invalid configuration [model]")?;
+        let ppo: PpoConfig = take(&mut table, "ppo")
+            .try_into()
+            .context("invalid configuration [ppo]")?;
+        let train: TrainConfig = take(&mut table, "train")
+            .try_into()
+            .context("invalid configuration [train]")?;
+        let sim: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
+        sim.validate()?;
+        ppo.validate().map_err(anyhow::Error::msg)?;
+        if train.sim_threads == 0 {
+            bail!("invalid config `train.sim_threads` = 0: allowed >= 1");
+        }
+        if model.obs_dim != sim::OBS_DIM || model.act_dim != sim::ACT_DIM {
+            bail!(
+                "invalid config `model.obs_dim`/`model.act_dim`: allowed {}/{}",
+                sim::OBS_DIM,
+                sim::ACT_DIM
+            );
+        }
+        Ok(RunConfig { sim, model, ppo, train })
     }
 }
 

@@ -1,9 +1,12 @@
 //! `dynamite`: the command-line entry point. Subcommands are thin: they resolve the
 //! configuration, then call into the library crates.
 
+mod agent;
 mod config;
+mod eval;
 mod render;
 mod sim_cmd;
+mod train;
 
 use std::process::ExitCode;
 
@@ -22,6 +25,10 @@ enum Command {
     /// Simulation tools: rollouts, rendering, benchmarks.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
+    /// Single-process PPO training (env batch + policy + update, no bus).
+    Train(train::TrainArgs),
+    /// In-distribution evaluation of a checkpoint (the walking criterion).
+    Eval(eval::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,6 +39,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
+        Command::Train(args) => train::run(&args),
+        Command::Eval(args) => eval::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,14 @@
+//! The learner's algorithms: rollout storage, GAE, PPO with clipped surrogate and value losses,
+//! the adaptive learning rate, and an Adam whose state can be checkpointed.
+//!
+//! This crate links candle (through `policy`) but never the simulator: it sees observations,
+//! actions and rewards as plain arrays.
+
+pub mod adam;
+pub mod gae;
+pub mod ppo;
+pub mod storage;
+
+pub use adam::{Adam, AdamParams};
+pub use ppo::{PpoBatch, PpoConfig, UpdateStats, adapt_lr, ppo_loss, ppo_update};
+pub use storage::RolloutStorage;

@@ -1,0 +1,284 @@
+//! PPO (rsl_rl's variant, which the Isaac Lab G1 task was tuned with): clipped surrogate,
+//! clipped value loss, entropy bonus, adaptive learning rate on the analytic Gaussian KL,
+//! global gradient-norm clipping.
+
+use candle_core::{Device, Result, Tensor};
+use policy::ActorCritic;
+use policy::gaussian::{entropy, kl, log_prob};
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::Adam;
+
+/// PPO hyperparameters (rsl_rl's defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Initial learning rate.
+    pub learning_rate: f64,
+    /// Adapt the learning rate to the KL (`false`: constant).
+    pub adaptive_lr: bool,
+    /// KL target of the adaptive schedule.
+    pub desired_kl: f64,
+    /// Learning-rate bounds of the adaptive schedule.
+    pub lr_bounds: [f64; 2],
+    /// Ratio clip.
+    pub clip: f32,
+    /// Clip the value loss around the behaviour values.
+    pub clip_value: bool,
+    /// Value loss coefficient.
+    pub value_coef: f32,
+    /// Entropy coefficient.
+    pub entropy_coef: f32,
+    /// Epochs per update.
+    pub epochs: usize,
+    /// Minibatches per epoch.
+    pub minibatches: usize,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub lambda: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Control steps per env per iteration.
+    pub rollout_len: usize,
+    /// Envs.
+    pub n_envs: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 1e-3,
+            adaptive_lr: true,
+            desired_kl: 0.01,
+            lr_bounds: [1e-5, 1e-2],
+            clip: 0.2,
+            clip_value: true,
+            value_coef: 1.0,
+            entropy_coef: 0.01,
+            epochs: 5,
+            minibatches: 4,
+            gamma: 0.99,
+            lambda: 0.95,
+            max_grad_norm: 1.0,
+            rollout_len: 24,
+            n_envs: 512,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks the values, naming the field that is wrong.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let bad = |f: &str, allowed: &str| Err(format!("invalid config `ppo.{f}`: allowed {allowed}"));
+        if self.learning_rate.is_nan() || self.learning_rate <= 0.0 {
+            return bad("learning_rate", "> 0");
+        }
+        if self.clip.is_nan() || self.clip <= 0.0 || self.clip >= 1.0 {
+            return bad("clip", "(0, 1)");
+        }
+        if self.epochs == 0 {
+            return bad("epochs", ">= 1");
+        }
+        if self.minibatches == 0 || self.minibatches > self.rollout_len * self.n_envs {
+            return bad("minibatches", "1..=rollout_len * n_envs");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.lambda) {
+            return bad("gamma/lambda", "[0, 1]");
+        }
+        if self.rollout_len == 0 || self.n_envs == 0 {
+            return bad("rollout_len/n_envs", ">= 1");
+        }
+        Ok(())
+    }
+}
+
+/// rsl_rl's adaptive schedule: KL above twice the target divides the rate by 1.5, below half
+/// the target multiplies it by 1.5, within the bounds.
+pub fn adapt_lr(lr: f64, kl: f64, cfg: &PpoConfig) -> f64 {
+    if !cfg.adaptive_lr {
+        return lr;
+    }
+    let [lo, hi] = cfg.lr_bounds;
+    if kl > 2.0 * cfg.desired_kl {
+        (lr / 1.5).max(lo)
+    } else if kl < cfg.desired_kl / 2.0 && kl > 0.0 {
+        (lr * 1.5).min(hi)
+    } else {
+        lr
+    }
+}
+
+/// A flattened batch of samples, ready for minibatching.
+#[derive(Debug, Clone)]
+pub struct PpoBatch {
+    /// Normalized observations `[S, obs]`.
+    pub obs: Tensor,
+    /// Actions `[S, act]`.
+    pub actions: Tensor,
+    /// Behaviour log-probs `[S]`.
+    pub old_log_prob: Tensor,
+    /// Behaviour values `[S]`.
+    pub old_values: Tensor,
+    /// Behaviour means `[S, act]`.
+    pub old_mean: Tensor,
+    /// Behaviour log-std `[act]`.
+    pub old_log_std: Tensor,
+    /// Advantages `[S]` (normalized by the caller).
+    pub advantages: Tensor,
+    /// Value targets `[S]`.
+    pub returns: Tensor,
+}
+
+/// The loss terms of one minibatch.
+#[derive(Debug, Clone)]
+pub struct LossTerms {
+    /// Total loss (differentiable).
+    pub total: Tensor,
+    /// Clipped surrogate loss.
+    pub surrogate: f32,
+    /// Value loss.
+    pub value: f32,
+    /// Entropy.
+    pub entropy: f32,
+    /// Mean analytic KL(old || new).
+    pub kl: f32,
+    /// Fraction of samples whose ratio was clipped.
+    pub clip_fraction: f32,
+}
+
+/// PPO loss on a minibatch.
+pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<LossTerms> {
+    let out = model.forward(&mb.obs)?;
+    let log_std = model.log_std();
+    let new_logp = log_prob(&out.mean, log_std, &mb.actions)?;
+    let ratio = (new_logp - &mb.old_log_prob)?.exp()?;
+    let clipped = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)?;
+    let surr = ratio
+        .mul(&mb.advantages)?
+        .minimum(&clipped.mul(&mb.advantages)?)?
+        .mean_all()?
+        .neg()?;
+    let v_err = (&out.value - &mb.returns)?.sqr()?;
+    let value_loss = if cfg.clip_value {
+        let dv = (&out.value - &mb.old_values)?.clamp(-cfg.clip, cfg.clip)?;
+        let v_clipped = (&mb.old_values + dv)?;
+        v_err.maximum(&(v_clipped - &mb.returns)?.sqr()?)?.mean_all()?
+    } else {
+        v_err.mean_all()?
+    };
+    let ent = entropy(log_std)?;
+    let total = ((&surr + (&value_loss * cfg.value_coef as f64)?)? - (&ent * cfg.entropy_coef as f64)?)?;
+    let kl_mean = kl(&mb.old_mean, &mb.old_log_std, &out.mean.detach(), &log_std.detach())?.mean_all()?;
+    let ratio_v = ratio.detach().to_vec1::<f32>()?;
+    let n_clipped = ratio_v.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count();
+    Ok(LossTerms {
+        surrogate: surr.to_scalar()?,
+        value: value_loss.to_scalar()?,
+        entropy: ent.to_scalar()?,
+        kl: kl_mean.to_scalar()?,
+        clip_fraction: n_clipped as f32 / ratio_v.len().max(1) as f32,
+        total,
+    })
+}
+
+/// Means of the loss terms over an update, and the final learning rate.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct UpdateStats {
+    /// Mean surrogate loss.
+    pub surrogate: f32,
+    /// Mean value loss.
+    pub value: f32,
+    /// Entropy.
+    pub entropy: f32,
+    /// Mean KL.
+    pub kl: f32,
+    /// Mean clip fraction.
+    pub clip_fraction: f32,
+    /// Mean gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Learning rate after the update.
+    pub learning_rate: f64,
+}
+
+/// Runs the epochs x minibatches of one PPO update; returns the stats and the new learning rate.
+pub fn ppo_update(
+    model: &ActorCritic,
+    adam: &mut Adam,
+    batch: &PpoBatch,
+    cfg: &PpoConfig,
+    mut lr: f64,
+    rng: &mut impl rand::Rng,
+) -> Result<UpdateStats> {
+    let n = batch.obs.dim(0)?;
+    let mb_size = n / cfg.minibatches;
+    let mut stats = UpdateStats::default();
+    let mut count = 0.0f32;
+    let device = Device::Cpu;
+    for _ in 0..cfg.epochs {
+        let mut perm: Vec<u32> = (0..n as u32).collect();
+        perm.shuffle(rng);
+        for chunk in perm.chunks_exact(mb_size) {
+            let idx = Tensor::from_slice(chunk, chunk.len(), &device)?;
+            let mb = select(batch, &idx)?;
+            let terms = ppo_loss(model, &mb, cfg)?;
+            lr = adapt_lr(lr, terms.kl as f64, cfg);
+            let grads = terms.total.backward()?;
+            let norm = adam.grad_norm(&grads)?;
+            let scale = if norm > cfg.max_grad_norm {
+                cfg.max_grad_norm / (norm + 1e-6)
+            } else {
+                1.0
+            };
+            adam.step(&grads, lr, scale)?;
+            stats.surrogate += terms.surrogate;
+            stats.value += terms.value;
+            stats.entropy += terms.entropy;
+            stats.kl += terms.kl;
+            stats.clip_fraction += terms.clip_fraction;
+            stats.grad_norm += norm as f32;
+            count += 1.0;
+        }
+    }
+    for v in [
+        &mut stats.surrogate,
+        &mut stats.value,
+        &mut stats.entropy,
+        &mut stats.kl,
+        &mut stats.clip_fraction,
+        &mut stats.grad_norm,
+    ] {
+        *v /= count.max(1.0);
+    }
+    stats.learning_rate = lr;
+    Ok(stats)
+}
+
+fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
+    Ok(PpoBatch {
+        obs: b.obs.index_select(idx, 0)?,
+        actions: b.actions.index_select(idx, 0)?,
+        old_log_prob: b.old_log_prob.index_select(idx, 0)?,
+        old_values: b.old_values.index_select(idx, 0)?,
+        old_mean: b.old_mean.index_select(idx, 0)?,
+        old_log_std: b.old_log_std.clone(),
+        advantages: b.advantages.index_select(idx, 0)?,
+        returns: b.returns.index_select(idx, 0)?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lr_rule_divides_multiplies_and_respects_bounds() {
+        let cfg = PpoConfig::default();
+        assert!((adapt_lr(1e-3, 0.03, &cfg) - 1e-3 / 1.5).abs() < 1e-12);
+        assert!((adapt_lr(1e-3, 0.001, &cfg) - 1.5e-3).abs() < 1e-12);
+        assert_eq!(adapt_lr(1e-3, 0.01, &cfg), 1e-3);
+        assert_eq!(adapt_lr(1e-5, 1.0, &cfg), 1e-5);
+        assert_eq!(adapt_lr(1e-2, 1e-6, &cfg), 1e-2);
+    }
+}

@@ -1,0 +1,14 @@
+//! Policies in candle: the actor-critic models, the Gaussian action head, the observation
+//! normalizer and checkpoint files.
+//!
+//! This crate knows nothing of the simulator or the bus: it maps observation tensors to action
+//! distributions and values.
+
+pub mod checkpoint;
+pub mod gaussian;
+pub mod mlp;
+pub mod model;
+pub mod normalizer;
+
+pub use model::{ActorCritic, ModelKind, PolicyConfig, PolicyOutput};
+pub use normalizer::ObsNormalizer;

@@ -1,0 +1,106 @@
+//! `dynamite eval --ckpt …`: the in-distribution evaluation behind the walking criterion.
+//!
+//! A fixed number of full episodes (each env runs exactly its share, so short episodes do not
+//! crowd out long ones), deterministic mean action, no observation noise, nominal dynamics, no
+//! pushes, commands vx ~ U(0.5, 1.0) m/s with vy = wz = 0 held for the whole episode, fixed seed.
+//! Tracking error: |v_xy - cmd_xy| of the true base velocity in the yaw-aligned frame, averaged
+//! over t >= 2 s of each episode.
+
+use std::path::PathBuf;
+
+use candle_core::Device;
+use policy::checkpoint::load_model;
+use serde_json::json;
+use sim::config::RandomizationConfig;
+use sim::{EpisodeSummary, SimConfig, VecEnv};
+
+use crate::agent::act;
+use crate::config::ConfigArgs;
+use crate::train::{obs_layout, sim_identity};
+
+/// Arguments of `dynamite eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Model file stem or path (`runs/R/ckpt/v000100`, with or without extension).
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// Full episodes to run.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Parallel envs.
+    #[arg(long, default_value_t = 50)]
+    envs: usize,
+    /// Evaluation seed.
+    #[arg(long, default_value_t = 12345)]
+    seed: u64,
+    /// Simulation threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+/// The walking-criterion evaluation settings applied to a task config.
+pub fn in_distribution(mut cfg: SimConfig) -> SimConfig {
+    cfg.task.observation.noise = false;
+    cfg.task.randomization = RandomizationConfig::default();
+    cfg.task.pushes.enabled = false;
+    cfg.task.reset.stagger_first_episode = false;
+    let c = &mut cfg.task.commands;
+    c.lin_vel_x = [0.5, 1.0];
+    c.lin_vel_y = [0.0, 0.0];
+    c.ang_vel_z = [0.0, 0.0];
+    c.heading_fraction = 0.0;
+    c.standing_fraction = 0.0;
+    c.resample_s = cfg.task.episode_length_s + 1.0;
+    cfg
+}
+
+/// Runs the evaluation and prints (and returns) its summary.
+pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    let stem = args.ckpt.with_extension("");
+    let cfg = in_distribution(args.config.resolve()?);
+    let (model, meta) = load_model(&stem, &obs_layout(), Some(&sim_identity(&args.config)), &Device::Cpu)?;
+    let n_envs = args.envs.min(args.episodes).max(1);
+    let per_env: Vec<usize> = (0..n_envs)
+        .map(|i| args.episodes / n_envs + usize::from(i < args.episodes % n_envs))
+        .collect();
+    let mut venv = VecEnv::new(cfg, n_envs, args.seed, 0, args.threads)?;
+    let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); n_envs];
+    let mut obs = venv.observations();
+    while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
+        let acted = act(&model, &meta.normalizer, &obs, None)?;
+        let step = venv.step(&acted.actions);
+        for (i, ep) in step.episodes {
+            if done[i].len() < per_env[i] {
+                done[i].push(ep);
+            }
+        }
+        obs = step.obs;
+    }
+    let eps: Vec<&EpisodeSummary> = done.iter().flatten().collect();
+    let n = eps.len() as f64;
+    let timeouts = eps.iter().filter(|e| !e.reason.is_termination()).count();
+    let track: Vec<f64> = eps
+        .iter()
+        .map(|e| e.tracking_error_xy as f64)
+        .filter(|x| x.is_finite())
+        .collect();
+    let mean_track = if track.is_empty() {
+        f64::NAN
+    } else {
+        track.iter().sum::<f64>() / track.len() as f64
+    };
+    let summary = json!({
+        "checkpoint": stem.display().to_string(),
+        "policy_version": meta.policy_version,
+        "episodes": eps.len(),
+        "timeout_fraction": timeouts as f64 / n,
+        "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / n,
+        "mean_return": eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n,
+        "tracking_error_xy": mean_track,
+        "walking": timeouts as f64 / n >= 0.95 && mean_track <= 0.15,
+    });
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}

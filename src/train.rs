@@ -1,0 +1,205 @@
+//! `dynamite train`: single-process PPO (env batch + policy + update, no bus), with a progress
+//! bar, per-iteration JSONL metrics and periodic checkpoints.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::Device;
+use learner::{Adam, AdamParams, RolloutStorage, ppo_update};
+use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, save_model};
+use policy::{ActorCritic, ObsNormalizer};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use sim::obs::OBS_LAYOUT;
+use sim::{EpisodeSummary, VecEnv};
+
+use crate::agent::{act, values};
+use crate::config::{ConfigArgs, RunConfig};
+
+/// Arguments of `dynamite train`.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Run name (directory `runs/<name>`).
+    #[arg(long, default_value = "train")]
+    run: String,
+}
+
+/// The observation layout names, as stored in checkpoints.
+pub fn obs_layout() -> Vec<String> {
+    OBS_LAYOUT.iter().map(|(n, _)| n.to_string()).collect()
+}
+
+/// The simulation identity stored in checkpoints.
+pub fn sim_identity(args: &ConfigArgs) -> String {
+    format!("{}/{}/{}", args.task, args.gains, args.rewards)
+}
+
+/// Episode statistics of one iteration.
+#[derive(Debug, Default)]
+struct EpisodeAgg {
+    n: usize,
+    ret: f64,
+    len: f64,
+    timeouts: usize,
+    track_xy: f64,
+    track_n: usize,
+    terms: std::collections::BTreeMap<String, f64>,
+}
+
+impl EpisodeAgg {
+    fn add(&mut self, ep: &EpisodeSummary) {
+        self.n += 1;
+        self.ret += ep.total_reward as f64;
+        self.len += ep.length as f64;
+        self.timeouts += usize::from(!ep.reason.is_termination());
+        if ep.tracking_error_xy.is_finite() {
+            self.track_xy += ep.tracking_error_xy as f64;
+            self.track_n += 1;
+        }
+        for (name, v) in &ep.terms {
+            *self.terms.entry(name.clone()).or_default() += *v as f64;
+        }
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        let n = self.n.max(1) as f64;
+        let terms: serde_json::Map<String, serde_json::Value> =
+            self.terms.iter().map(|(k, v)| (k.clone(), json!(v / n))).collect();
+        json!({
+            "episodes": self.n,
+            "return": if self.n > 0 { json!(self.ret / n) } else { json!(null) },
+            "length": if self.n > 0 { json!(self.len / n) } else { json!(null) },
+            "timeout_fraction": if self.n > 0 { json!(self.timeouts as f64 / n) } else { json!(null) },
+            "tracking_error_xy": if self.track_n > 0 { json!(self.track_xy / self.track_n as f64) } else { json!(null) },
+            "terms": terms,
+        })
+    }
+}
+
+/// Runs training.
+pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    let cfg = args.config.resolve_run()?;
+    let dir = PathBuf::from("runs").join(&args.run);
+    std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
+    train(&cfg, &dir, &sim_identity(&args.config))
+}
+
+fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
+    let (ppo, n_envs, horizon) = (&cfg.ppo, cfg.ppo.n_envs, cfg.ppo.rollout_len);
+    let seed = cfg.train.seed;
+    let mut venv = VecEnv::new(cfg.sim.clone(), n_envs, seed, 0, cfg.train.sim_threads)?;
+    let device = Device::Cpu;
+    let model = ActorCritic::new(&cfg.model, seed, &device)?;
+    let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
+    let mut normalizer = ObsNormalizer::new(sim::OBS_DIM);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_EED0_FAC7);
+    let mut lr = ppo.learning_rate;
+    // The normalizer starts as the identity and learns from each iteration's raw observations
+    // after that iteration: stats from the reset states alone (zero joint velocities) would
+    // blow up the inputs of the first rollout.
+    let mut obs = venv.observations();
+    let mut metrics = std::io::BufWriter::new(std::fs::File::create(dir.join("metrics.jsonl"))?);
+    let bar = indicatif::ProgressBar::new(cfg.train.iterations);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    let mut env_steps: u64 = 0;
+    for iteration in 1..=cfg.train.iterations {
+        let frozen = normalizer.clone();
+        let t_iter = Instant::now();
+        let (mut t_sim, mut t_inf) = (0.0f64, 0.0f64);
+        let mut storage = RolloutStorage::new(horizon, n_envs, sim::OBS_DIM, sim::ACT_DIM);
+        let mut agg = EpisodeAgg::default();
+        for _ in 0..horizon {
+            let t0 = Instant::now();
+            let acted = act(&model, &frozen, &obs, Some(&mut rng))?;
+            t_inf += t0.elapsed().as_secs_f64();
+            let t0 = Instant::now();
+            let step = venv.step(&acted.actions);
+            t_sim += t0.elapsed().as_secs_f64();
+            storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
+            let t0 = Instant::now();
+            let timeouts: Vec<usize> = (0..n_envs)
+                .filter(|&i| step.truncated[i] && !step.terminated[i])
+                .collect();
+            let final_raw: Vec<f32> = timeouts
+                .iter()
+                .flat_map(|i| {
+                    step.final_obs
+                        .iter()
+                        .find(|(j, _)| j == i)
+                        .map(|(_, o)| o.to_vec())
+                        .unwrap_or_default()
+                })
+                .collect();
+            let final_values = values(&model, &frozen, &final_raw)?;
+            t_inf += t0.elapsed().as_secs_f64();
+            for i in 0..n_envs {
+                let tv = timeouts
+                    .iter()
+                    .position(|&j| j == i)
+                    .map(|k| final_values[k])
+                    .unwrap_or(0.0);
+                storage.set_outcome(i, step.rewards[i], step.terminated[i], step.truncated[i], tv);
+            }
+            for (_, ep) in &step.episodes {
+                agg.add(ep);
+            }
+            obs = step.obs;
+        }
+        env_steps += (horizon * n_envs) as u64;
+        let t0 = Instant::now();
+        let last_values = values(&model, &frozen, &obs)?;
+        let log_std: Vec<f32> = model.log_std().to_vec1()?;
+        let batch = storage.to_batch(&frozen, &last_values, &log_std, ppo)?;
+        let stats = ppo_update(&model, &mut adam, &batch, ppo, lr, &mut rng)?;
+        lr = stats.learning_rate;
+        normalizer.update(&storage.obs);
+        let t_update = t0.elapsed().as_secs_f64();
+        let wall = t_iter.elapsed().as_secs_f64();
+        let ep = agg.to_json();
+        let line = json!({
+            "iteration": iteration, "env_steps": env_steps, "wall_s": start.elapsed().as_secs_f64(),
+            "env_steps_per_s": (horizon * n_envs) as f64 / wall,
+            "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": t_update,
+            "episode": ep, "loss": stats, "action_std": log_std.iter().map(|l| l.exp()).sum::<f32>() / log_std.len() as f32,
+            "diverged_total": venv.n_diverged(),
+        });
+        writeln!(metrics, "{line}")?;
+        metrics.flush()?;
+        bar.set_position(iteration);
+        bar.set_message(format!(
+            "ret {} len {} | {:.0} steps/s | kl {:.4} lr {:.1e}",
+            ep["return"].as_f64().map(|v| format!("{v:.2}")).unwrap_or("-".into()),
+            ep["length"].as_f64().map(|v| format!("{v:.0}")).unwrap_or("-".into()),
+            (horizon * n_envs) as f64 / wall,
+            stats.kl,
+            lr
+        ));
+        let out_of_time = cfg.train.minutes > 0.0 && start.elapsed().as_secs_f64() > cfg.train.minutes * 60.0;
+        if iteration % cfg.train.checkpoint_every == 0 || iteration == cfg.train.iterations || out_of_time {
+            let meta = ModelMeta {
+                format_version: MODEL_FORMAT_VERSION,
+                policy_version: iteration,
+                policy: cfg.model.clone(),
+                normalizer: normalizer.clone(),
+                obs_layout: obs_layout(),
+                sim_preset: sim_id.to_string(),
+            };
+            save_model(&dir.join("ckpt").join(format!("v{iteration:06}")), &model, &meta)?;
+        }
+        if out_of_time {
+            break;
+        }
+    }
+    bar.finish();
+    Ok(())
+}
