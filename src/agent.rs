@@ -66,3 +66,56 @@ pub fn act(
         means,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use learner::{PpoConfig, RolloutStorage};
+    use policy::PolicyConfig;
+    use rand::SeedableRng;
+
+    /// The alignment invariant: the log-prob the update recomputes from stored raw observations
+    /// equals the one recorded at act time, so the ratio is exactly 1 before the first step.
+    #[test]
+    fn update_time_log_probs_equal_act_time_log_probs() -> anyhow::Result<()> {
+        let model = ActorCritic::new(&PolicyConfig::default(), 4, &Device::Cpu)?;
+        let mut normalizer = ObsNormalizer::new(48);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let raw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<f32> {
+            (0..512 * 48).map(|_| rng.random_range(-3.0..3.0)).collect()
+        };
+        normalizer.update(&raw(&mut rng));
+        let (t, n) = (6, 512);
+        let mut storage = RolloutStorage::new(t, n, 48, 12);
+        for _ in 0..t {
+            let obs = raw(&mut rng);
+            let acted = act(&model, &normalizer, &obs, Some(&mut rng))?;
+            storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
+            for i in 0..n {
+                storage.set_outcome(i, 0.0, i % 7 == 0, false, 0.0);
+            }
+        }
+        let log_std: Vec<f32> = model.log_std().to_vec1()?;
+        let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
+        let out = model.forward(&batch.obs)?;
+        let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
+        let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+        let worst = recomputed
+            .iter()
+            .zip(&recorded)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "largest log-prob mismatch {worst}");
+        let exact = recomputed
+            .iter()
+            .zip(&recorded)
+            .filter(|(a, b)| a.to_bits() == b.to_bits())
+            .count();
+        assert!(
+            exact as f64 / recorded.len() as f64 > 0.99,
+            "only {exact} of {} bitwise equal",
+            recorded.len()
+        );
+        Ok(())
+    }
+}

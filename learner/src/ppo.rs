@@ -148,26 +148,42 @@ pub struct LossTerms {
     pub clip_fraction: f32,
 }
 
+/// The clipped surrogate loss, -mean(min(r A, clip(r, 1 - c, 1 + c) A)).
+pub fn clipped_surrogate(ratio: &Tensor, advantages: &Tensor, clip: f32) -> Result<Tensor> {
+    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip)?;
+    ratio
+        .mul(advantages)?
+        .minimum(&clipped.mul(advantages)?)?
+        .mean_all()?
+        .neg()
+}
+
+/// The value loss: mean squared error to the returns, or with `clip`, the elementwise maximum
+/// of that and the error of the value clipped to +-clip around the behaviour value.
+pub fn value_loss(values: &Tensor, old_values: &Tensor, returns: &Tensor, clip: Option<f32>) -> Result<Tensor> {
+    let err = (values - returns)?.sqr()?;
+    match clip {
+        Some(c) => {
+            let v_clipped = (old_values + (values - old_values)?.clamp(-c, c)?)?;
+            err.maximum(&(v_clipped - returns)?.sqr()?)?.mean_all()
+        }
+        None => err.mean_all(),
+    }
+}
+
 /// PPO loss on a minibatch.
 pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<LossTerms> {
     let out = model.forward(&mb.obs)?;
     let log_std = model.log_std();
     let new_logp = log_prob(&out.mean, log_std, &mb.actions)?;
     let ratio = (new_logp - &mb.old_log_prob)?.exp()?;
-    let clipped = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)?;
-    let surr = ratio
-        .mul(&mb.advantages)?
-        .minimum(&clipped.mul(&mb.advantages)?)?
-        .mean_all()?
-        .neg()?;
-    let v_err = (&out.value - &mb.returns)?.sqr()?;
-    let value_loss = if cfg.clip_value {
-        let dv = (&out.value - &mb.old_values)?.clamp(-cfg.clip, cfg.clip)?;
-        let v_clipped = (&mb.old_values + dv)?;
-        v_err.maximum(&(v_clipped - &mb.returns)?.sqr()?)?.mean_all()?
-    } else {
-        v_err.mean_all()?
-    };
+    let surr = clipped_surrogate(&ratio, &mb.advantages, cfg.clip)?;
+    let value_loss = value_loss(
+        &out.value,
+        &mb.old_values,
+        &mb.returns,
+        cfg.clip_value.then_some(cfg.clip),
+    )?;
     let ent = entropy(log_std)?;
     let total = ((&surr + (&value_loss * cfg.value_coef as f64)?)? - (&ent * cfg.entropy_coef as f64)?)?;
     let kl_mean = kl(&mb.old_mean, &mb.old_log_std, &out.mean.detach(), &log_std.detach())?.mean_all()?;
@@ -271,6 +287,29 @@ fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn surrogate_and_value_losses_match_hand_computation() -> Result<()> {
+        let dev = Device::Cpu;
+        // ratios 1.5 (clipped to 1.2 for A>0), 0.5 (for A<0 the min picks 0.8 * -1), 1.0 and
+        // 0.9 (inside the clip range).
+        let ratio = Tensor::new(&[1.5f32, 0.5, 1.0, 0.9], &dev)?;
+        let adv = Tensor::new(&[2.0f32, -1.0, 0.5, -2.0], &dev)?;
+        // min terms: min(3, 2.4) = 2.4; min(-0.5, -0.8) = -0.8; 0.5; min(-1.8, -1.8) = -1.8
+        let expected = -(2.4 - 0.8 + 0.5 - 1.8) / 4.0;
+        let got = clipped_surrogate(&ratio, &adv, 0.2)?.to_scalar::<f32>()?;
+        assert!((got - expected).abs() < 1e-6, "{got} vs {expected}");
+        let v = Tensor::new(&[1.0f32, 3.0], &dev)?;
+        let v_old = Tensor::new(&[0.5f32, 3.1], &dev)?;
+        let ret = Tensor::new(&[2.0f32, 2.0], &dev)?;
+        // sample 0: err (1-2)^2 = 1, clipped v = 0.7 -> 1.69, max 1.69
+        // sample 1: err 1, clipped v = 3.0 (dv -0.1 inside) -> 1, max 1
+        let got = value_loss(&v, &v_old, &ret, Some(0.2))?.to_scalar::<f32>()?;
+        assert!((got - (1.69 + 1.0) / 2.0).abs() < 1e-5, "{got}");
+        let got = value_loss(&v, &v_old, &ret, None)?.to_scalar::<f32>()?;
+        assert!((got - 1.0).abs() < 1e-6);
+        Ok(())
+    }
 
     #[test]
     fn lr_rule_divides_multiplies_and_respects_bounds() {

@@ -167,3 +167,79 @@ pub fn load_model(
     }
     Ok((model, meta))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Tensor;
+
+    fn meta(model: &ActorCritic) -> ModelMeta {
+        ModelMeta {
+            format_version: MODEL_FORMAT_VERSION,
+            policy_version: 7,
+            policy: model.config().clone(),
+            normalizer: ObsNormalizer::new(48),
+            obs_layout: vec!["a".into(), "b".into()],
+            sim_preset: "flat/train/isaaclab".into(),
+        }
+    }
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("dynamite-ckpt-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        dir
+    }
+
+    #[test]
+    fn a_saved_model_loads_back_identical_and_leaves_no_temp_files() -> Result<(), CheckpointError> {
+        let dir = tmpdir("roundtrip");
+        let model = ActorCritic::new(&PolicyConfig::default(), 1, &Device::Cpu)?;
+        let stem = dir.join("v000007");
+        save_model(&stem, &model, &meta(&model))?;
+        let (loaded, m) = load_model(
+            &stem,
+            &["a".into(), "b".into()],
+            Some("flat/train/isaaclab"),
+            &Device::Cpu,
+        )?;
+        assert_eq!(m.policy_version, 7);
+        let x = Tensor::ones((3, 48), candle_core::DType::F32, &Device::Cpu)?;
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            model.forward(&x)?.value.to_vec1()?,
+            loaded.forward(&x)?.value.to_vec1()?,
+        );
+        assert_eq!(a, b);
+        let leftovers = std::fs::read_dir(&dir).map_err(|source| CheckpointError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+        assert!(
+            leftovers
+                .flatten()
+                .all(|e| !e.file_name().to_string_lossy().ends_with(".tmp"))
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn mismatched_or_corrupt_checkpoints_are_clear_errors() -> Result<(), CheckpointError> {
+        let dir = tmpdir("mismatch");
+        let model = ActorCritic::new(&PolicyConfig::default(), 1, &Device::Cpu)?;
+        let stem = dir.join("v000007");
+        save_model(&stem, &model, &meta(&model))?;
+        let layout = ["a".to_string(), "b".to_string()];
+        let err = load_model(&stem, &["x".into()], None, &Device::Cpu).expect_err("layout differs");
+        assert!(err.to_string().contains("observation layout"), "{err}");
+        let err = load_model(&stem, &layout, Some("randomized/train/isaaclab"), &Device::Cpu).expect_err("sim differs");
+        assert!(err.to_string().contains("trained on"), "{err}");
+        std::fs::write(stem.with_extension("safetensors"), b"garbage").expect("overwrite");
+        assert!(
+            load_model(&stem, &layout, None, &Device::Cpu).is_err(),
+            "corrupt weights are rejected"
+        );
+        std::fs::write(stem.with_extension("json"), b"{").expect("overwrite");
+        let err = load_model(&stem, &layout, None, &Device::Cpu).expect_err("bad json");
+        assert!(err.to_string().contains("malformed metadata"), "{err}");
+        Ok(())
+    }
+}

@@ -170,3 +170,89 @@ fn seeded_init(varmap: &VarMap, seed: u64, device: &Device) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gaussian::log_prob;
+
+    fn batch(b: usize, dim: usize, seed: u64) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..b * dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+        Tensor::from_vec(v, (b, dim), &Device::Cpu).expect("shape matches")
+    }
+
+    fn scalar_loss(model: &ActorCritic, obs: &Tensor, act: &Tensor) -> Result<Tensor> {
+        let out = model.forward(obs)?;
+        let lp = log_prob(&out.mean, model.log_std(), act)?.mean_all()?;
+        lp + out.value.sqr()?.mean_all()?
+    }
+
+    #[test]
+    fn every_trainable_variable_receives_a_nonzero_gradient() -> Result<()> {
+        let model = ActorCritic::new(&PolicyConfig::default(), 3, &Device::Cpu)?;
+        let (obs, act) = (batch(16, 48, 1), batch(16, 12, 2));
+        let grads = scalar_loss(&model, &obs, &act)?.backward()?;
+        for (name, var) in model.named_vars() {
+            let g = grads.get(&var).unwrap_or_else(|| panic!("`{name}` got no gradient"));
+            let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+            assert!(norm > 0.0, "`{name}` has a zero gradient");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() -> Result<()> {
+        let cfg = PolicyConfig {
+            hidden: vec![16, 8],
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 5, &Device::Cpu)?;
+        let (obs, act) = (batch(8, 48, 3), batch(8, 12, 4));
+        let grads = scalar_loss(&model, &obs, &act)?.backward()?;
+        for (name, var) in model.named_vars() {
+            let g: Vec<f32> = grads.get(&var).expect("gradient exists").flatten_all()?.to_vec1()?;
+            let base: Vec<f32> = var.flatten_all()?.to_vec1()?;
+            let i = g
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                .map(|(i, _)| i)
+                .unwrap_or(0);
+            let eps = 1e-2f32;
+            let eval = |delta: f32| -> Result<f32> {
+                let mut p = base.clone();
+                p[i] += delta;
+                var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu)?)?;
+                scalar_loss(&model, &obs, &act)?.to_scalar::<f32>()
+            };
+            let fd = (eval(eps)? - eval(-eps)?) / (2.0 * eps);
+            var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu)?)?;
+            assert!(
+                (fd - g[i]).abs() <= 0.02 * g[i].abs().max(1e-2),
+                "`{name}`[{i}]: autograd {} vs fd {fd}",
+                g[i]
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_initial_weights_and_small_action_means() -> Result<()> {
+        let a = ActorCritic::new(&PolicyConfig::default(), 9, &Device::Cpu)?;
+        let b = ActorCritic::new(&PolicyConfig::default(), 9, &Device::Cpu)?;
+        for ((na, va), (_, vb)) in a.named_vars().iter().zip(b.named_vars()) {
+            let (x, y): (Vec<f32>, Vec<f32>) = (va.flatten_all()?.to_vec1()?, vb.flatten_all()?.to_vec1()?);
+            assert_eq!(x, y, "{na}");
+        }
+        let mean = a
+            .forward(&batch(32, 48, 7))?
+            .mean
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert!(mean < 0.1, "output gain keeps initial means small: {mean}");
+        Ok(())
+    }
+}

@@ -1,0 +1,140 @@
+//! PPO end to end on a small continuous-control problem: a 1-D point under velocity control
+//! must learn to drive itself to the origin (x' = x + 0.1 a, reward -|x'|, 10-step episodes that
+//! end in a time-out, so the time-out bootstrap is exercised too).
+
+#![allow(clippy::needless_range_loop)] // index loops over parallel arrays read clearer here
+use candle_core::{Device, Tensor};
+use learner::{Adam, AdamParams, PpoConfig, RolloutStorage, ppo_update};
+use policy::gaussian::log_prob;
+use policy::{ActorCritic, ObsNormalizer, PolicyConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+const N: usize = 64;
+const T: usize = 10;
+
+struct Points {
+    x: Vec<f32>,
+    t: Vec<usize>,
+}
+
+impl Points {
+    fn obs(&self) -> Vec<f32> {
+        self.x
+            .iter()
+            .zip(&self.t)
+            .flat_map(|(x, t)| [*x, *t as f32 / T as f32])
+            .collect()
+    }
+}
+
+fn forward(model: &ActorCritic, obs: &[f32]) -> (Vec<f32>, Vec<f32>, Tensor) {
+    let x = Tensor::from_vec(obs.to_vec(), (obs.len() / 2, 2), &Device::Cpu).expect("shape");
+    let out = model.forward(&x).expect("forward");
+    (
+        out.mean.flatten_all().and_then(|t| t.to_vec1()).expect("mean"),
+        out.value.to_vec1().expect("value"),
+        out.mean,
+    )
+}
+
+/// Mean reward per step of the deterministic (mean-action) policy from fixed starts.
+fn greedy_score(model: &ActorCritic) -> f32 {
+    let mut p = Points {
+        x: (0..N).map(|i| -1.0 + 2.0 * i as f32 / (N - 1) as f32).collect(),
+        t: vec![0; N],
+    };
+    let mut total = 0.0;
+    for _ in 0..T {
+        let (mean, _, _) = forward(model, &p.obs());
+        for i in 0..N {
+            p.x[i] += 0.1 * mean[i].clamp(-3.0, 3.0);
+            total -= p.x[i].abs();
+            p.t[i] += 1;
+        }
+    }
+    total / (N * T) as f32
+}
+
+#[test]
+fn ppo_learns_to_drive_a_point_mass_to_the_origin() {
+    let cfg = PpoConfig {
+        n_envs: N,
+        rollout_len: T,
+        minibatches: 2,
+        epochs: 5,
+        gamma: 0.9,
+        ..Default::default()
+    };
+    let pcfg = PolicyConfig {
+        obs_dim: 2,
+        act_dim: 1,
+        hidden: vec![32, 32],
+        ..Default::default()
+    };
+    let model = ActorCritic::new(&pcfg, 1, &Device::Cpu).expect("model");
+    let mut adam = Adam::new(model.named_vars(), AdamParams::default()).expect("adam");
+    let identity = ObsNormalizer::new(2);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut lr = cfg.learning_rate;
+    let before = greedy_score(&model);
+    let mut p = Points {
+        x: (0..N).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        t: vec![0; N],
+    };
+    for _ in 0..60 {
+        let mut storage = RolloutStorage::new(T, N, 2, 1);
+        for _ in 0..T {
+            let obs = p.obs();
+            let (mean, values, mean_t) = forward(&model, &obs);
+            let std = model.log_std().exp().and_then(|t| t.to_vec1::<f32>()).expect("std")[0];
+            let actions: Vec<f32> = mean
+                .iter()
+                .map(|m| m + std * rng.sample::<f32, _>(StandardNormal))
+                .collect();
+            let a = Tensor::from_vec(actions.clone(), (N, 1), &Device::Cpu).expect("shape");
+            let lp: Vec<f32> = log_prob(&mean_t, model.log_std(), &a)
+                .and_then(|t| t.to_vec1())
+                .expect("lp");
+            storage.push_step(&obs, &actions, &lp, &values, &mean);
+            let mut final_obs = Vec::new();
+            let mut rewards = vec![0.0; N];
+            for i in 0..N {
+                p.x[i] += 0.1 * actions[i].clamp(-3.0, 3.0);
+                rewards[i] = -p.x[i].abs();
+                p.t[i] += 1;
+                if p.t[i] == T {
+                    final_obs.extend([p.x[i], 1.0]);
+                }
+            }
+            let final_values = if final_obs.is_empty() {
+                vec![]
+            } else {
+                forward(&model, &final_obs).1
+            };
+            let mut k = 0;
+            for i in 0..N {
+                let timeout = p.t[i] == T;
+                let tv = if timeout { final_values[k] } else { 0.0 };
+                k += usize::from(timeout);
+                storage.set_outcome(i, rewards[i], false, timeout, tv);
+                if timeout {
+                    p.x[i] = rng.random_range(-1.0..1.0);
+                    p.t[i] = 0;
+                }
+            }
+        }
+        let last = forward(&model, &p.obs()).1;
+        let log_std: Vec<f32> = model.log_std().to_vec1().expect("log std");
+        let batch = storage.to_batch(&identity, &last, &log_std, &cfg).expect("batch");
+        lr = ppo_update(&model, &mut adam, &batch, &cfg, lr, &mut rng)
+            .expect("update")
+            .learning_rate;
+    }
+    let after = greedy_score(&model);
+    assert!(
+        after > 0.5 * before && after > -0.25,
+        "mean reward per step: before {before}, after {after}"
+    );
+}
