@@ -9,6 +9,7 @@ pub mod gaussian;
 pub mod mlp;
 pub mod model;
 pub mod normalizer;
+pub mod transformer;
 
-pub use model::{ActorCritic, ModelKind, PolicyConfig, PolicyOutput};
+pub use model::{ActorCritic, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
 pub use normalizer::ObsNormalizer;

@@ -1,11 +1,12 @@
 //! The actor-critic models and their configuration. Parameter names (the `VarBuilder` paths)
 //! are the safetensors keys.
 
-use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_core::{D, DType, Device, Result, Tensor, Var};
 use candle_nn::{Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::mlp::MlpStack;
+use crate::transformer::{EncoderDims, HistoryEncoder};
 
 /// Which encoder a policy uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -13,6 +14,20 @@ use crate::mlp::MlpStack;
 pub enum ModelKind {
     /// Feed-forward over the current observation.
     Mlp,
+    /// Transformer over the (o_t, a_{t-1}) history.
+    Transformer,
+    /// The Transformer trunk with a tanh latent split into factor subspaces.
+    Dynamite,
+}
+
+/// How the DynaMITE latent is organized.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatentKind {
+    /// One head per factor (friction 4, mass 6, motor 6, contact 4, delay 4).
+    Factorized,
+    /// One 24-d latent with one auxiliary head over all targets (`single_latent`).
+    Single,
 }
 
 /// Model hyperparameters (stored with every checkpoint).
@@ -25,12 +40,32 @@ pub struct PolicyConfig {
     pub obs_dim: usize,
     /// Action size.
     pub act_dim: usize,
-    /// Hidden sizes of the policy and value MLPs.
+    /// Hidden sizes of the MLP policy and value networks.
     pub hidden: Vec<usize>,
     /// Initial log standard deviation of the action distribution.
     pub init_log_std: f32,
     /// Gain applied to the action-mean output layer at initialization.
     pub output_gain: f32,
+    /// History length L of the history models.
+    pub history_len: usize,
+    /// Transformer width.
+    pub d_model: usize,
+    /// Attention heads.
+    pub n_heads: usize,
+    /// Feed-forward width.
+    pub ff_dim: usize,
+    /// Encoder layers.
+    pub n_layers: usize,
+    /// Hidden width of the policy/value heads of the history models.
+    pub head_hidden: usize,
+    /// DynaMITE latent organization.
+    pub latent: LatentKind,
+    /// Latent size per factor (DynaMITE; their sum for `single`).
+    pub factor_latent_dims: Vec<usize>,
+    /// Auxiliary targets per factor (the simulator's factor contract).
+    pub factor_target_dims: Vec<usize>,
+    /// Whether the policy and value heads see the latent (`aux_only` switches this off).
+    pub heads_use_latent: bool,
 }
 
 impl Default for PolicyConfig {
@@ -42,8 +77,47 @@ impl Default for PolicyConfig {
             hidden: vec![256, 256, 128],
             init_log_std: 0.0,
             output_gain: 0.01,
+            history_len: 8,
+            d_model: 128,
+            n_heads: 4,
+            ff_dim: 256,
+            n_layers: 2,
+            head_hidden: 128,
+            latent: LatentKind::Factorized,
+            factor_latent_dims: vec![4, 6, 6, 4, 4],
+            factor_target_dims: vec![1, 4, 3, 2, 1],
+            heads_use_latent: true,
         }
     }
+}
+
+impl PolicyConfig {
+    /// Whether the model reads a history window rather than the current observation.
+    pub fn uses_history(&self) -> bool {
+        self.kind != ModelKind::Mlp
+    }
+
+    /// Total number of auxiliary targets.
+    pub fn n_targets(&self) -> usize {
+        self.factor_target_dims.iter().sum()
+    }
+}
+
+/// A model input: the current observation, or a history window.
+#[derive(Debug, Clone)]
+pub enum PolicyInput {
+    /// Normalized observations `[B, obs]`.
+    Obs(Tensor),
+    /// Normalized observations `[B, L, obs]`, previous actions `[B, L, act]` and the validity
+    /// mask `[B, L]` (token t = (o_t, a_{t-1}); the last token is the current step).
+    History {
+        /// Observations.
+        obs: Tensor,
+        /// Previous actions.
+        prev_act: Tensor,
+        /// Validity mask (1 valid, 0 padding or another episode).
+        mask: Tensor,
+    },
 }
 
 /// What a forward pass produces for a batch.
@@ -53,14 +127,36 @@ pub struct PolicyOutput {
     pub mean: Tensor,
     /// Values `[B]`.
     pub value: Tensor,
+    /// The latent `[B, 24]` (DynaMITE) or pooled features (Transformer).
+    pub features: Option<Tensor>,
+    /// Predicted normalized factor targets `[B, n_targets]` (DynaMITE).
+    pub aux: Option<Tensor>,
+}
+
+/// The latent heads and their auxiliary decoders.
+struct Latent {
+    heads: Vec<MlpStack>,
+    aux_heads: Vec<MlpStack>,
+}
+
+enum Body {
+    Mlp {
+        actor: MlpStack,
+        critic: MlpStack,
+    },
+    History {
+        encoder: HistoryEncoder,
+        latent: Option<Latent>,
+        actor: MlpStack,
+        critic: MlpStack,
+    },
 }
 
 /// An actor-critic with a Gaussian head and a learned state-independent log-std.
 pub struct ActorCritic {
     cfg: PolicyConfig,
     varmap: VarMap,
-    actor: MlpStack,
-    critic: MlpStack,
+    body: Body,
     log_std: Var,
 }
 
@@ -72,25 +168,84 @@ impl std::fmt::Debug for ActorCritic {
     }
 }
 
+fn build_latent(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Latent> {
+    let (latent_dims, target_dims) = match cfg.latent {
+        LatentKind::Factorized => (cfg.factor_latent_dims.clone(), cfg.factor_target_dims.clone()),
+        LatentKind::Single => (vec![cfg.factor_latent_dims.iter().sum()], vec![cfg.n_targets()]),
+    };
+    let heads = latent_dims
+        .iter()
+        .enumerate()
+        .map(|(i, &d)| MlpStack::new(cfg.d_model, &[64], d, vb.pp(format!("latent{i}"))))
+        .collect::<Result<_>>()?;
+    let aux_heads = latent_dims
+        .iter()
+        .zip(&target_dims)
+        .enumerate()
+        .map(|(i, (&d, &t))| MlpStack::new(d, &[32], t, vb.pp(format!("aux{i}"))))
+        .collect::<Result<_>>()?;
+    Ok(Latent { heads, aux_heads })
+}
+
 impl ActorCritic {
     /// A freshly initialized model; every weight is drawn from a ChaCha stream seeded by `seed`.
     pub fn new(cfg: &PolicyConfig, seed: u64, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let actor = MlpStack::new(cfg.obs_dim, &cfg.hidden, cfg.act_dim, vb.pp("actor"))?;
-        let critic = MlpStack::new(cfg.obs_dim, &cfg.hidden, 1, vb.pp("critic"))?;
+        let (body, actor_out) = match cfg.kind {
+            ModelKind::Mlp => {
+                let actor = MlpStack::new(cfg.obs_dim, &cfg.hidden, cfg.act_dim, vb.pp("actor"))?;
+                let critic = MlpStack::new(cfg.obs_dim, &cfg.hidden, 1, vb.pp("critic"))?;
+                (
+                    Body::Mlp { actor, critic },
+                    format!("actor.{}.weight", cfg.hidden.len()),
+                )
+            }
+            ModelKind::Transformer | ModelKind::Dynamite => {
+                let dims = EncoderDims {
+                    obs_dim: cfg.obs_dim,
+                    act_dim: cfg.act_dim,
+                    history_len: cfg.history_len,
+                    d_model: cfg.d_model,
+                    n_heads: cfg.n_heads,
+                    ff_dim: cfg.ff_dim,
+                    n_layers: cfg.n_layers,
+                };
+                let encoder = HistoryEncoder::new(dims, vb.pp("encoder"))?;
+                let latent = (cfg.kind == ModelKind::Dynamite)
+                    .then(|| build_latent(cfg, vb.pp("latent")))
+                    .transpose()?;
+                let z_dim: usize = cfg.factor_latent_dims.iter().sum();
+                let head_in = cfg.d_model
+                    + if latent.is_some() && cfg.heads_use_latent {
+                        z_dim
+                    } else {
+                        0
+                    };
+                let actor = MlpStack::new(head_in, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
+                let critic = MlpStack::new(head_in, &[cfg.head_hidden], 1, vb.pp("critic"))?;
+                (
+                    Body::History {
+                        encoder,
+                        latent,
+                        actor,
+                        critic,
+                    },
+                    "actor.1.weight".to_string(),
+                )
+            }
+        };
         let log_std_init = candle_nn::Init::Const(cfg.init_log_std as f64);
         vb.get_with_hints(cfg.act_dim, "log_std", log_std_init)?;
         seeded_init(&varmap, seed, device)?;
         // Small initial action means: the policy starts close to the default pose.
-        let out = var_named(&varmap, &format!("actor.{}.weight", cfg.hidden.len()))?;
+        let out = var_named(&varmap, &actor_out)?;
         out.set(&(out.as_tensor() * cfg.output_gain as f64)?)?;
         let log_std = var_named(&varmap, "log_std")?;
         Ok(Self {
             cfg: cfg.clone(),
             varmap,
-            actor,
-            critic,
+            body,
             log_std,
         })
     }
@@ -115,11 +270,64 @@ impl ActorCritic {
         self.log_std.as_tensor()
     }
 
-    /// Forward pass over normalized observations `[B, obs_dim]`.
+    /// Forward pass.
+    pub fn forward_input(&self, input: &PolicyInput) -> Result<PolicyOutput> {
+        match (&self.body, input) {
+            (Body::Mlp { actor, critic }, PolicyInput::Obs(obs)) => Ok(PolicyOutput {
+                mean: actor.forward(obs)?,
+                value: critic.forward(obs)?.squeeze(1)?,
+                features: None,
+                aux: None,
+            }),
+            (
+                Body::History {
+                    encoder,
+                    latent,
+                    actor,
+                    critic,
+                },
+                PolicyInput::History { obs, prev_act, mask },
+            ) => {
+                let pooled = encoder.forward(obs, prev_act, mask)?;
+                let (features, aux, head_in) = match latent {
+                    None => (pooled.clone(), None, pooled),
+                    Some(lat) => {
+                        let zs = lat
+                            .heads
+                            .iter()
+                            .map(|h| h.forward(&pooled)?.tanh())
+                            .collect::<Result<Vec<_>>>()?;
+                        let preds = zs
+                            .iter()
+                            .zip(&lat.aux_heads)
+                            .map(|(z, a)| a.forward(z))
+                            .collect::<Result<Vec<_>>>()?;
+                        let z = Tensor::cat(&zs, D::Minus1)?;
+                        let head_in = if self.cfg.heads_use_latent {
+                            Tensor::cat(&[&pooled, &z], D::Minus1)?
+                        } else {
+                            pooled
+                        };
+                        (z, Some(Tensor::cat(&preds, D::Minus1)?), head_in)
+                    }
+                };
+                Ok(PolicyOutput {
+                    mean: actor.forward(&head_in)?,
+                    value: critic.forward(&head_in)?.squeeze(1)?,
+                    features: Some(features),
+                    aux,
+                })
+            }
+            _ => Err(candle_core::Error::Msg(format!(
+                "{:?} model given the wrong kind of input",
+                self.cfg.kind
+            ))),
+        }
+    }
+
+    /// Forward pass of a feed-forward model over normalized observations `[B, obs_dim]`.
     pub fn forward(&self, obs: &Tensor) -> Result<PolicyOutput> {
-        let mean = self.actor.forward(obs)?;
-        let value = self.critic.forward(obs)?.squeeze(1)?;
-        Ok(PolicyOutput { mean, value })
+        self.forward_input(&PolicyInput::Obs(obs.clone()))
     }
 }
 
@@ -187,6 +395,98 @@ mod tests {
         let out = model.forward(obs)?;
         let lp = log_prob(&out.mean, model.log_std(), act)?.mean_all()?;
         lp + out.value.sqr()?.mean_all()?
+    }
+
+    fn history_input(b: usize, l: usize, seed: u64) -> Result<PolicyInput> {
+        let obs = batch(b * l, 48, seed).reshape((b, l, 48))?;
+        let prev_act = batch(b * l, 12, seed + 1).reshape((b, l, 12))?;
+        // Each row's episode starts at a different token: earlier tokens are masked.
+        let mask: Vec<f32> = (0..b * l)
+            .map(|i| if i % l >= (i / l) % l { 1.0 } else { 0.0 })
+            .collect();
+        let mask = Tensor::from_vec(mask, (b, l), &Device::Cpu)?;
+        Ok(PolicyInput::History { obs, prev_act, mask })
+    }
+
+    fn history_loss(model: &ActorCritic, input: &PolicyInput, act: &Tensor) -> Result<Tensor> {
+        let out = model.forward_input(input)?;
+        let mut loss = (log_prob(&out.mean, model.log_std(), act)?.mean_all()? + out.value.sqr()?.mean_all()?)?;
+        if let Some(aux) = out.aux {
+            loss = (loss + aux.sqr()?.mean_all()?)?;
+        }
+        Ok(loss)
+    }
+
+    #[test]
+    fn every_variable_of_every_model_receives_a_nonzero_gradient() -> Result<()> {
+        let configs = [
+            PolicyConfig::default(),
+            PolicyConfig {
+                kind: ModelKind::Transformer,
+                ..Default::default()
+            },
+            PolicyConfig {
+                kind: ModelKind::Dynamite,
+                ..Default::default()
+            },
+            PolicyConfig {
+                kind: ModelKind::Dynamite,
+                latent: LatentKind::Single,
+                ..Default::default()
+            },
+            PolicyConfig {
+                kind: ModelKind::Dynamite,
+                heads_use_latent: false,
+                ..Default::default()
+            },
+        ];
+        for cfg in configs {
+            let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+            let act = batch(8, 12, 2);
+            let loss = if cfg.uses_history() {
+                history_loss(&model, &history_input(8, cfg.history_len, 5)?, &act)?
+            } else {
+                scalar_loss(&model, &batch(8, 48, 1), &act)?
+            };
+            let grads = loss.backward()?;
+            for (name, var) in model.named_vars() {
+                let g = grads
+                    .get(&var)
+                    .unwrap_or_else(|| panic!("{:?}: `{name}` got no gradient", cfg.kind));
+                let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+                assert!(norm > 0.0, "{:?}: `{name}` has a zero gradient", cfg.kind);
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn masked_tokens_do_not_change_the_output() -> Result<()> {
+        let cfg = PolicyConfig {
+            kind: ModelKind::Dynamite,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+        let PolicyInput::History { obs, prev_act, mask } = history_input(4, 8, 9)? else {
+            unreachable!()
+        };
+        let out1 = model.forward_input(&PolicyInput::History {
+            obs: obs.clone(),
+            prev_act: prev_act.clone(),
+            mask: mask.clone(),
+        })?;
+        // Overwrite every masked token with garbage.
+        let keep = mask.unsqueeze(2)?;
+        let garbage = (obs.ones_like()? * 77.0)?;
+        let obs2 = (obs.broadcast_mul(&keep)? + garbage.broadcast_mul(&(1.0 - &keep)?)?)?;
+        let out2 = model.forward_input(&PolicyInput::History {
+            obs: obs2,
+            prev_act,
+            mask,
+        })?;
+        let d = (out1.mean - out2.mean)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d < 1e-5, "masked tokens leaked into the output: {d}");
+        Ok(())
     }
 
     #[test]
