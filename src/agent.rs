@@ -3,8 +3,10 @@
 //! feed the model exactly the same inputs.
 
 use candle_core::{Device, Tensor};
+use learner::history::{TokenStream, window};
+use learner::history_input;
 use policy::gaussian::log_prob;
-use policy::{ActorCritic, ObsNormalizer};
+use policy::{ActorCritic, ObsNormalizer, PolicyInput};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -21,30 +23,30 @@ pub struct Acted {
     pub means: Vec<f32>,
 }
 
-/// Normalized observations as a `[B, obs]` tensor.
-pub fn obs_tensor(raw: &[f32], normalizer: &ObsNormalizer) -> anyhow::Result<Tensor> {
+/// Normalized observations as a feed-forward model input `[B, obs]`.
+pub fn obs_input(raw: &[f32], normalizer: &ObsNormalizer) -> anyhow::Result<PolicyInput> {
     let mut x = raw.to_vec();
     normalizer.normalize_slice(&mut x);
     let b = x.len() / normalizer.dim();
-    Ok(Tensor::from_vec(x, (b, normalizer.dim()), &Device::Cpu)?)
+    Ok(PolicyInput::Obs(Tensor::from_vec(
+        x,
+        (b, normalizer.dim()),
+        &Device::Cpu,
+    )?))
 }
 
-/// Values of a batch of raw observations.
-pub fn values(model: &ActorCritic, normalizer: &ObsNormalizer, raw: &[f32]) -> anyhow::Result<Vec<f32>> {
-    if raw.is_empty() {
-        return Ok(Vec::new());
-    }
-    Ok(model.forward(&obs_tensor(raw, normalizer)?)?.value.to_vec1()?)
+/// Values of a batch of inputs.
+pub fn values(model: &ActorCritic, input: &PolicyInput) -> anyhow::Result<Vec<f32>> {
+    Ok(model.forward_input(input)?.value.to_vec1()?)
 }
 
-/// Acts on `raw` observations; samples from the Gaussian with `rng`, or takes the mean.
+/// Acts on a batch of inputs; samples from the Gaussian with `rng`, or takes the mean.
 pub fn act(
     model: &ActorCritic,
-    normalizer: &ObsNormalizer,
-    raw: &[f32],
+    input: &PolicyInput,
     rng: Option<&mut rand_chacha::ChaCha8Rng>,
 ) -> anyhow::Result<Acted> {
-    let out = model.forward(&obs_tensor(raw, normalizer)?)?;
+    let out = model.forward_input(input)?;
     let mean = out.mean.detach();
     let means: Vec<f32> = mean.flatten_all()?.to_vec1()?;
     let std: Vec<f32> = model.log_std().exp()?.to_vec1()?;
@@ -65,6 +67,81 @@ pub fn act(
         values: out.value.to_vec1()?,
         means,
     })
+}
+
+/// Per-env history bookkeeping for the history models: the previous action (zero at an
+/// episode start) and whether the next token starts an episode.
+#[derive(Debug, Clone)]
+pub struct HistoryTracker {
+    /// Window length.
+    pub l: usize,
+    /// a_{t-1} per env.
+    pub prev_act: Vec<f32>,
+    /// Whether each env's next token is the first of an episode.
+    pub first: Vec<bool>,
+}
+
+impl HistoryTracker {
+    /// All envs at an episode start.
+    pub fn new(l: usize, n_envs: usize) -> Self {
+        Self {
+            l,
+            prev_act: vec![0.0; n_envs * sim::ACT_DIM],
+            first: vec![true; n_envs],
+        }
+    }
+
+    /// Appends each env's current token to its stream and returns the windows ending there.
+    pub fn push_and_window(
+        &self,
+        streams: &mut [TokenStream],
+        obs: &[f32],
+        normalizer: &ObsNormalizer,
+    ) -> anyhow::Result<PolicyInput> {
+        let (od, ad) = (sim::OBS_DIM, sim::ACT_DIM);
+        let (mut wo, mut wa, mut wm) = (Vec::new(), Vec::new(), Vec::new());
+        for (env, stream) in streams.iter_mut().enumerate() {
+            stream.push(
+                &obs[env * od..(env + 1) * od],
+                &self.prev_act[env * ad..(env + 1) * ad],
+                self.first[env],
+            );
+            window(stream, stream.len() - 1, self.l, (od, ad), &mut wo, &mut wa, &mut wm);
+        }
+        Ok(history_input(wo, wa, wm, streams.len(), self.l, (od, ad), normalizer)?)
+    }
+
+    /// Windows for tokens that are not (yet) part of the streams: `extra[k] = (env, obs,
+    /// prev_act, first)` appended to a copy of that env's recent tokens.
+    pub fn peek_windows(
+        &self,
+        streams: &[TokenStream],
+        extra: &[(usize, Vec<f32>, Vec<f32>, bool)],
+        normalizer: &ObsNormalizer,
+    ) -> anyhow::Result<PolicyInput> {
+        let (od, ad) = (sim::OBS_DIM, sim::ACT_DIM);
+        let (mut wo, mut wa, mut wm) = (Vec::new(), Vec::new(), Vec::new());
+        for (env, obs, prev_act, first) in extra {
+            let mut s = streams[*env].tail(self.l - 1, od, ad);
+            s.push(obs, prev_act, *first);
+            window(&s, s.len() - 1, self.l, (od, ad), &mut wo, &mut wa, &mut wm);
+        }
+        Ok(history_input(wo, wa, wm, extra.len(), self.l, (od, ad), normalizer)?)
+    }
+
+    /// Records what happened at a step: the action becomes a_{t-1} unless the episode ended.
+    pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
+        let ad = sim::ACT_DIM;
+        for (env, &done) in ended.iter().enumerate() {
+            let dst = &mut self.prev_act[env * ad..(env + 1) * ad];
+            if done {
+                dst.iter_mut().for_each(|a| *a = 0.0);
+            } else {
+                dst.copy_from_slice(&actions[env * ad..(env + 1) * ad]);
+            }
+            self.first[env] = done;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -89,7 +166,7 @@ mod tests {
         let mut storage = RolloutStorage::new(t, n, 48, 12);
         for _ in 0..t {
             let obs = raw(&mut rng);
-            let acted = act(&model, &normalizer, &obs, Some(&mut rng))?;
+            let acted = act(&model, &obs_input(&obs, &normalizer)?, Some(&mut rng))?;
             storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
             for i in 0..n {
                 storage.set_outcome(i, 0.0, i % 7 == 0, false, 0.0);
@@ -97,7 +174,7 @@ mod tests {
         }
         let log_std: Vec<f32> = model.log_std().to_vec1()?;
         let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
-        let out = model.forward(&batch.obs)?;
+        let out = model.forward_input(&batch.input)?;
         let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
         let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
         let worst = recomputed
@@ -116,6 +193,57 @@ mod tests {
             "only {exact} of {} bitwise equal",
             recorded.len()
         );
+        Ok(())
+    }
+
+    /// The same invariant for a history model, with episode boundaries inside the chunk and a
+    /// prefix carried over from the previous chunk.
+    #[test]
+    fn history_model_log_probs_are_aligned_across_episode_boundaries_and_chunks() -> anyhow::Result<()> {
+        use learner::HistoryStore;
+        let cfg = PolicyConfig {
+            kind: policy::ModelKind::Dynamite,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 4, &Device::Cpu)?;
+        let normalizer = ObsNormalizer::new(48);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let (t, n) = (6, 16);
+        let mut tracker = HistoryTracker::new(cfg.history_len, n);
+        let mut prefixes = vec![TokenStream::default(); n];
+        for chunk in 0..2 {
+            let mut storage = RolloutStorage::new(t, n, 48, 12);
+            storage.history = Some(HistoryStore::new(cfg.history_len, std::mem::take(&mut prefixes)));
+            for step in 0..t {
+                let obs: Vec<f32> = (0..n * 48).map(|_| rng.random_range(-3.0..3.0)).collect();
+                let store = storage.history.as_mut().expect("history store");
+                let input = tracker.push_and_window(&mut store.streams, &obs, &normalizer)?;
+                let acted = act(&model, &input, Some(&mut rng))?;
+                storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
+                let ended: Vec<bool> = (0..n).map(|e| (e + step + chunk) % 4 == 0).collect();
+                for (e, &d) in ended.iter().enumerate() {
+                    storage.set_outcome(e, 0.0, d, false, 0.0);
+                }
+                tracker.after_step(&acted.actions, &ended);
+            }
+            let log_std: Vec<f32> = model.log_std().to_vec1()?;
+            let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
+            let out = model.forward_input(&batch.input)?;
+            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
+            let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+            let worst = recomputed
+                .iter()
+                .zip(&recorded)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 1e-4, "chunk {chunk}: largest log-prob mismatch {worst}");
+            let store = storage.history.as_ref().expect("history store");
+            prefixes = store
+                .streams
+                .iter()
+                .map(|s| s.tail(cfg.history_len - 1, 48, 12))
+                .collect();
+        }
         Ok(())
     }
 }

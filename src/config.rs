@@ -74,6 +74,29 @@ const PRESETS: &[(&str, &str, &str)] = &[
     ("tasks", "push", include_str!("../presets/tasks/push.toml")),
     ("tasks", "randomized", include_str!("../presets/tasks/randomized.toml")),
     ("tasks", "terrain", include_str!("../presets/tasks/terrain.toml")),
+    ("models", "mlp", include_str!("../presets/models/mlp.toml")),
+    (
+        "models",
+        "transformer",
+        include_str!("../presets/models/transformer.toml"),
+    ),
+    ("models", "dynamite", include_str!("../presets/models/dynamite.toml")),
+    ("models", "no_aux", include_str!("../presets/models/no_aux.toml")),
+    ("models", "no_latent", include_str!("../presets/models/no_latent.toml")),
+    (
+        "models",
+        "single_latent",
+        include_str!("../presets/models/single_latent.toml"),
+    ),
+    ("models", "aux_only", include_str!("../presets/models/aux_only.toml")),
+    ("models", "depth_1", include_str!("../presets/models/depth_1.toml")),
+    ("models", "depth_4", include_str!("../presets/models/depth_4.toml")),
+    ("models", "seq_len_4", include_str!("../presets/models/seq_len_4.toml")),
+    (
+        "models",
+        "seq_len_16",
+        include_str!("../presets/models/seq_len_16.toml"),
+    ),
 ];
 
 /// Which presets and overrides make up a run's configuration.
@@ -88,6 +111,9 @@ pub struct ConfigArgs {
     /// Reward preset.
     #[arg(long, default_value = "isaaclab", value_parser = ["isaaclab", "unitree"])]
     pub rewards: String,
+    /// Model preset (encoder or ablation).
+    #[arg(long, default_value = "mlp", value_parser = ["mlp", "transformer", "dynamite", "no_aux", "no_latent", "single_latent", "aux_only", "depth_1", "depth_4", "seq_len_4", "seq_len_16"])]
+    pub model: String,
     /// A TOML file applied after the presets.
     #[arg(long)]
     pub config: Option<std::path::PathBuf>,
@@ -166,6 +192,7 @@ impl ConfigArgs {
             table.insert("rewards".into(), r);
         }
         merge(&mut table, preset("tasks", &self.task)?);
+        merge(&mut table, preset("models", &self.model)?);
         if let Some(path) = &self.config {
             let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
             merge(
@@ -203,6 +230,13 @@ impl ConfigArgs {
                 sim::ACT_DIM
             );
         }
+        let contract: Vec<usize> = sim::dynamics::Factor::ALL.iter().map(|f| f.targets().len()).collect();
+        if model.factor_target_dims != contract {
+            bail!(
+                "invalid config `model.factor_target_dims` = {:?}: allowed {contract:?} (the simulator's factor contract)",
+                model.factor_target_dims
+            );
+        }
         Ok(RunConfig { sim, model, ppo, train })
     }
 }
@@ -216,6 +250,7 @@ mod tests {
             task: task.into(),
             gains: "train".into(),
             rewards: "unitree".into(),
+            model: "mlp".into(),
             config: None,
             overrides: overrides.iter().map(|s| s.to_string()).collect(),
         }
@@ -258,6 +293,7 @@ mod tests {
             match *kind {
                 "gains" => a.gains = name.to_string(),
                 "rewards" => a.rewards = name.to_string(),
+                "models" => a.model = name.to_string(),
                 _ => a.task = name.to_string(),
             }
             a.resolve().unwrap_or_else(|e| panic!("{kind}/{name}: {e:#}"));

@@ -14,9 +14,10 @@ use serde_json::json;
 use sim::config::RandomizationConfig;
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
-use crate::agent::act;
+use crate::agent::{HistoryTracker, act, obs_input};
 use crate::config::ConfigArgs;
 use crate::train::{obs_layout, sim_identity};
+use learner::history::TokenStream;
 
 /// Arguments of `dynamite eval`.
 #[derive(Debug, clap::Args)]
@@ -68,9 +69,29 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut venv = VecEnv::new(cfg, n_envs, args.seed, 0, args.threads)?;
     let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); n_envs];
     let mut obs = venv.observations();
+    let mut tracker = meta
+        .policy
+        .uses_history()
+        .then(|| HistoryTracker::new(meta.policy.history_len, n_envs));
+    let mut streams = vec![TokenStream::default(); n_envs];
     while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
-        let acted = act(&model, &meta.normalizer, &obs, None)?;
+        let input = match &tracker {
+            Some(h) => {
+                let input = h.push_and_window(&mut streams, &obs, &meta.normalizer)?;
+                // Only the last L-1 tokens are ever read again.
+                for s in &mut streams {
+                    *s = s.tail(h.l - 1, sim::OBS_DIM, sim::ACT_DIM);
+                }
+                input
+            }
+            None => obs_input(&obs, &meta.normalizer)?,
+        };
+        let acted = act(&model, &input, None)?;
         let step = venv.step(&acted.actions);
+        if let Some(h) = &mut tracker {
+            let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+            h.after_step(&acted.actions, &ended);
+        }
         for (i, ep) in step.episodes {
             if done[i].len() < per_env[i] {
                 done[i].push(ep);

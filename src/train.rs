@@ -7,7 +7,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use candle_core::Device;
-use learner::{Adam, AdamParams, RolloutStorage, ppo_update};
+use learner::history::TokenStream;
+use learner::{Adam, AdamParams, HistoryStore, RolloutStorage, ppo_update};
 use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, save_model};
 use policy::{ActorCritic, ObsNormalizer};
 use rand::SeedableRng;
@@ -16,7 +17,7 @@ use serde_json::json;
 use sim::obs::OBS_LAYOUT;
 use sim::{EpisodeSummary, VecEnv};
 
-use crate::agent::{act, values};
+use crate::agent::{HistoryTracker, act, obs_input, values};
 use crate::config::{ConfigArgs, RunConfig};
 
 /// Arguments of `dynamite train`.
@@ -81,6 +82,35 @@ impl EpisodeAgg {
     }
 }
 
+/// Values of the final observations of time-outs (with their histories for history models).
+fn timeout_values(
+    model: &ActorCritic,
+    normalizer: &ObsNormalizer,
+    tracker: Option<&HistoryTracker>,
+    storage: &RolloutStorage,
+    timeouts: &[(usize, Vec<f32>)],
+    actions: &[f32],
+) -> anyhow::Result<Vec<f32>> {
+    if timeouts.is_empty() {
+        return Ok(Vec::new());
+    }
+    match (tracker, &storage.history) {
+        (Some(h), Some(store)) => {
+            let ad = sim::ACT_DIM;
+            // The final token pairs the final observation with the last action of the episode.
+            let extra: Vec<_> = timeouts
+                .iter()
+                .map(|(e, o)| (*e, o.clone(), actions[e * ad..(e + 1) * ad].to_vec(), false))
+                .collect();
+            values(model, &h.peek_windows(&store.streams, &extra, normalizer)?)
+        }
+        _ => {
+            let raw: Vec<f32> = timeouts.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+            values(model, &obs_input(&raw, normalizer)?)
+        }
+    }
+}
+
 /// Runs training.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
@@ -112,52 +142,95 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
     );
     let start = Instant::now();
     let mut env_steps: u64 = 0;
+    let mut tracker = cfg
+        .model
+        .uses_history()
+        .then(|| HistoryTracker::new(cfg.model.history_len, n_envs));
+    let mut prefixes: Vec<TokenStream> = vec![TokenStream::default(); n_envs];
     for iteration in 1..=cfg.train.iterations {
         let frozen = normalizer.clone();
         let t_iter = Instant::now();
         let (mut t_sim, mut t_inf) = (0.0f64, 0.0f64);
         let mut storage = RolloutStorage::new(horizon, n_envs, sim::OBS_DIM, sim::ACT_DIM);
+        if let Some(h) = &tracker {
+            storage.history = Some(HistoryStore::new(h.l, std::mem::take(&mut prefixes)));
+        }
+        let want_targets = model.config().kind == policy::ModelKind::Dynamite;
+        let mut targets = Vec::new();
+        let mut target_mask = Vec::new();
         let mut agg = EpisodeAgg::default();
         for _ in 0..horizon {
             let t0 = Instant::now();
-            let acted = act(&model, &frozen, &obs, Some(&mut rng))?;
+            let input = match (&tracker, &mut storage.history) {
+                (Some(h), Some(store)) => h.push_and_window(&mut store.streams, &obs, &frozen)?,
+                _ => obs_input(&obs, &frozen)?,
+            };
+            let acted = act(&model, &input, Some(&mut rng))?;
             t_inf += t0.elapsed().as_secs_f64();
+            if want_targets {
+                let (t, m) = venv.normalized_factor_targets();
+                targets.extend(t);
+                target_mask = m.iter().map(|&b| f32::from(u8::from(b))).collect();
+            }
             let t0 = Instant::now();
             let step = venv.step(&acted.actions);
             t_sim += t0.elapsed().as_secs_f64();
             storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
             let t0 = Instant::now();
-            let timeouts: Vec<usize> = (0..n_envs)
-                .filter(|&i| step.truncated[i] && !step.terminated[i])
-                .collect();
-            let final_raw: Vec<f32> = timeouts
+            let timeouts: Vec<(usize, Vec<f32>)> = step
+                .final_obs
                 .iter()
-                .flat_map(|i| {
-                    step.final_obs
-                        .iter()
-                        .find(|(j, _)| j == i)
-                        .map(|(_, o)| o.to_vec())
-                        .unwrap_or_default()
-                })
+                .filter(|(i, _)| step.truncated[*i] && !step.terminated[*i])
+                .map(|(i, o)| (*i, o.to_vec()))
                 .collect();
-            let final_values = values(&model, &frozen, &final_raw)?;
+            let final_values = timeout_values(&model, &frozen, tracker.as_ref(), &storage, &timeouts, &acted.actions)?;
             t_inf += t0.elapsed().as_secs_f64();
             for i in 0..n_envs {
                 let tv = timeouts
                     .iter()
-                    .position(|&j| j == i)
+                    .position(|(j, _)| *j == i)
                     .map(|k| final_values[k])
                     .unwrap_or(0.0);
                 storage.set_outcome(i, step.rewards[i], step.terminated[i], step.truncated[i], tv);
+            }
+            if let Some(h) = &mut tracker {
+                let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+                h.after_step(&acted.actions, &ended);
             }
             for (_, ep) in &step.episodes {
                 agg.add(ep);
             }
             obs = step.obs;
         }
+        if want_targets {
+            storage.targets = Some((targets, target_mask));
+        }
         env_steps += (horizon * n_envs) as u64;
         let t0 = Instant::now();
-        let last_values = values(&model, &frozen, &obs)?;
+        let last_values = match (&tracker, &storage.history) {
+            (Some(h), Some(store)) => {
+                let (od, ad) = (sim::OBS_DIM, sim::ACT_DIM);
+                let next: Vec<_> = (0..n_envs)
+                    .map(|e| {
+                        (
+                            e,
+                            obs[e * od..(e + 1) * od].to_vec(),
+                            h.prev_act[e * ad..(e + 1) * ad].to_vec(),
+                            h.first[e],
+                        )
+                    })
+                    .collect();
+                values(&model, &h.peek_windows(&store.streams, &next, &frozen)?)?
+            }
+            _ => values(&model, &obs_input(&obs, &frozen)?)?,
+        };
+        if let (Some(h), Some(store)) = (&tracker, &storage.history) {
+            prefixes = store
+                .streams
+                .iter()
+                .map(|s| s.tail(h.l - 1, sim::OBS_DIM, sim::ACT_DIM))
+                .collect();
+        }
         let log_std: Vec<f32> = model.log_std().to_vec1()?;
         let batch = storage.to_batch(&frozen, &last_values, &log_std, ppo)?;
         let stats = ppo_update(&model, &mut adam, &batch, ppo, lr, &mut rng)?;
@@ -170,7 +243,7 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
             "iteration": iteration, "env_steps": env_steps, "wall_s": start.elapsed().as_secs_f64(),
             "env_steps_per_s": (horizon * n_envs) as f64 / wall,
             "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": t_update,
-            "episode": ep, "loss": stats, "action_std": log_std.iter().map(|l| l.exp()).sum::<f32>() / log_std.len() as f32,
+            "episode": ep, "loss": stats, "aux_targets": sim::dynamics::TARGET_NAMES, "action_std": log_std.iter().map(|l| l.exp()).sum::<f32>() / log_std.len() as f32,
             "diverged_total": venv.n_diverged(),
         });
         writeln!(metrics, "{line}")?;

@@ -6,9 +6,10 @@
 
 pub mod adam;
 pub mod gae;
+pub mod history;
 pub mod ppo;
 pub mod storage;
 
 pub use adam::{Adam, AdamParams};
 pub use ppo::{PpoBatch, PpoConfig, UpdateStats, adapt_lr, ppo_loss, ppo_update};
-pub use storage::RolloutStorage;
+pub use storage::{HistoryStore, RolloutStorage, history_input};

@@ -3,8 +3,8 @@
 //! global gradient-norm clipping.
 
 use candle_core::{Device, Result, Tensor};
-use policy::ActorCritic;
 use policy::gaussian::{entropy, kl, log_prob};
+use policy::{ActorCritic, PolicyInput};
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
@@ -44,6 +44,8 @@ pub struct PpoConfig {
     pub rollout_len: usize,
     /// Envs.
     pub n_envs: usize,
+    /// Weight of the auxiliary factor loss (models with a factor latent).
+    pub aux_weight: f32,
 }
 
 impl Default for PpoConfig {
@@ -64,6 +66,7 @@ impl Default for PpoConfig {
             max_grad_norm: 1.0,
             rollout_len: 24,
             n_envs: 512,
+            aux_weight: 0.1,
         }
     }
 }
@@ -113,8 +116,8 @@ pub fn adapt_lr(lr: f64, kl: f64, cfg: &PpoConfig) -> f64 {
 /// A flattened batch of samples, ready for minibatching.
 #[derive(Debug, Clone)]
 pub struct PpoBatch {
-    /// Normalized observations `[S, obs]`.
-    pub obs: Tensor,
+    /// Model inputs (normalized observations or history windows), `S` rows.
+    pub input: PolicyInput,
     /// Actions `[S, act]`.
     pub actions: Tensor,
     /// Behaviour log-probs `[S]`.
@@ -129,6 +132,8 @@ pub struct PpoBatch {
     pub advantages: Tensor,
     /// Value targets `[S]`.
     pub returns: Tensor,
+    /// Normalized factor targets `[S, n_targets]` and their mask `[n_targets]`.
+    pub targets: Option<(Tensor, Tensor)>,
 }
 
 /// The loss terms of one minibatch.
@@ -146,6 +151,8 @@ pub struct LossTerms {
     pub kl: f32,
     /// Fraction of samples whose ratio was clipped.
     pub clip_fraction: f32,
+    /// Auxiliary loss per target (0 where masked), if the model predicts targets.
+    pub aux_per_target: Option<Vec<f32>>,
 }
 
 /// The clipped surrogate loss, -mean(min(r A, clip(r, 1 - c, 1 + c) A)).
@@ -173,7 +180,7 @@ pub fn value_loss(values: &Tensor, old_values: &Tensor, returns: &Tensor, clip: 
 
 /// PPO loss on a minibatch.
 pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<LossTerms> {
-    let out = model.forward(&mb.obs)?;
+    let out = model.forward_input(&mb.input)?;
     let log_std = model.log_std();
     let new_logp = log_prob(&out.mean, log_std, &mb.actions)?;
     let ratio = (new_logp - &mb.old_log_prob)?.exp()?;
@@ -185,7 +192,15 @@ pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<L
         cfg.clip_value.then_some(cfg.clip),
     )?;
     let ent = entropy(log_std)?;
-    let total = ((&surr + (&value_loss * cfg.value_coef as f64)?)? - (&ent * cfg.entropy_coef as f64)?)?;
+    let mut total = ((&surr + (&value_loss * cfg.value_coef as f64)?)? - (&ent * cfg.entropy_coef as f64)?)?;
+    let mut aux_per_target = None;
+    if let (Some(pred), Some((targets, mask))) = (&out.aux, &mb.targets) {
+        let per_target = (pred - targets)?.sqr()?.mean(0)?.broadcast_mul(mask)?;
+        let n_active = mask.sum_all()?.to_scalar::<f32>()?.max(1.0);
+        let aux = (per_target.sum_all()? / n_active as f64)?;
+        total = (total + (aux * cfg.aux_weight as f64)?)?;
+        aux_per_target = Some(per_target.to_vec1()?);
+    }
     let kl_mean = kl(&mb.old_mean, &mb.old_log_std, &out.mean.detach(), &log_std.detach())?.mean_all()?;
     let ratio_v = ratio.detach().to_vec1::<f32>()?;
     let n_clipped = ratio_v.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count();
@@ -195,6 +210,7 @@ pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<L
         entropy: ent.to_scalar()?,
         kl: kl_mean.to_scalar()?,
         clip_fraction: n_clipped as f32 / ratio_v.len().max(1) as f32,
+        aux_per_target,
         total,
     })
 }
@@ -216,6 +232,8 @@ pub struct UpdateStats {
     pub grad_norm: f32,
     /// Learning rate after the update.
     pub learning_rate: f64,
+    /// Mean auxiliary loss per target (empty without a factor latent).
+    pub aux_per_target: Vec<f32>,
 }
 
 /// Runs the epochs x minibatches of one PPO update; returns the stats and the new learning rate.
@@ -227,7 +245,7 @@ pub fn ppo_update(
     mut lr: f64,
     rng: &mut impl rand::Rng,
 ) -> Result<UpdateStats> {
-    let n = batch.obs.dim(0)?;
+    let n = batch.old_log_prob.dim(0)?;
     let mb_size = n / cfg.minibatches;
     let mut stats = UpdateStats::default();
     let mut count = 0.0f32;
@@ -254,6 +272,10 @@ pub fn ppo_update(
             stats.kl += terms.kl;
             stats.clip_fraction += terms.clip_fraction;
             stats.grad_norm += norm as f32;
+            if let Some(aux) = terms.aux_per_target {
+                stats.aux_per_target.resize(aux.len(), 0.0);
+                stats.aux_per_target.iter_mut().zip(aux).for_each(|(s, a)| *s += a);
+            }
             count += 1.0;
         }
     }
@@ -267,13 +289,22 @@ pub fn ppo_update(
     ] {
         *v /= count.max(1.0);
     }
+    stats.aux_per_target.iter_mut().for_each(|a| *a /= count.max(1.0));
     stats.learning_rate = lr;
     Ok(stats)
 }
 
 fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
+    let input = match &b.input {
+        PolicyInput::Obs(obs) => PolicyInput::Obs(obs.index_select(idx, 0)?),
+        PolicyInput::History { obs, prev_act, mask } => PolicyInput::History {
+            obs: obs.index_select(idx, 0)?,
+            prev_act: prev_act.index_select(idx, 0)?,
+            mask: mask.index_select(idx, 0)?,
+        },
+    };
     Ok(PpoBatch {
-        obs: b.obs.index_select(idx, 0)?,
+        input,
         actions: b.actions.index_select(idx, 0)?,
         old_log_prob: b.old_log_prob.index_select(idx, 0)?,
         old_values: b.old_values.index_select(idx, 0)?,
@@ -281,6 +312,10 @@ fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
         old_log_std: b.old_log_std.clone(),
         advantages: b.advantages.index_select(idx, 0)?,
         returns: b.returns.index_select(idx, 0)?,
+        targets: match &b.targets {
+            Some((t, m)) => Some((t.index_select(idx, 0)?, m.clone())),
+            None => None,
+        },
     })
 }
 

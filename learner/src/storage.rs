@@ -2,9 +2,10 @@
 //! (`index = t * N + env`), turned into a PPO batch with GAE.
 
 use candle_core::{Device, Result, Tensor};
-use policy::ObsNormalizer;
+use policy::{ObsNormalizer, PolicyInput};
 
 use crate::gae::gae;
+use crate::history::{TokenStream, window};
 use crate::ppo::{PpoBatch, PpoConfig};
 
 /// One iteration's samples.
@@ -34,7 +35,34 @@ pub struct RolloutStorage {
     pub episode_end: Vec<bool>,
     /// Value of the final observation of time-outs (0 elsewhere; filled by the collector).
     pub timeout_values: Vec<f32>,
+    /// History models: window length and each env's token stream (prefix, then the chunk).
+    pub history: Option<HistoryStore>,
+    /// Normalized factor targets per sample (`t * n + env` rows) and their mask.
+    pub targets: Option<(Vec<f32>, Vec<f32>)>,
     len: usize,
+}
+
+/// The token streams of a history model's rollout.
+#[derive(Debug, Clone)]
+pub struct HistoryStore {
+    /// Window length L.
+    pub l: usize,
+    /// Per env: the L-1 tokens before the chunk, then one token per step.
+    pub streams: Vec<TokenStream>,
+    /// Per env: how many prefix tokens its stream starts with.
+    pub prefix_len: Vec<usize>,
+}
+
+impl HistoryStore {
+    /// Streams that start with `prefixes` (the tails of the previous chunk).
+    pub fn new(l: usize, prefixes: Vec<TokenStream>) -> Self {
+        let prefix_len = prefixes.iter().map(TokenStream::len).collect();
+        Self {
+            l,
+            streams: prefixes,
+            prefix_len,
+        }
+    }
 }
 
 impl RolloutStorage {
@@ -55,6 +83,8 @@ impl RolloutStorage {
             terminated: vec![false; s],
             episode_end: vec![false; s],
             timeout_values: vec![0.0; s],
+            history: None,
+            targets: None,
             len: 0,
         }
     }
@@ -135,11 +165,18 @@ impl RolloutStorage {
         let mean = adv.iter().sum::<f32>() / s as f32;
         let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (s as f32 - 1.0).max(1.0)).sqrt();
         adv.iter_mut().for_each(|a| *a = (*a - mean) / (std + 1e-8));
-        let mut obs = self.obs.clone();
-        normalizer.normalize_slice(&mut obs);
         let dev = Device::Cpu;
+        let input = self.inputs(normalizer)?;
+        let targets = match &self.targets {
+            Some((t, m)) => Some((
+                Tensor::from_vec(t.clone(), (s, m.len()), &dev)?,
+                Tensor::from_vec(m.clone(), m.len(), &dev)?,
+            )),
+            None => None,
+        };
         Ok(PpoBatch {
-            obs: Tensor::from_vec(obs, (s, self.obs_dim), &dev)?,
+            input,
+            targets,
             actions: Tensor::from_vec(self.actions.clone(), (s, self.act_dim), &dev)?,
             old_log_prob: Tensor::from_vec(self.log_probs.clone(), s, &dev)?,
             old_values: Tensor::from_vec(self.values.clone(), s, &dev)?,
@@ -149,4 +186,55 @@ impl RolloutStorage {
             returns: Tensor::from_vec(ret, s, &dev)?,
         })
     }
+
+    /// Model inputs for every sample, time-major: normalized observations, or the history
+    /// window of each (step, env) rebuilt from the env's stream exactly as at act time.
+    fn inputs(&self, normalizer: &ObsNormalizer) -> Result<PolicyInput> {
+        let (s, dev) = (self.t * self.n, Device::Cpu);
+        let Some(h) = &self.history else {
+            let mut obs = self.obs.clone();
+            normalizer.normalize_slice(&mut obs);
+            return Ok(PolicyInput::Obs(Tensor::from_vec(obs, (s, self.obs_dim), &dev)?));
+        };
+        let (mut obs, mut act, mut mask) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..self.t {
+            for env in 0..self.n {
+                window(
+                    &h.streams[env],
+                    h.prefix_len[env] + t,
+                    h.l,
+                    (self.obs_dim, self.act_dim),
+                    &mut obs,
+                    &mut act,
+                    &mut mask,
+                );
+            }
+        }
+        history_input(obs, act, mask, s, h.l, (self.obs_dim, self.act_dim), normalizer)
+    }
+}
+
+/// Tensors of `rows` raw windows; observations are normalized (padding stays zero).
+pub fn history_input(
+    mut obs: Vec<f32>,
+    act: Vec<f32>,
+    mask: Vec<f32>,
+    rows: usize,
+    l: usize,
+    dims: (usize, usize),
+    normalizer: &ObsNormalizer,
+) -> Result<PolicyInput> {
+    let (obs_dim, act_dim) = dims;
+    normalizer.normalize_slice(&mut obs);
+    for (token, m) in obs.chunks_exact_mut(obs_dim).zip(&mask) {
+        if *m == 0.0 {
+            token.iter_mut().for_each(|x| *x = 0.0);
+        }
+    }
+    let dev = Device::Cpu;
+    Ok(PolicyInput::History {
+        obs: Tensor::from_vec(obs, (rows, l, obs_dim), &dev)?,
+        prev_act: Tensor::from_vec(act, (rows, l, act_dim), &dev)?,
+        mask: Tensor::from_vec(mask, (rows, l), &dev)?,
+    })
 }
