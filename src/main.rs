@@ -2,6 +2,7 @@
 //! configuration, then call into the library crates.
 
 mod agent;
+mod bench_policy;
 mod config;
 mod eval;
 mod render;
@@ -12,12 +13,30 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc keeps freed pages for reuse: with glibc's allocator a third of a candle update went
+/// to page faults on freshly mapped tensor buffers.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Distributed CPU actor-learner for humanoid locomotion RL (Unitree G1 in rapier3d).
 #[derive(Debug, Parser)]
 #[command(name = "dynamite", version)]
 struct Cli {
+    /// Threads for candle's element-wise kernels (the simulation has its own `--threads` /
+    /// `train.sim_threads`). One is fastest on 2 cores: candle's spinning barrier pool
+    /// otherwise burns the core the simulation needs.
+    #[arg(long, global = true, default_value_t = 1)]
+    tensor_threads: usize,
     #[command(subcommand)]
     command: Command,
+}
+
+/// Sets candle's thread count, which candle reads only from the environment.
+#[allow(unsafe_code)]
+fn set_tensor_threads(n: usize) {
+    // SAFETY: called first thing in `main`, before this process starts any other thread, so no
+    // concurrent reader of the environment exists.
+    unsafe { std::env::set_var("CANDLE_NUM_THREADS", n.max(1).to_string()) };
 }
 
 #[derive(Debug, Subcommand)]
@@ -29,18 +48,22 @@ enum Command {
     Train(train::TrainArgs),
     /// In-distribution evaluation of a checkpoint (the walking criterion).
     Eval(eval::EvalArgs),
+    /// Policy inference and PPO minibatch timings per model.
+    BenchPolicy(bench_policy::BenchPolicyArgs),
 }
 
 fn main() -> ExitCode {
+    let cli = Cli::parse();
+    set_tensor_threads(cli.tensor_threads);
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     let res = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::BenchPolicy(args) => bench_policy::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,110 @@
+//! `dynamite bench-policy`: policy inference at batch 512 and one PPO minibatch update on 3072
+//! samples per model, the shapes of the PyTorch reference benchmark (obs 48, act 12).
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use learner::{Adam, AdamParams, PpoBatch, PpoConfig, ppo_loss};
+use policy::{ActorCritic, ModelKind, PolicyConfig, PolicyInput};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::agent::act;
+
+/// Arguments of `dynamite bench-policy`.
+#[derive(Debug, clap::Args)]
+pub struct BenchPolicyArgs {
+    /// Repetitions (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Models to time.
+    #[arg(long, value_delimiter = ',', default_value = "mlp,transformer,dynamite")]
+    models: Vec<String>,
+}
+
+fn random(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+fn input(cfg: &PolicyConfig, rows: usize, rng: &mut ChaCha8Rng) -> anyhow::Result<PolicyInput> {
+    Ok(if cfg.uses_history() {
+        let l = cfg.history_len;
+        PolicyInput::History {
+            obs: random(rng, &[rows, l, 48])?,
+            prev_act: random(rng, &[rows, l, 12])?,
+            mask: Tensor::ones((rows, l), candle_core::DType::F32, &Device::Cpu)?,
+        }
+    } else {
+        PolicyInput::Obs(random(rng, &[rows, 48])?)
+    })
+}
+
+fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
+    f()?; // warm-up
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        f()?;
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Runs the benchmark and prints one line per model.
+pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    println!(
+        "bench-policy: obs 48, act 12; inference batch 512, PPO minibatch 3072; median of {}",
+        args.reps
+    );
+    for name in &args.models {
+        let kind: ModelKind = serde_json::from_value(serde_json::json!(name))?;
+        let cfg = PolicyConfig {
+            kind,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
+        let n_params: usize = model.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
+        let infer_in = input(&cfg, 512, &mut rng)?;
+        let infer = median_ms(|| act(&model, &infer_in, Some(&mut rng.clone())).map(|_| ()), args.reps)?;
+        let s = 3072;
+        let batch = PpoBatch {
+            input: input(&cfg, s, &mut rng)?,
+            actions: random(&mut rng, &[s, 12])?,
+            old_log_prob: (random(&mut rng, &[s])? - 15.0)?,
+            old_values: random(&mut rng, &[s])?,
+            old_mean: random(&mut rng, &[s, 12])?,
+            old_log_std: Tensor::zeros(12, candle_core::DType::F32, &Device::Cpu)?,
+            advantages: random(&mut rng, &[s])?,
+            returns: random(&mut rng, &[s])?,
+            targets: (kind == ModelKind::Dynamite)
+                .then(|| -> anyhow::Result<_> {
+                    Ok((
+                        random(&mut rng, &[s, 11])?,
+                        Tensor::ones(11, candle_core::DType::F32, &Device::Cpu)?,
+                    ))
+                })
+                .transpose()?,
+        };
+        let ppo = PpoConfig::default();
+        let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
+        let update = median_ms(
+            || {
+                let terms = ppo_loss(&model, &batch, &ppo)?;
+                let grads = terms.total.backward()?;
+                let norm = adam.grad_norm(&grads)?;
+                adam.step(&grads, 1e-4, if norm > 1.0 { 1.0 / norm } else { 1.0 })?;
+                Ok(())
+            },
+            args.reps,
+        )?;
+        println!(
+            "{name:>12}: {n_params:>7} params | infer(512) {infer:>8.2} ms | update(3072) {update:>8.1} ms = {:>7.0} samples/s",
+            s as f64 / (update / 1e3)
+        );
+    }
+    Ok(())
+}
