@@ -69,6 +69,61 @@ pub fn act(
     })
 }
 
+/// A checkpoint acting with its mean action on a batch of envs (rollouts, renders, eval).
+pub struct CheckpointDriver {
+    model: ActorCritic,
+    normalizer: ObsNormalizer,
+    tracker: Option<HistoryTracker>,
+    streams: Vec<TokenStream>,
+}
+
+impl CheckpointDriver {
+    /// Loads `path` (a model file stem, with or without extension), checking that it was
+    /// trained on the simulation `config` describes.
+    pub fn load(path: &std::path::Path, config: &crate::config::ConfigArgs, n_envs: usize) -> anyhow::Result<Self> {
+        let stem = path.with_extension("");
+        let (model, meta) = policy::checkpoint::load_model(
+            &stem,
+            &crate::train::obs_layout(),
+            Some(&crate::train::sim_identity(config)),
+            &Device::Cpu,
+        )?;
+        let tracker = meta
+            .policy
+            .uses_history()
+            .then(|| HistoryTracker::new(meta.policy.history_len, n_envs));
+        Ok(Self {
+            model,
+            normalizer: meta.normalizer,
+            tracker,
+            streams: vec![TokenStream::default(); n_envs],
+        })
+    }
+
+    /// Mean actions for raw observations of every env.
+    pub fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
+        let input = match &self.tracker {
+            Some(h) => {
+                let input = h.push_and_window(&mut self.streams, obs, &self.normalizer)?;
+                // Only the last L-1 tokens are ever read again.
+                for s in &mut self.streams {
+                    *s = s.tail(h.l - 1, sim::OBS_DIM, sim::ACT_DIM);
+                }
+                input
+            }
+            None => obs_input(obs, &self.normalizer)?,
+        };
+        Ok(act(&self.model, &input, None)?.actions)
+    }
+
+    /// Records which envs ended their episode at the last step.
+    pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
+        if let Some(h) = &mut self.tracker {
+            h.after_step(actions, ended);
+        }
+    }
+}
+
 /// Per-env history bookkeeping for the history models: the previous action (zero at an
 /// episode start) and whether the next token starts an episode.
 #[derive(Debug, Clone)]

@@ -14,10 +14,9 @@ use serde_json::json;
 use sim::config::RandomizationConfig;
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
-use crate::agent::{HistoryTracker, act, obs_input};
+use crate::agent::CheckpointDriver;
 use crate::config::ConfigArgs;
 use crate::train::{obs_layout, sim_identity};
-use learner::history::TokenStream;
 
 /// Arguments of `dynamite eval`.
 #[derive(Debug, clap::Args)]
@@ -61,37 +60,20 @@ pub fn in_distribution(mut cfg: SimConfig) -> SimConfig {
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let stem = args.ckpt.with_extension("");
     let cfg = in_distribution(args.config.resolve()?);
-    let (model, meta) = load_model(&stem, &obs_layout(), Some(&sim_identity(&args.config)), &Device::Cpu)?;
+    let meta = load_model(&stem, &obs_layout(), Some(&sim_identity(&args.config)), &Device::Cpu)?.1;
     let n_envs = args.envs.min(args.episodes).max(1);
     let per_env: Vec<usize> = (0..n_envs)
         .map(|i| args.episodes / n_envs + usize::from(i < args.episodes % n_envs))
         .collect();
     let mut venv = VecEnv::new(cfg, n_envs, args.seed, 0, args.threads)?;
     let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); n_envs];
+    let mut driver = CheckpointDriver::load(&stem, &args.config, n_envs)?;
     let mut obs = venv.observations();
-    let mut tracker = meta
-        .policy
-        .uses_history()
-        .then(|| HistoryTracker::new(meta.policy.history_len, n_envs));
-    let mut streams = vec![TokenStream::default(); n_envs];
     while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
-        let input = match &tracker {
-            Some(h) => {
-                let input = h.push_and_window(&mut streams, &obs, &meta.normalizer)?;
-                // Only the last L-1 tokens are ever read again.
-                for s in &mut streams {
-                    *s = s.tail(h.l - 1, sim::OBS_DIM, sim::ACT_DIM);
-                }
-                input
-            }
-            None => obs_input(&obs, &meta.normalizer)?,
-        };
-        let acted = act(&model, &input, None)?;
-        let step = venv.step(&acted.actions);
-        if let Some(h) = &mut tracker {
-            let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
-            h.after_step(&acted.actions, &ended);
-        }
+        let actions = driver.act(&obs)?;
+        let step = venv.step(&actions);
+        let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        driver.after_step(&actions, &ended);
         for (i, ep) in step.episodes {
             if done[i].len() < per_env[i] {
                 done[i].push(ep);

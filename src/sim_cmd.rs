@@ -50,6 +50,9 @@ pub struct RolloutArgs {
     /// Policy.
     #[arg(long, value_enum, default_value_t = PolicyKind::Zero)]
     policy: PolicyKind,
+    /// Act with this checkpoint's mean action instead (overrides `--policy`).
+    #[arg(long)]
+    ckpt: Option<PathBuf>,
     /// Output directory (default `runs/rollout-<task>-<seed>`).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -115,11 +118,21 @@ pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> an
     let mut trace = std::io::BufWriter::new(std::fs::File::create(dir.join("trace.jsonl"))?);
     let mut episodes = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.jsonl"))?);
     let mut actions = vec![0.0f32; args.envs * ACT_DIM];
+    let mut driver = match &args.ckpt {
+        Some(path) => Some(crate::agent::CheckpointDriver::load(path, &args.config, args.envs)?),
+        None => None,
+    };
     for t in 0..args.steps {
-        if let PolicyKind::Random = args.policy {
+        if let Some(d) = driver.as_mut() {
+            actions = d.act(&venv.observations())?;
+        } else if let PolicyKind::Random = args.policy {
             actions.iter_mut().for_each(|a| *a = rng.random_range(-1.0..1.0));
         }
         let out = venv.step(&actions);
+        if let Some(d) = driver.as_mut() {
+            let ended: Vec<bool> = (0..args.envs).map(|i| out.terminated[i] || out.truncated[i]).collect();
+            d.after_step(&actions, &ended);
+        }
         for (i, env) in venv.envs().iter().enumerate() {
             let p = env.world().base_pose();
             let line = serde_json::json!({

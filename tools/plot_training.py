@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Learning curves of a `dynamite train` run (metrics.jsonl) as PNG files.
+
+Usage: python3 tools/plot_training.py runs/<run>/metrics.jsonl docs/<prefix>
+Writes <prefix>_episode.png (return, episode length, tracking error, timeout fraction),
+<prefix>_terms.png (each reward term's mean episode sum) and <prefix>_speed.png (env steps/s and
+the split of iteration time into simulation, inference and update). Needs matplotlib.
+"""
+import json
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def load(path):
+    rows = [json.loads(line) for line in open(path) if line.strip()]
+    return [r for r in rows if r["episode"]["episodes"] > 0]
+
+
+def series(rows, key):
+    xs, ys = [], []
+    for r in rows:
+        v = r["episode"].get(key)
+        if v is not None:
+            xs.append(r["env_steps"] / 1e6)
+            ys.append(v)
+    return xs, ys
+
+
+def main(path, prefix):
+    rows = load(path)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    for ax, (key, label) in zip(axes.flat, [("return", "mean episode return"), ("length", "mean episode length (steps)"),
+                                            ("tracking_error_xy", "tracking error |v_xy - cmd_xy| (m/s, t >= 2 s)"),
+                                            ("timeout_fraction", "fraction of episodes reaching the 20 s limit")]):
+        ax.plot(*series(rows, key), lw=1)
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("env steps (millions)")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(f"{prefix}_episode.png", dpi=110)
+
+    terms = sorted({k for r in rows for k in r["episode"]["terms"]})
+    fig, axes = plt.subplots((len(terms) + 3) // 4, 4, figsize=(14, 2.6 * ((len(terms) + 3) // 4)))
+    for ax, term in zip(axes.flat, terms):
+        xs = [r["env_steps"] / 1e6 for r in rows if term in r["episode"]["terms"]]
+        ys = [r["episode"]["terms"][term] for r in rows if term in r["episode"]["terms"]]
+        ax.plot(xs, ys, lw=1)
+        ax.set_title(term, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(terms):]:
+        ax.axis("off")
+    fig.suptitle("weighted episode sum of each reward term vs env steps (millions)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(f"{prefix}_terms.png", dpi=110)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+    xs = [r["env_steps"] / 1e6 for r in rows]
+    axes[0].plot(xs, [r["env_steps_per_s"] for r in rows], lw=1)
+    axes[0].set_title("env steps per second (whole iteration)", fontsize=10)
+    for key, label in [("time_sim_s", "simulation"), ("time_inference_s", "inference"), ("time_update_s", "PPO update")]:
+        axes[1].plot(xs, [r[key] for r in rows], lw=1, label=label)
+    axes[1].set_title("seconds per iteration", fontsize=10)
+    axes[1].legend()
+    for ax in axes:
+        ax.set_xlabel("env steps (millions)")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(f"{prefix}_speed.png", dpi=110)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])
