@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::Device;
 use learner::history::TokenStream;
-use learner::{Adam, AdamParams, HistoryStore, RolloutStorage, ppo_update};
+use learner::{Adam, AdamParams, HistoryStore, RolloutStorage, gradient_flow, ppo_update};
 use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, save_model};
 use policy::{ActorCritic, ObsNormalizer};
 use rand::SeedableRng;
@@ -233,6 +233,15 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
         }
         let log_std: Vec<f32> = model.log_std().to_vec1()?;
         let batch = storage.to_batch(&frozen, &last_values, &log_std, ppo)?;
+        let grad_flow =
+            if want_targets && ppo.grad_flow_every > 0 && iteration % ppo.grad_flow_every == 1 % ppo.grad_flow_every {
+                let rows = (batch.old_log_prob.dim(0)? / ppo.minibatches).max(1);
+                let idx = candle_core::Tensor::arange(0u32, rows as u32, &device)?;
+                let mb = learner::ppo::select(&batch, &idx)?;
+                gradient_flow(&model, &mb, ppo, &cfg.model.factor_target_dims, "encoder.")?
+            } else {
+                Vec::new()
+            };
         let stats = ppo_update(&model, &mut adam, &batch, ppo, lr, &mut rng)?;
         lr = stats.learning_rate;
         normalizer.update(&storage.obs);
@@ -243,7 +252,7 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
             "iteration": iteration, "env_steps": env_steps, "wall_s": start.elapsed().as_secs_f64(),
             "env_steps_per_s": (horizon * n_envs) as f64 / wall,
             "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": t_update,
-            "episode": ep, "loss": stats, "aux_targets": sim::dynamics::TARGET_NAMES, "action_std": log_std.iter().map(|l| l.exp()).sum::<f32>() / log_std.len() as f32,
+            "episode": ep, "loss": stats, "aux_targets": sim::dynamics::TARGET_NAMES, "gradient_flow": grad_flow, "action_std": log_std.iter().map(|l| l.exp()).sum::<f32>() / log_std.len() as f32,
             "diverged_total": venv.n_diverged(),
         });
         writeln!(metrics, "{line}")?;

@@ -11,5 +11,5 @@ pub mod ppo;
 pub mod storage;
 
 pub use adam::{Adam, AdamParams};
-pub use ppo::{PpoBatch, PpoConfig, UpdateStats, adapt_lr, ppo_loss, ppo_update};
+pub use ppo::{GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update};
 pub use storage::{HistoryStore, RolloutStorage, history_input};

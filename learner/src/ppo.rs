@@ -2,7 +2,7 @@
 //! clipped value loss, entropy bonus, adaptive learning rate on the analytic Gaussian KL,
 //! global gradient-norm clipping.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Device, Result, Tensor, Var};
 use policy::gaussian::{entropy, kl, log_prob};
 use policy::{ActorCritic, PolicyInput};
 use rand::seq::SliceRandom;
@@ -46,6 +46,8 @@ pub struct PpoConfig {
     pub n_envs: usize,
     /// Weight of the auxiliary factor loss (models with a factor latent).
     pub aux_weight: f32,
+    /// Gradient-flow diagnostics every this many iterations (0: never).
+    pub grad_flow_every: u64,
 }
 
 impl Default for PpoConfig {
@@ -67,6 +69,7 @@ impl Default for PpoConfig {
             rollout_len: 24,
             n_envs: 512,
             aux_weight: 0.1,
+            grad_flow_every: 10,
         }
     }
 }
@@ -294,7 +297,8 @@ pub fn ppo_update(
     Ok(stats)
 }
 
-fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
+/// The rows `idx` of a batch.
+pub fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
     let input = match &b.input {
         PolicyInput::Obs(obs) => PolicyInput::Obs(obs.index_select(idx, 0)?),
         PolicyInput::History { obs, prev_act, mask } => PolicyInput::History {
@@ -355,4 +359,76 @@ mod tests {
         assert_eq!(adapt_lr(1e-5, 1.0, &cfg), 1e-5);
         assert_eq!(adapt_lr(1e-2, 1e-6, &cfg), 1e-2);
     }
+}
+
+/// Gradient-flow diagnostics of one factor on the shared trunk.
+#[derive(Debug, Clone, Serialize)]
+pub struct GradientFlow {
+    /// Factor index (latent order).
+    pub factor: usize,
+    /// Norm of the PPO-loss gradient on the trunk.
+    pub ppo_norm: f32,
+    /// Norm of this factor's auxiliary-loss gradient on the trunk.
+    pub aux_norm: f32,
+    /// Cosine similarity of the two gradients.
+    pub cosine: f32,
+}
+
+/// Norms and cosine similarity between the PPO gradient and each factor's auxiliary gradient,
+/// on the trunk parameters only (names starting with `trunk_prefix`). Changes no weights.
+pub fn gradient_flow(
+    model: &ActorCritic,
+    mb: &PpoBatch,
+    cfg: &PpoConfig,
+    factor_targets: &[usize],
+    trunk_prefix: &str,
+) -> Result<Vec<GradientFlow>> {
+    let Some((targets, mask)) = &mb.targets else {
+        return Ok(Vec::new());
+    };
+    let trunk: Vec<Var> = model
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with(trunk_prefix))
+        .map(|(_, v)| v)
+        .collect();
+    let flat = |grads: &candle_core::backprop::GradStore| -> Result<Vec<f32>> {
+        let mut out = Vec::new();
+        for v in &trunk {
+            match grads.get(v) {
+                Some(g) => out.extend(g.flatten_all()?.to_vec1::<f32>()?),
+                None => out.extend(std::iter::repeat_n(0.0, v.elem_count())),
+            }
+        }
+        Ok(out)
+    };
+    let pure = PpoBatch {
+        targets: None,
+        ..mb.clone()
+    };
+    let g_ppo = flat(&ppo_loss(model, &pure, cfg)?.total.backward()?)?;
+    let pred = model
+        .forward_input(&mb.input)?
+        .aux
+        .ok_or_else(|| candle_core::Error::Msg("model has no aux heads".into()))?;
+    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let mut res = Vec::new();
+    let mut start = 0;
+    for (factor, &n) in factor_targets.iter().enumerate() {
+        let sq = (pred.narrow(1, start, n)? - targets.narrow(1, start, n)?)?
+            .sqr()?
+            .mean(0)?;
+        let aux = sq.broadcast_mul(&mask.narrow(0, start, n)?)?.sum_all()?;
+        start += n;
+        let g_aux = flat(&aux.backward()?)?;
+        let dot: f32 = g_ppo.iter().zip(&g_aux).map(|(a, b)| a * b).sum();
+        let (na, nb) = (norm(&g_ppo), norm(&g_aux));
+        res.push(GradientFlow {
+            factor,
+            ppo_norm: na,
+            aux_norm: nb,
+            cosine: if na * nb > 0.0 { dot / (na * nb) } else { 0.0 },
+        });
+    }
+    Ok(res)
 }
