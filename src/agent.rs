@@ -21,6 +21,8 @@ pub struct Acted {
     pub values: Vec<f32>,
     /// Means `[B * act]`.
     pub means: Vec<f32>,
+    /// The recurrent state after this step, `(h, c)` `[B * hidden]` (LSTM).
+    pub state: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 /// Normalized observations as a feed-forward model input `[B, obs]`.
@@ -61,12 +63,112 @@ pub fn act(
     };
     let a = Tensor::from_vec(actions.clone(), mean.dims(), &Device::Cpu)?;
     let log_probs = log_prob(&mean, &model.log_std().detach(), &a)?.to_vec1()?;
+    let state = match &out.state {
+        Some((h, c)) => Some((h.flatten_all()?.to_vec1()?, c.flatten_all()?.to_vec1()?)),
+        None => None,
+    };
     Ok(Acted {
         actions,
         log_probs,
         values: out.value.to_vec1()?,
         means,
+        state,
     })
+}
+
+/// Per-env recurrent state for the LSTM: (h, c), the previous action and the episode-start flag.
+#[derive(Debug, Clone)]
+pub struct RecurrentTracker {
+    /// Hidden size.
+    pub hidden: usize,
+    /// Hidden state per env.
+    pub h: Vec<f32>,
+    /// Cell state per env.
+    pub c: Vec<f32>,
+    /// a_{t-1} per env.
+    pub prev_act: Vec<f32>,
+    /// Whether each env's next step starts an episode (the model zeroes the state there).
+    pub first: Vec<bool>,
+}
+
+impl RecurrentTracker {
+    /// Zero state, every env at an episode start.
+    pub fn new(hidden: usize, n_envs: usize) -> Self {
+        Self {
+            hidden,
+            h: vec![0.0; n_envs * hidden],
+            c: vec![0.0; n_envs * hidden],
+            prev_act: vec![0.0; n_envs * sim::ACT_DIM],
+            first: vec![true; n_envs],
+        }
+    }
+
+    /// A one-step input for `rows = (env, obs, prev_act, first)` from each env's current state.
+    pub fn step_input(
+        &self,
+        rows: &[(usize, &[f32], &[f32], bool)],
+        normalizer: &ObsNormalizer,
+    ) -> anyhow::Result<PolicyInput> {
+        let (od, ad, hd, b) = (sim::OBS_DIM, sim::ACT_DIM, self.hidden, rows.len());
+        let mut obs: Vec<f32> = rows.iter().flat_map(|r| r.1.iter().copied()).collect();
+        normalizer.normalize_slice(&mut obs);
+        let act: Vec<f32> = rows.iter().flat_map(|r| r.2.iter().copied()).collect();
+        let first: Vec<f32> = rows.iter().map(|r| f32::from(u8::from(r.3))).collect();
+        let h: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| self.h[r.0 * hd..(r.0 + 1) * hd].iter().copied())
+            .collect();
+        let c: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| self.c[r.0 * hd..(r.0 + 1) * hd].iter().copied())
+            .collect();
+        let dev = Device::Cpu;
+        Ok(PolicyInput::Sequence {
+            obs: Tensor::from_vec(obs, (b, 1, od), &dev)?,
+            prev_act: Tensor::from_vec(act, (b, 1, ad), &dev)?,
+            first: Tensor::from_vec(first, (b, 1), &dev)?,
+            h0: Tensor::from_vec(h, (b, hd), &dev)?,
+            c0: Tensor::from_vec(c, (b, hd), &dev)?,
+        })
+    }
+
+    /// The input of every env's current step.
+    pub fn input(&self, obs: &[f32], normalizer: &ObsNormalizer) -> anyhow::Result<PolicyInput> {
+        let (od, ad) = (sim::OBS_DIM, sim::ACT_DIM);
+        let rows: Vec<_> = (0..self.first.len())
+            .map(|e| {
+                (
+                    e,
+                    &obs[e * od..(e + 1) * od],
+                    &self.prev_act[e * ad..(e + 1) * ad],
+                    self.first[e],
+                )
+            })
+            .collect();
+        self.step_input(&rows, normalizer)
+    }
+
+    /// Takes the state the model produced for all envs.
+    pub fn set_state(&mut self, state: Option<(Vec<f32>, Vec<f32>)>) {
+        if let Some((h, c)) = state {
+            self.h = h;
+            self.c = c;
+        }
+    }
+
+    /// Records what happened at a step (as `HistoryTracker::after_step`).
+    pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
+        let ad = sim::ACT_DIM;
+        for (env, &done) in ended.iter().enumerate() {
+            let dst = &mut self.prev_act[env * ad..(env + 1) * ad];
+            if done {
+                dst.iter_mut().for_each(|a| *a = 0.0);
+            } else {
+                dst.copy_from_slice(&actions[env * ad..(env + 1) * ad]);
+            }
+            self.first[env] = done;
+        }
+    }
 }
 
 /// A checkpoint acting with its mean action on a batch of envs (rollouts, renders, eval).
@@ -74,6 +176,7 @@ pub struct CheckpointDriver {
     model: ActorCritic,
     normalizer: ObsNormalizer,
     tracker: Option<HistoryTracker>,
+    recurrent: Option<RecurrentTracker>,
     streams: Vec<TokenStream>,
 }
 
@@ -92,16 +195,26 @@ impl CheckpointDriver {
             .policy
             .uses_history()
             .then(|| HistoryTracker::new(meta.policy.history_len, n_envs));
+        let recurrent = meta
+            .policy
+            .is_recurrent()
+            .then(|| RecurrentTracker::new(meta.policy.d_model, n_envs));
         Ok(Self {
             model,
             normalizer: meta.normalizer,
             tracker,
+            recurrent,
             streams: vec![TokenStream::default(); n_envs],
         })
     }
 
     /// Mean actions for raw observations of every env.
     pub fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
+        if let Some(r) = &mut self.recurrent {
+            let acted = act(&self.model, &r.input(obs, &self.normalizer)?, None)?;
+            r.set_state(acted.state);
+            return Ok(acted.actions);
+        }
         let input = match &self.tracker {
             Some(h) => {
                 let input = h.push_and_window(&mut self.streams, obs, &self.normalizer)?;
@@ -120,6 +233,9 @@ impl CheckpointDriver {
     pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
         if let Some(h) = &mut self.tracker {
             h.after_step(actions, ended);
+        }
+        if let Some(r) = &mut self.recurrent {
+            r.after_step(actions, ended);
         }
     }
 }
@@ -298,6 +414,59 @@ mod tests {
                 .iter()
                 .map(|s| s.tail(cfg.history_len - 1, 48, 12))
                 .collect();
+        }
+        Ok(())
+    }
+
+    /// The LSTM: the update re-runs the recurrence over the chunk from the stored initial state,
+    /// zeroing it at episode starts, and recovers exactly the act-time log-probs (and, unlike the
+    /// studied code, feeds a_{t-1}, never the action being scored).
+    #[test]
+    fn lstm_log_probs_are_aligned_with_truncated_bptt_from_the_stored_state() -> anyhow::Result<()> {
+        use learner::RecurrentStore;
+        let cfg = PolicyConfig {
+            kind: policy::ModelKind::Lstm,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 4, &Device::Cpu)?;
+        let normalizer = ObsNormalizer::new(48);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let (t, n) = (6, 8);
+        let mut tracker = RecurrentTracker::new(cfg.d_model, n);
+        for chunk in 0..2 {
+            let mut storage = RolloutStorage::new(t, n, 48, 12);
+            let mut store = RecurrentStore {
+                hidden: cfg.d_model,
+                h0: tracker.h.clone(),
+                c0: tracker.c.clone(),
+                prev_act: vec![],
+                first: vec![],
+            };
+            for step in 0..t {
+                let obs: Vec<f32> = (0..n * 48).map(|_| rng.random_range(-3.0..3.0)).collect();
+                store.prev_act.extend_from_slice(&tracker.prev_act);
+                store.first.extend_from_slice(&tracker.first);
+                let mut acted = act(&model, &tracker.input(&obs, &normalizer)?, Some(&mut rng))?;
+                tracker.set_state(acted.state.take());
+                storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
+                let ended: Vec<bool> = (0..n).map(|e| (e + step + chunk) % 3 == 0).collect();
+                for (e, &d) in ended.iter().enumerate() {
+                    storage.set_outcome(e, 0.0, d, false, 0.0);
+                }
+                tracker.after_step(&acted.actions, &ended);
+            }
+            storage.recurrent = Some(store);
+            let log_std: Vec<f32> = model.log_std().to_vec1()?;
+            let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
+            let out = model.forward_input(&batch.input)?;
+            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
+            let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+            let worst = recomputed
+                .iter()
+                .zip(&recorded)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 1e-4, "chunk {chunk}: largest log-prob mismatch {worst}");
         }
         Ok(())
     }

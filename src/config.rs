@@ -75,6 +75,7 @@ const PRESETS: &[(&str, &str, &str)] = &[
     ("tasks", "randomized", include_str!("../presets/tasks/randomized.toml")),
     ("tasks", "terrain", include_str!("../presets/tasks/terrain.toml")),
     ("models", "mlp", include_str!("../presets/models/mlp.toml")),
+    ("models", "lstm", include_str!("../presets/models/lstm.toml")),
     (
         "models",
         "transformer",
@@ -112,7 +113,7 @@ pub struct ConfigArgs {
     #[arg(long, default_value = "isaaclab", value_parser = ["isaaclab", "unitree"])]
     pub rewards: String,
     /// Model preset (encoder or ablation).
-    #[arg(long, default_value = "mlp", value_parser = ["mlp", "transformer", "dynamite", "no_aux", "no_latent", "single_latent", "aux_only", "depth_1", "depth_4", "seq_len_4", "seq_len_16"])]
+    #[arg(long, default_value = "mlp", value_parser = ["mlp", "lstm", "transformer", "dynamite", "no_aux", "no_latent", "single_latent", "aux_only", "depth_1", "depth_4", "seq_len_4", "seq_len_16"])]
     pub model: String,
     /// A TOML file applied after the presets.
     #[arg(long)]

@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::Device;
 use learner::history::TokenStream;
-use learner::{Adam, AdamParams, HistoryStore, RolloutStorage, gradient_flow, ppo_update};
+use learner::{Adam, AdamParams, HistoryStore, RecurrentStore, RolloutStorage, gradient_flow, ppo_update};
 use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, save_model};
 use policy::{ActorCritic, ObsNormalizer};
 use rand::SeedableRng;
@@ -17,7 +17,7 @@ use serde_json::json;
 use sim::obs::OBS_LAYOUT;
 use sim::{EpisodeSummary, VecEnv};
 
-use crate::agent::{HistoryTracker, act, obs_input, values};
+use crate::agent::{HistoryTracker, RecurrentTracker, act, obs_input, values};
 use crate::config::{ConfigArgs, RunConfig};
 
 /// Arguments of `dynamite train`.
@@ -87,12 +87,23 @@ fn timeout_values(
     model: &ActorCritic,
     normalizer: &ObsNormalizer,
     tracker: Option<&HistoryTracker>,
+    recurrent: Option<&RecurrentTracker>,
     storage: &RolloutStorage,
     timeouts: &[(usize, Vec<f32>)],
     actions: &[f32],
 ) -> anyhow::Result<Vec<f32>> {
     if timeouts.is_empty() {
         return Ok(Vec::new());
+    }
+    if let Some(r) = recurrent {
+        // One more step from the state after this step, with the final observation and the
+        // episode's last action.
+        let ad = sim::ACT_DIM;
+        let rows: Vec<_> = timeouts
+            .iter()
+            .map(|(e, o)| (*e, o.as_slice(), &actions[e * ad..(e + 1) * ad], false))
+            .collect();
+        return values(model, &r.step_input(&rows, normalizer)?);
     }
     match (tracker, &storage.history) {
         (Some(h), Some(store)) => {
@@ -147,6 +158,10 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
         .uses_history()
         .then(|| HistoryTracker::new(cfg.model.history_len, n_envs));
     let mut prefixes: Vec<TokenStream> = vec![TokenStream::default(); n_envs];
+    let mut recurrent = cfg
+        .model
+        .is_recurrent()
+        .then(|| RecurrentTracker::new(cfg.model.d_model, n_envs));
     for iteration in 1..=cfg.train.iterations {
         let frozen = normalizer.clone();
         let t_iter = Instant::now();
@@ -155,17 +170,34 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
         if let Some(h) = &tracker {
             storage.history = Some(HistoryStore::new(h.l, std::mem::take(&mut prefixes)));
         }
+        if let Some(r) = &recurrent {
+            storage.recurrent = Some(RecurrentStore {
+                hidden: r.hidden,
+                h0: r.h.clone(),
+                c0: r.c.clone(),
+                prev_act: Vec::new(),
+                first: Vec::new(),
+            });
+        }
         let want_targets = model.config().kind == policy::ModelKind::Dynamite;
         let mut targets = Vec::new();
         let mut target_mask = Vec::new();
         let mut agg = EpisodeAgg::default();
         for _ in 0..horizon {
             let t0 = Instant::now();
-            let input = match (&tracker, &mut storage.history) {
-                (Some(h), Some(store)) => h.push_and_window(&mut store.streams, &obs, &frozen)?,
+            let input = match (&tracker, &mut storage.history, &recurrent, &mut storage.recurrent) {
+                (Some(h), Some(store), _, _) => h.push_and_window(&mut store.streams, &obs, &frozen)?,
+                (_, _, Some(r), Some(store)) => {
+                    store.prev_act.extend_from_slice(&r.prev_act);
+                    store.first.extend_from_slice(&r.first);
+                    r.input(&obs, &frozen)?
+                }
                 _ => obs_input(&obs, &frozen)?,
             };
-            let acted = act(&model, &input, Some(&mut rng))?;
+            let mut acted = act(&model, &input, Some(&mut rng))?;
+            if let Some(r) = &mut recurrent {
+                r.set_state(acted.state.take());
+            }
             t_inf += t0.elapsed().as_secs_f64();
             if want_targets {
                 let (t, m) = venv.normalized_factor_targets();
@@ -183,7 +215,15 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
                 .filter(|(i, _)| step.truncated[*i] && !step.terminated[*i])
                 .map(|(i, o)| (*i, o.to_vec()))
                 .collect();
-            let final_values = timeout_values(&model, &frozen, tracker.as_ref(), &storage, &timeouts, &acted.actions)?;
+            let final_values = timeout_values(
+                &model,
+                &frozen,
+                tracker.as_ref(),
+                recurrent.as_ref(),
+                &storage,
+                &timeouts,
+                &acted.actions,
+            )?;
             t_inf += t0.elapsed().as_secs_f64();
             for i in 0..n_envs {
                 let tv = timeouts
@@ -193,9 +233,12 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
                     .unwrap_or(0.0);
                 storage.set_outcome(i, step.rewards[i], step.terminated[i], step.truncated[i], tv);
             }
+            let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
             if let Some(h) = &mut tracker {
-                let ended: Vec<bool> = (0..n_envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
                 h.after_step(&acted.actions, &ended);
+            }
+            if let Some(r) = &mut recurrent {
+                r.after_step(&acted.actions, &ended);
             }
             for (_, ep) in &step.episodes {
                 agg.add(ep);
@@ -208,6 +251,10 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
         env_steps += (horizon * n_envs) as u64;
         let t0 = Instant::now();
         let last_values = match (&tracker, &storage.history) {
+            _ if recurrent.is_some() => {
+                let r = recurrent.as_ref().expect("checked just above");
+                values(&model, &r.input(&obs, &frozen)?)?
+            }
             (Some(h), Some(store)) => {
                 let (od, ad) = (sim::OBS_DIM, sim::ACT_DIM);
                 let next: Vec<_> = (0..n_envs)

@@ -12,4 +12,4 @@ pub mod storage;
 
 pub use adam::{Adam, AdamParams};
 pub use ppo::{GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update};
-pub use storage::{HistoryStore, RolloutStorage, history_input};
+pub use storage::{HistoryStore, RecurrentStore, RolloutStorage, history_input};

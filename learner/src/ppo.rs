@@ -249,16 +249,24 @@ pub fn ppo_update(
     rng: &mut impl rand::Rng,
 ) -> Result<UpdateStats> {
     let n = batch.old_log_prob.dim(0)?;
-    let mb_size = n / cfg.minibatches;
     let mut stats = UpdateStats::default();
     let mut count = 0.0f32;
     let device = Device::Cpu;
+    // Recurrent batches are split by env (whole sequences); the others by sample.
+    let n_seq = match &batch.input {
+        PolicyInput::Sequence { obs, .. } => Some(obs.dim(0)?),
+        _ => None,
+    };
     for _ in 0..cfg.epochs {
-        let mut perm: Vec<u32> = (0..n as u32).collect();
+        let units = n_seq.unwrap_or(n);
+        let mut perm: Vec<u32> = (0..units as u32).collect();
         perm.shuffle(rng);
-        for chunk in perm.chunks_exact(mb_size) {
-            let idx = Tensor::from_slice(chunk, chunk.len(), &device)?;
-            let mb = select(batch, &idx)?;
+        let unit_mb = units / cfg.minibatches;
+        for chunk in perm.chunks_exact(unit_mb.max(1)) {
+            let mb = match n_seq {
+                Some(n_env) => select_sequences(batch, chunk, n / n_env, n_env)?,
+                None => select(batch, &Tensor::from_slice(chunk, chunk.len(), &device)?)?,
+            };
             let terms = ppo_loss(model, &mb, cfg)?;
             lr = adapt_lr(lr, terms.kl as f64, cfg);
             let grads = terms.total.backward()?;
@@ -297,6 +305,42 @@ pub fn ppo_update(
     Ok(stats)
 }
 
+/// The sequences `envs` of a recurrent batch with `t_len` steps of `n_env` envs: inputs are
+/// env-major, every other tensor is time-major (row `t * n_env + env`), and so are the outputs of
+/// the selected sequences (row `t * envs.len() + j`).
+fn select_sequences(b: &PpoBatch, envs: &[u32], t_len: usize, n_env: usize) -> Result<PpoBatch> {
+    let device = Device::Cpu;
+    let rows: Vec<u32> = (0..t_len)
+        .flat_map(|t| envs.iter().map(move |&e| (t * n_env) as u32 + e))
+        .collect();
+    let row_idx = Tensor::from_slice(&rows, rows.len(), &device)?;
+    let env_idx = Tensor::from_slice(envs, envs.len(), &device)?;
+    let mut mb = select(
+        &PpoBatch {
+            input: PolicyInput::Obs(b.old_log_prob.clone()),
+            ..b.clone()
+        },
+        &row_idx,
+    )?;
+    mb.input = match &b.input {
+        PolicyInput::Sequence {
+            obs,
+            prev_act,
+            first,
+            h0,
+            c0,
+        } => PolicyInput::Sequence {
+            obs: obs.index_select(&env_idx, 0)?,
+            prev_act: prev_act.index_select(&env_idx, 0)?,
+            first: first.index_select(&env_idx, 0)?,
+            h0: h0.index_select(&env_idx, 0)?,
+            c0: c0.index_select(&env_idx, 0)?,
+        },
+        other => other.clone(),
+    };
+    Ok(mb)
+}
+
 /// The rows `idx` of a batch.
 pub fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
     let input = match &b.input {
@@ -306,6 +350,11 @@ pub fn select(b: &PpoBatch, idx: &Tensor) -> Result<PpoBatch> {
             prev_act: prev_act.index_select(idx, 0)?,
             mask: mask.index_select(idx, 0)?,
         },
+        PolicyInput::Sequence { .. } => {
+            return Err(candle_core::Error::Msg(
+                "recurrent batches are selected by sequence".into(),
+            ));
+        }
     };
     Ok(PpoBatch {
         input,

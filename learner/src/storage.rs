@@ -39,7 +39,25 @@ pub struct RolloutStorage {
     pub history: Option<HistoryStore>,
     /// Normalized factor targets per sample (`t * n + env` rows) and their mask.
     pub targets: Option<(Vec<f32>, Vec<f32>)>,
+    /// Recurrent models: the state at the chunk start and the per-step inputs besides `obs`.
+    pub recurrent: Option<RecurrentStore>,
     len: usize,
+}
+
+/// What a recurrent update needs to re-run the LSTM over the chunk (truncated BPTT from the
+/// stored initial state).
+#[derive(Debug, Clone)]
+pub struct RecurrentStore {
+    /// Hidden size.
+    pub hidden: usize,
+    /// Hidden state at the chunk start, `n * hidden`.
+    pub h0: Vec<f32>,
+    /// Cell state at the chunk start, `n * hidden`.
+    pub c0: Vec<f32>,
+    /// a_{t-1} per step and env (time-major), `t * n * act`.
+    pub prev_act: Vec<f32>,
+    /// Episode-start flag per step and env (time-major).
+    pub first: Vec<bool>,
 }
 
 /// The token streams of a history model's rollout.
@@ -85,6 +103,7 @@ impl RolloutStorage {
             timeout_values: vec![0.0; s],
             history: None,
             targets: None,
+            recurrent: None,
             len: 0,
         }
     }
@@ -191,6 +210,9 @@ impl RolloutStorage {
     /// window of each (step, env) rebuilt from the env's stream exactly as at act time.
     fn inputs(&self, normalizer: &ObsNormalizer) -> Result<PolicyInput> {
         let (s, dev) = (self.t * self.n, Device::Cpu);
+        if let Some(r) = &self.recurrent {
+            return self.sequence_input(r, normalizer);
+        }
         let Some(h) = &self.history else {
             let mut obs = self.obs.clone();
             normalizer.normalize_slice(&mut obs);
@@ -211,6 +233,33 @@ impl RolloutStorage {
             }
         }
         history_input(obs, act, mask, s, h.l, (self.obs_dim, self.act_dim), normalizer)
+    }
+}
+
+impl RolloutStorage {
+    /// The chunk as `n` sequences of `t` steps (env-major inputs; outputs come out time-major,
+    /// matching the storage order).
+    fn sequence_input(&self, r: &RecurrentStore, normalizer: &ObsNormalizer) -> Result<PolicyInput> {
+        let (t_len, n, od, ad) = (self.t, self.n, self.obs_dim, self.act_dim);
+        let mut obs_tm = self.obs.clone();
+        normalizer.normalize_slice(&mut obs_tm);
+        let (mut obs, mut act, mut first) = (Vec::new(), Vec::new(), Vec::new());
+        for env in 0..n {
+            for t in 0..t_len {
+                let i = t * n + env;
+                obs.extend_from_slice(&obs_tm[i * od..(i + 1) * od]);
+                act.extend_from_slice(&r.prev_act[i * ad..(i + 1) * ad]);
+                first.push(f32::from(u8::from(r.first[i])));
+            }
+        }
+        let dev = Device::Cpu;
+        Ok(PolicyInput::Sequence {
+            obs: Tensor::from_vec(obs, (n, t_len, od), &dev)?,
+            prev_act: Tensor::from_vec(act, (n, t_len, ad), &dev)?,
+            first: Tensor::from_vec(first, (n, t_len), &dev)?,
+            h0: Tensor::from_vec(r.h0.clone(), (n, r.hidden), &dev)?,
+            c0: Tensor::from_vec(r.c0.clone(), (n, r.hidden), &dev)?,
+        })
     }
 }
 

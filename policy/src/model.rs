@@ -18,6 +18,8 @@ pub enum ModelKind {
     Transformer,
     /// The Transformer trunk with a tanh latent split into factor subspaces.
     Dynamite,
+    /// An LSTM over (o_t, a_{t-1}) inputs, carrying its state across steps of an episode.
+    Lstm,
 }
 
 /// How the DynaMITE latent is organized.
@@ -92,9 +94,14 @@ impl Default for PolicyConfig {
 }
 
 impl PolicyConfig {
-    /// Whether the model reads a history window rather than the current observation.
+    /// Whether the model reads a history window (Transformer, DynaMITE).
     pub fn uses_history(&self) -> bool {
-        self.kind != ModelKind::Mlp
+        matches!(self.kind, ModelKind::Transformer | ModelKind::Dynamite)
+    }
+
+    /// Whether the model is recurrent (LSTM).
+    pub fn is_recurrent(&self) -> bool {
+        self.kind == ModelKind::Lstm
     }
 
     /// Total number of auxiliary targets.
@@ -118,6 +125,22 @@ pub enum PolicyInput {
         /// Validity mask (1 valid, 0 padding or another episode).
         mask: Tensor,
     },
+    /// Recurrent input: `T` steps of `B` sequences, normalized observations `[B, T, obs]`,
+    /// previous actions `[B, T, act]`, episode-start flags `[B, T]` (the state is zeroed before a
+    /// flagged step) and the state at the first step, `h0`, `c0` `[B, hidden]`. Outputs are
+    /// time-major: row `t * B + b`.
+    Sequence {
+        /// Observations.
+        obs: Tensor,
+        /// Previous actions.
+        prev_act: Tensor,
+        /// Episode-start flags.
+        first: Tensor,
+        /// Initial hidden state.
+        h0: Tensor,
+        /// Initial cell state.
+        c0: Tensor,
+    },
 }
 
 /// What a forward pass produces for a batch.
@@ -131,6 +154,8 @@ pub struct PolicyOutput {
     pub features: Option<Tensor>,
     /// Predicted normalized factor targets `[B, n_targets]` (DynaMITE).
     pub aux: Option<Tensor>,
+    /// The recurrent state after the last step, `(h, c)` `[B, hidden]` (LSTM).
+    pub state: Option<(Tensor, Tensor)>,
 }
 
 /// The latent heads and their auxiliary decoders.
@@ -141,6 +166,12 @@ struct Latent {
 
 enum Body {
     Mlp {
+        actor: MlpStack,
+        critic: MlpStack,
+    },
+    Lstm {
+        embed: candle_nn::Linear,
+        lstm: candle_nn::LSTM,
         actor: MlpStack,
         critic: MlpStack,
     },
@@ -201,6 +232,22 @@ impl ActorCritic {
                     format!("actor.{}.weight", cfg.hidden.len()),
                 )
             }
+            ModelKind::Lstm => {
+                let h = cfg.d_model;
+                let embed = candle_nn::linear(cfg.obs_dim + cfg.act_dim, h, vb.pp("embed"))?;
+                let lstm = candle_nn::lstm(h, h, candle_nn::LSTMConfig::default(), vb.pp("lstm"))?;
+                let actor = MlpStack::new(h, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
+                let critic = MlpStack::new(h, &[cfg.head_hidden], 1, vb.pp("critic"))?;
+                (
+                    Body::Lstm {
+                        embed,
+                        lstm,
+                        actor,
+                        critic,
+                    },
+                    "actor.1.weight".to_string(),
+                )
+            }
             ModelKind::Transformer | ModelKind::Dynamite => {
                 let dims = EncoderDims {
                     obs_dim: cfg.obs_dim,
@@ -237,7 +284,7 @@ impl ActorCritic {
         };
         let log_std_init = candle_nn::Init::Const(cfg.init_log_std as f64);
         vb.get_with_hints(cfg.act_dim, "log_std", log_std_init)?;
-        seeded_init(&varmap, seed, device)?;
+        seeded_init(&varmap, seed, cfg.d_model, device)?;
         // Small initial action means: the policy starts close to the default pose.
         let out = var_named(&varmap, &actor_out)?;
         out.set(&(out.as_tensor() * cfg.output_gain as f64)?)?;
@@ -278,7 +325,46 @@ impl ActorCritic {
                 value: critic.forward(obs)?.squeeze(1)?,
                 features: None,
                 aux: None,
+                state: None,
             }),
+            (
+                Body::Lstm {
+                    embed,
+                    lstm,
+                    actor,
+                    critic,
+                },
+                PolicyInput::Sequence {
+                    obs,
+                    prev_act,
+                    first,
+                    h0,
+                    c0,
+                },
+            ) => {
+                use candle_nn::RNN;
+                let (_, t_len, _) = obs.dims3()?;
+                let x = embed.forward(&Tensor::cat(&[obs, prev_act], D::Minus1)?)?.elu(1.0)?;
+                let (mut h, mut c) = (h0.clone(), c0.clone());
+                let mut hs = Vec::with_capacity(t_len);
+                for t in 0..t_len {
+                    // Zero the state where an episode starts at step t.
+                    let keep = (1.0 - first.narrow(1, t, 1)?)?;
+                    let state = candle_nn::rnn::LSTMState::new(h.broadcast_mul(&keep)?, c.broadcast_mul(&keep)?);
+                    let next = lstm.step(&x.narrow(1, t, 1)?.squeeze(1)?, &state)?;
+                    h = next.h().clone();
+                    c = next.c().clone();
+                    hs.push(h.clone());
+                }
+                let features = Tensor::cat(&hs, 0)?;
+                Ok(PolicyOutput {
+                    mean: actor.forward(&features)?,
+                    value: critic.forward(&features)?.squeeze(1)?,
+                    features: Some(features),
+                    aux: None,
+                    state: Some((h, c)),
+                })
+            }
             (
                 Body::History {
                     encoder,
@@ -316,6 +402,7 @@ impl ActorCritic {
                     value: critic.forward(&head_in)?.squeeze(1)?,
                     features: Some(features),
                     aux,
+                    state: None,
                 })
             }
             _ => Err(candle_core::Error::Msg(format!(
@@ -353,7 +440,8 @@ fn var_named(varmap: &VarMap, name: &str) -> Result<Var> {
 
 /// PyTorch's default `Linear` initialization, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and
 /// biases, drawn in name order from a seeded stream (candle's CPU generator cannot be seeded).
-fn seeded_init(varmap: &VarMap, seed: u64, device: &Device) -> Result<()> {
+/// LSTM weights follow PyTorch's U(-1/sqrt(hidden), 1/sqrt(hidden)).
+fn seeded_init(varmap: &VarMap, seed: u64, lstm_hidden: usize, device: &Device) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let vars = find_var(varmap, "");
@@ -367,7 +455,9 @@ fn seeded_init(varmap: &VarMap, seed: u64, device: &Device) -> Result<()> {
         if name == "log_std" {
             continue;
         }
-        let fan_in = if name.ends_with(".weight") {
+        let fan_in = if name.starts_with("lstm.") {
+            lstm_hidden
+        } else if name.ends_with(".weight") {
             var.dims()[var.dims().len() - 1]
         } else {
             fan_in_of(name).unwrap_or(1)
@@ -443,7 +533,18 @@ mod tests {
         for cfg in configs {
             let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
             let act = batch(8, 12, 2);
-            let loss = if cfg.uses_history() {
+            let loss = if cfg.is_recurrent() {
+                let (b, t) = (4, 2);
+                let first = Tensor::from_vec(vec![1.0f32, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0], (b, t), &Device::Cpu)?;
+                let input = PolicyInput::Sequence {
+                    obs: batch(b * t, 48, 5).reshape((b, t, 48))?,
+                    prev_act: batch(b * t, 12, 6).reshape((b, t, 12))?,
+                    first,
+                    h0: batch(b, 128, 7),
+                    c0: batch(b, 128, 8),
+                };
+                history_loss(&model, &input, &act)?
+            } else if cfg.uses_history() {
                 history_loss(&model, &history_input(8, cfg.history_len, 5)?, &act)?
             } else {
                 scalar_loss(&model, &batch(8, 48, 1), &act)?
@@ -496,6 +597,7 @@ mod tests {
         let grads = scalar_loss(&model, &obs, &act)?.backward()?;
         for (name, var) in model.named_vars() {
             let g = grads.get(&var).unwrap_or_else(|| panic!("`{name}` got no gradient"));
+            assert!(g.dims() == var.dims());
             let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
             assert!(norm > 0.0, "`{name}` has a zero gradient");
         }
