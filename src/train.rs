@@ -28,6 +28,82 @@ pub struct TrainArgs {
     /// Run name (directory `runs/<name>`).
     #[arg(long, default_value = "train")]
     run: String,
+    /// Continue the run from its latest checkpoint (weights, normalizer, optimizer moments, learning
+    /// rate, iteration, env steps and RNG stream). The envs restart from fresh resets. The resolved
+    /// configuration must equal the run's `config.toml`.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// The training-state sidecar written next to every model file.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct TrainState {
+    iteration: u64,
+    env_steps: u64,
+    learning_rate: f64,
+    adam_step: u64,
+    rng: ChaCha8Rng,
+}
+
+/// What a resumed run starts from.
+struct Resume {
+    model: ActorCritic,
+    normalizer: ObsNormalizer,
+    adam_tensors: std::collections::HashMap<String, candle_core::Tensor>,
+    state: TrainState,
+}
+
+fn train_state_paths(stem: &Path) -> (PathBuf, PathBuf) {
+    (
+        stem.with_extension("train.safetensors"),
+        stem.with_extension("train.json"),
+    )
+}
+
+fn save_train_state(stem: &Path, adam: &Adam, state: &TrainState) -> anyhow::Result<()> {
+    let (tensors, json) = train_state_paths(stem);
+    let tmp = tensors.with_extension("tmp");
+    candle_core::safetensors::save(&adam.state_tensors().into_iter().collect(), &tmp)?;
+    std::fs::rename(&tmp, &tensors)?;
+    let tmp = json.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec(state)?)?;
+    std::fs::rename(&tmp, &json)?;
+    Ok(())
+}
+
+/// The newest checkpoint of `dir` whose model and training state are both complete.
+fn load_latest(dir: &Path, sim_id: &str) -> anyhow::Result<Resume> {
+    let ckpt = dir.join("ckpt");
+    let mut stems: Vec<PathBuf> = std::fs::read_dir(&ckpt)
+        .with_context(|| format!("reading {}", ckpt.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with(".train.json"))
+        .map(|p| PathBuf::from(p.to_string_lossy().trim_end_matches(".train.json").to_string()))
+        .collect();
+    stems.sort();
+    let stem = stems
+        .pop()
+        .with_context(|| format!("no complete checkpoint in {}", ckpt.display()))?;
+    let (model, meta) = policy::checkpoint::load_model(&stem, &obs_layout(), Some(sim_id), &Device::Cpu)?;
+    let (tensors, json) = train_state_paths(&stem);
+    let state: TrainState =
+        serde_json::from_slice(&std::fs::read(&json)?).with_context(|| format!("{}", json.display()))?;
+    if state.iteration != meta.policy_version {
+        anyhow::bail!(
+            "{}: training state is for iteration {}, weights for {}",
+            stem.display(),
+            state.iteration,
+            meta.policy_version
+        );
+    }
+    let adam_tensors = candle_core::safetensors::load(&tensors, &Device::Cpu)?;
+    Ok(Resume {
+        model,
+        normalizer: meta.normalizer,
+        adam_tensors,
+        state,
+    })
 }
 
 /// The observation layout names, as stored in checkpoints.
@@ -126,33 +202,84 @@ fn timeout_values(
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
     let dir = PathBuf::from("runs").join(&args.run);
-    std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
-    std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
-    train(&cfg, &dir, &sim_identity(&args.config))
+    let sim_id = sim_identity(&args.config);
+    let resume = if args.resume {
+        let saved = std::fs::read_to_string(dir.join("config.toml")).context("reading the run's config.toml")?;
+        // A resumed run may be given more iterations or minutes; everything else must match.
+        let mut budget_free = cfg.clone();
+        let saved_cfg: toml::Table = saved.parse().context("parsing the run's config.toml")?;
+        if let Some(train) = saved_cfg.get("train").and_then(|t| t.as_table()) {
+            budget_free.train.iterations = train.get("iterations").and_then(|v| v.as_integer()).unwrap_or(0) as u64;
+            budget_free.train.minutes = train.get("minutes").and_then(|v| v.as_float()).unwrap_or(0.0);
+        }
+        if saved != budget_free.to_toml()? {
+            anyhow::bail!(
+                "the resolved configuration differs from {}/config.toml; pass the run's flags",
+                dir.display()
+            );
+        }
+        Some(load_latest(&dir, &sim_id)?)
+    } else {
+        std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
+        None
+    };
+    train(&cfg, &dir, &sim_id, resume)
 }
 
-fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
+fn train(cfg: &RunConfig, dir: &Path, sim_id: &str, resume: Option<Resume>) -> anyhow::Result<()> {
     let (ppo, n_envs, horizon) = (&cfg.ppo, cfg.ppo.n_envs, cfg.ppo.rollout_len);
     let seed = cfg.train.seed;
     let mut venv = VecEnv::new(cfg.sim.clone(), n_envs, seed, 0, cfg.train.sim_threads)?;
     let device = Device::Cpu;
-    let model = ActorCritic::new(&cfg.model, seed, &device)?;
-    let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
-    let mut normalizer = ObsNormalizer::new(sim::OBS_DIM);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_EED0_FAC7);
-    let mut lr = ppo.learning_rate;
+    let (model, mut normalizer, mut rng, mut lr, first_iteration, mut env_steps, mut adam) = match resume {
+        None => {
+            let model = ActorCritic::new(&cfg.model, seed, &device)?;
+            let adam = Adam::new(model.named_vars(), AdamParams::default())?;
+            let rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_EED0_FAC7);
+            (
+                model,
+                ObsNormalizer::new(sim::OBS_DIM),
+                rng,
+                ppo.learning_rate,
+                1,
+                0,
+                adam,
+            )
+        }
+        Some(r) => {
+            let mut adam = Adam::new(r.model.named_vars(), AdamParams::default())?;
+            adam.load_state(&r.adam_tensors, r.state.adam_step)?;
+            let s = r.state;
+            (
+                r.model,
+                r.normalizer,
+                s.rng,
+                s.learning_rate,
+                s.iteration + 1,
+                s.env_steps,
+                adam,
+            )
+        }
+    };
     // The normalizer starts as the identity and learns from each iteration's raw observations
     // after that iteration: stats from the reset states alone (zero joint velocities) would
     // blow up the inputs of the first rollout.
     let mut obs = venv.observations();
-    let mut metrics = std::io::BufWriter::new(std::fs::File::create(dir.join("metrics.jsonl"))?);
+    // A resumed run appends to the metrics of the iterations before it.
+    let metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(first_iteration > 1)
+        .write(true)
+        .truncate(first_iteration == 1)
+        .open(dir.join("metrics.jsonl"))?;
+    let mut metrics = std::io::BufWriter::new(metrics_file);
     let bar = indicatif::ProgressBar::new(cfg.train.iterations);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let start = Instant::now();
-    let mut env_steps: u64 = 0;
     let mut tracker = cfg
         .model
         .uses_history()
@@ -162,7 +289,8 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
         .model
         .is_recurrent()
         .then(|| RecurrentTracker::new(cfg.model.d_model, n_envs));
-    for iteration in 1..=cfg.train.iterations {
+    bar.set_position(first_iteration - 1);
+    for iteration in first_iteration..=cfg.train.iterations {
         let frozen = normalizer.clone();
         let t_iter = Instant::now();
         let (mut t_sim, mut t_inf) = (0.0f64, 0.0f64);
@@ -323,7 +451,16 @@ fn train(cfg: &RunConfig, dir: &Path, sim_id: &str) -> anyhow::Result<()> {
                 obs_layout: obs_layout(),
                 sim_preset: sim_id.to_string(),
             };
-            save_model(&dir.join("ckpt").join(format!("v{iteration:06}")), &model, &meta)?;
+            let stem = dir.join("ckpt").join(format!("v{iteration:06}"));
+            save_model(&stem, &model, &meta)?;
+            let state = TrainState {
+                iteration,
+                env_steps,
+                learning_rate: lr,
+                adam_step: adam.step,
+                rng: rng.clone(),
+            };
+            save_train_state(&stem, &adam, &state)?;
         }
         if out_of_time {
             break;

@@ -1,0 +1,132 @@
+//! The `dynamite` binary end to end: bad configuration is refused with the field named, a short
+//! training run writes its run directory, and `--resume` continues it from the last checkpoint.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn dynamite(dir: &std::path::Path, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dynamite"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dynamite-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+#[test]
+fn a_bad_override_is_refused_with_the_field_and_allowed_values() {
+    let dir = scratch("badcfg");
+    let out = dynamite(
+        &dir,
+        &[
+            "sim",
+            "rollout",
+            "--steps",
+            "1",
+            "--set",
+            "task.randomization.friction=[2.0, 1.0]",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("task.randomization.friction") && err.contains("lo <= hi"),
+        "{err}"
+    );
+    let out = dynamite(&dir, &["train", "--set", "ppo.minibatchs=4"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("minibatches"));
+}
+
+#[test]
+fn training_writes_metrics_and_checkpoints_and_resume_continues_the_run() {
+    let dir = scratch("resume");
+    let common = [
+        "train",
+        "--run",
+        "t",
+        "--set",
+        "ppo.n_envs=16",
+        "--set",
+        "ppo.rollout_len=8",
+        "--set",
+        "train.checkpoint_every=1",
+    ];
+    let first = dynamite(&dir, &[&common[..], &["--set", "train.iterations=2"]].concat());
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let run = dir.join("runs/t");
+    assert!(run.join("config.toml").exists() && run.join("ckpt/v000002.safetensors").exists());
+    assert!(
+        run.join("ckpt/v000002.train.safetensors").exists(),
+        "training state is saved beside the weights"
+    );
+
+    let changed = dynamite(
+        &dir,
+        &[
+            &common[..],
+            &["--set", "train.iterations=3", "--set", "ppo.clip=0.3", "--resume"],
+        ]
+        .concat(),
+    );
+    assert!(
+        !changed.status.success(),
+        "a resume with a different configuration is refused"
+    );
+
+    let resumed = dynamite(
+        &dir,
+        &[&common[..], &["--set", "train.iterations=3", "--resume"]].concat(),
+    );
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json line"))
+        .collect();
+    let iterations: Vec<u64> = lines
+        .iter()
+        .map(|l| l["iteration"].as_u64().expect("iteration"))
+        .collect();
+    assert_eq!(iterations, [1, 2, 3]);
+    assert_eq!(
+        lines[2]["env_steps"].as_u64(),
+        Some(3 * 16 * 8),
+        "env steps continue across the resume"
+    );
+
+    let eval = dynamite(
+        &dir,
+        &[
+            "eval",
+            "--ckpt",
+            "runs/t/ckpt/v000003",
+            "--episodes",
+            "2",
+            "--envs",
+            "2",
+        ],
+    );
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&eval.stdout).expect("eval prints json");
+    assert_eq!(summary["episodes"].as_u64(), Some(2));
+    let wrong_task = dynamite(
+        &dir,
+        &[
+            "eval",
+            "--ckpt",
+            "runs/t/ckpt/v000003",
+            "--task",
+            "push",
+            "--episodes",
+            "1",
+        ],
+    );
+    assert!(!wrong_task.status.success(), "a checkpoint of another task is refused");
+}
