@@ -18,7 +18,7 @@ pub struct BenchPolicyArgs {
     #[arg(long, default_value_t = 5)]
     reps: usize,
     /// Models to time.
-    #[arg(long, value_delimiter = ',', default_value = "mlp,transformer,dynamite")]
+    #[arg(long, value_delimiter = ',', default_value = "mlp,lstm,transformer,dynamite")]
     models: Vec<String>,
 }
 
@@ -28,8 +28,19 @@ fn random(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor> {
     Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
 }
 
-fn input(cfg: &PolicyConfig, rows: usize, rng: &mut ChaCha8Rng) -> anyhow::Result<PolicyInput> {
-    Ok(if cfg.uses_history() {
+/// `rows` samples; a recurrent model gets them as sequences of `seq_len` steps (1 for acting;
+/// 24 for an update, i.e. 128 env sequences x 24 steps as in recurrent PPO).
+fn input(cfg: &PolicyConfig, rows: usize, seq_len: usize, rng: &mut ChaCha8Rng) -> anyhow::Result<PolicyInput> {
+    Ok(if cfg.is_recurrent() {
+        let b = rows / seq_len;
+        PolicyInput::Sequence {
+            obs: random(rng, &[b, seq_len, 48])?,
+            prev_act: random(rng, &[b, seq_len, 12])?,
+            first: Tensor::zeros((b, seq_len), candle_core::DType::F32, &Device::Cpu)?,
+            h0: random(rng, &[b, cfg.d_model])?,
+            c0: random(rng, &[b, cfg.d_model])?,
+        }
+    } else if cfg.uses_history() {
         let l = cfg.history_len;
         PolicyInput::History {
             obs: random(rng, &[rows, l, 48])?,
@@ -68,11 +79,11 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         };
         let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
         let n_params: usize = model.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
-        let infer_in = input(&cfg, 512, &mut rng)?;
+        let infer_in = input(&cfg, 512, 1, &mut rng)?;
         let infer = median_ms(|| act(&model, &infer_in, Some(&mut rng.clone())).map(|_| ()), args.reps)?;
         let s = 3072;
         let batch = PpoBatch {
-            input: input(&cfg, s, &mut rng)?,
+            input: input(&cfg, s, 24, &mut rng)?,
             actions: random(&mut rng, &[s, 12])?,
             old_log_prob: (random(&mut rng, &[s])? - 15.0)?,
             old_values: random(&mut rng, &[s])?,
