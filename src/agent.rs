@@ -76,6 +76,21 @@ pub fn act(
     })
 }
 
+/// After a step, each env's action becomes its a_{t-1} unless its episode ended, in which case
+/// a_{t-1} is zero and the next token or step is the first of an episode.
+fn record_step(prev_act: &mut [f32], first: &mut [bool], actions: &[f32], ended: &[bool]) {
+    let ad = sim::ACT_DIM;
+    for (env, &done) in ended.iter().enumerate() {
+        let dst = &mut prev_act[env * ad..(env + 1) * ad];
+        if done {
+            dst.iter_mut().for_each(|a| *a = 0.0);
+        } else {
+            dst.copy_from_slice(&actions[env * ad..(env + 1) * ad]);
+        }
+        first[env] = done;
+    }
+}
+
 /// Per-env recurrent state for the LSTM: (h, c), the previous action and the episode-start flag.
 #[derive(Debug, Clone)]
 pub struct RecurrentTracker {
@@ -158,16 +173,7 @@ impl RecurrentTracker {
 
     /// Records what happened at a step (as `HistoryTracker::after_step`).
     pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
-        let ad = sim::ACT_DIM;
-        for (env, &done) in ended.iter().enumerate() {
-            let dst = &mut self.prev_act[env * ad..(env + 1) * ad];
-            if done {
-                dst.iter_mut().for_each(|a| *a = 0.0);
-            } else {
-                dst.copy_from_slice(&actions[env * ad..(env + 1) * ad]);
-            }
-            self.first[env] = done;
-        }
+        record_step(&mut self.prev_act, &mut self.first, actions, ended);
     }
 }
 
@@ -302,16 +308,7 @@ impl HistoryTracker {
 
     /// Records what happened at a step: the action becomes a_{t-1} unless the episode ended.
     pub fn after_step(&mut self, actions: &[f32], ended: &[bool]) {
-        let ad = sim::ACT_DIM;
-        for (env, &done) in ended.iter().enumerate() {
-            let dst = &mut self.prev_act[env * ad..(env + 1) * ad];
-            if done {
-                dst.iter_mut().for_each(|a| *a = 0.0);
-            } else {
-                dst.copy_from_slice(&actions[env * ad..(env + 1) * ad]);
-            }
-            self.first[env] = done;
-        }
+        record_step(&mut self.prev_act, &mut self.first, actions, ended);
     }
 }
 
