@@ -1,0 +1,187 @@
+//! Model tests: gradients reach every variable, finite differences, masking, seeding.
+use super::*;
+use crate::gaussian::log_prob;
+
+fn batch(b: usize, dim: usize, seed: u64) -> Tensor {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<f32> = (0..b * dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+    Tensor::from_vec(v, (b, dim), &Device::Cpu).expect("shape matches")
+}
+
+fn scalar_loss(model: &ActorCritic, obs: &Tensor, act: &Tensor) -> Result<Tensor> {
+    let out = model.forward(obs)?;
+    let lp = log_prob(&out.mean, model.log_std(), act)?.mean_all()?;
+    lp + out.value.sqr()?.mean_all()?
+}
+
+fn history_input(b: usize, l: usize, seed: u64) -> Result<PolicyInput> {
+    let obs = batch(b * l, 48, seed).reshape((b, l, 48))?;
+    let prev_act = batch(b * l, 12, seed + 1).reshape((b, l, 12))?;
+    // Each row's episode starts at a different token: earlier tokens are masked.
+    let mask: Vec<f32> = (0..b * l)
+        .map(|i| if i % l >= (i / l) % l { 1.0 } else { 0.0 })
+        .collect();
+    let mask = Tensor::from_vec(mask, (b, l), &Device::Cpu)?;
+    Ok(PolicyInput::History { obs, prev_act, mask })
+}
+
+fn history_loss(model: &ActorCritic, input: &PolicyInput, act: &Tensor) -> Result<Tensor> {
+    let out = model.forward_input(input)?;
+    let mut loss = (log_prob(&out.mean, model.log_std(), act)?.mean_all()? + out.value.sqr()?.mean_all()?)?;
+    if let Some(aux) = out.aux {
+        loss = (loss + aux.sqr()?.mean_all()?)?;
+    }
+    Ok(loss)
+}
+
+#[test]
+fn every_variable_of_every_model_receives_a_nonzero_gradient() -> Result<()> {
+    let configs = [
+        PolicyConfig::default(),
+        PolicyConfig {
+            kind: ModelKind::Transformer,
+            ..Default::default()
+        },
+        PolicyConfig {
+            kind: ModelKind::Dynamite,
+            ..Default::default()
+        },
+        PolicyConfig {
+            kind: ModelKind::Dynamite,
+            latent: LatentKind::Single,
+            ..Default::default()
+        },
+        PolicyConfig {
+            kind: ModelKind::Dynamite,
+            heads_use_latent: false,
+            ..Default::default()
+        },
+    ];
+    for cfg in configs {
+        let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+        let act = batch(8, 12, 2);
+        let loss = if cfg.is_recurrent() {
+            let (b, t) = (4, 2);
+            let first = Tensor::from_vec(vec![1.0f32, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0], (b, t), &Device::Cpu)?;
+            let input = PolicyInput::Sequence {
+                obs: batch(b * t, 48, 5).reshape((b, t, 48))?,
+                prev_act: batch(b * t, 12, 6).reshape((b, t, 12))?,
+                first,
+                h0: batch(b, 128, 7),
+                c0: batch(b, 128, 8),
+            };
+            history_loss(&model, &input, &act)?
+        } else if cfg.uses_history() {
+            history_loss(&model, &history_input(8, cfg.history_len, 5)?, &act)?
+        } else {
+            scalar_loss(&model, &batch(8, 48, 1), &act)?
+        };
+        let grads = loss.backward()?;
+        for (name, var) in model.named_vars() {
+            let g = grads
+                .get(&var)
+                .unwrap_or_else(|| panic!("{:?}: `{name}` got no gradient", cfg.kind));
+            let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+            assert!(norm > 0.0, "{:?}: `{name}` has a zero gradient", cfg.kind);
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn masked_tokens_do_not_change_the_output() -> Result<()> {
+    let cfg = PolicyConfig {
+        kind: ModelKind::Dynamite,
+        ..Default::default()
+    };
+    let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+    let PolicyInput::History { obs, prev_act, mask } = history_input(4, 8, 9)? else {
+        unreachable!()
+    };
+    let out1 = model.forward_input(&PolicyInput::History {
+        obs: obs.clone(),
+        prev_act: prev_act.clone(),
+        mask: mask.clone(),
+    })?;
+    // Overwrite every masked token with garbage.
+    let keep = mask.unsqueeze(2)?;
+    let garbage = (obs.ones_like()? * 77.0)?;
+    let obs2 = (obs.broadcast_mul(&keep)? + garbage.broadcast_mul(&(1.0 - &keep)?)?)?;
+    let out2 = model.forward_input(&PolicyInput::History {
+        obs: obs2,
+        prev_act,
+        mask,
+    })?;
+    let d = (out1.mean - out2.mean)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    assert!(d < 1e-5, "masked tokens leaked into the output: {d}");
+    Ok(())
+}
+
+#[test]
+fn every_trainable_variable_receives_a_nonzero_gradient() -> Result<()> {
+    let model = ActorCritic::new(&PolicyConfig::default(), 3, &Device::Cpu)?;
+    let (obs, act) = (batch(16, 48, 1), batch(16, 12, 2));
+    let grads = scalar_loss(&model, &obs, &act)?.backward()?;
+    for (name, var) in model.named_vars() {
+        let g = grads.get(&var).unwrap_or_else(|| panic!("`{name}` got no gradient"));
+        assert!(g.dims() == var.dims());
+        let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+        assert!(norm > 0.0, "`{name}` has a zero gradient");
+    }
+    Ok(())
+}
+
+#[test]
+fn gradients_match_finite_differences() -> Result<()> {
+    let cfg = PolicyConfig {
+        hidden: vec![16, 8],
+        ..Default::default()
+    };
+    let model = ActorCritic::new(&cfg, 5, &Device::Cpu)?;
+    let (obs, act) = (batch(8, 48, 3), batch(8, 12, 4));
+    let grads = scalar_loss(&model, &obs, &act)?.backward()?;
+    for (name, var) in model.named_vars() {
+        let g: Vec<f32> = grads.get(&var).expect("gradient exists").flatten_all()?.to_vec1()?;
+        let base: Vec<f32> = var.flatten_all()?.to_vec1()?;
+        let i = g
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        let eps = 1e-2f32;
+        let eval = |delta: f32| -> Result<f32> {
+            let mut p = base.clone();
+            p[i] += delta;
+            var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu)?)?;
+            scalar_loss(&model, &obs, &act)?.to_scalar::<f32>()
+        };
+        let fd = (eval(eps)? - eval(-eps)?) / (2.0 * eps);
+        var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu)?)?;
+        assert!(
+            (fd - g[i]).abs() <= 0.02 * g[i].abs().max(1e-2),
+            "`{name}`[{i}]: autograd {} vs fd {fd}",
+            g[i]
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn same_seed_gives_the_same_initial_weights_and_small_action_means() -> Result<()> {
+    let a = ActorCritic::new(&PolicyConfig::default(), 9, &Device::Cpu)?;
+    let b = ActorCritic::new(&PolicyConfig::default(), 9, &Device::Cpu)?;
+    for ((na, va), (_, vb)) in a.named_vars().iter().zip(b.named_vars()) {
+        let (x, y): (Vec<f32>, Vec<f32>) = (va.flatten_all()?.to_vec1()?, vb.flatten_all()?.to_vec1()?);
+        assert_eq!(x, y, "{na}");
+    }
+    let mean = a
+        .forward(&batch(32, 48, 7))?
+        .mean
+        .abs()?
+        .max_all()?
+        .to_scalar::<f32>()?;
+    assert!(mean < 0.1, "output gain keeps initial means small: {mean}");
+    Ok(())
+}
