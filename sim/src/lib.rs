@@ -6,7 +6,8 @@
 //! * `dynamics`: the five dynamics factors, their sampling, pinning and normalized targets;
 //! * `terrain`: flat ground and heightfield tiles with a level curriculum;
 //! * `obs`, `reward`: the 48-d observation and the reward terms;
-//! * `env`: one env (commands, delay FIFO, pushes, terminations, resets, episode stats);
+//! * `env`: one env (commands, delay FIFO, pushes, terminations, resets);
+//! * `episode`: what steps and episodes report (end reasons, summaries, outcomes);
 //! * `vec_env`: N envs on a thread pool, deterministic for any thread count;
 //! * `config`: the typed, validated configuration all of the above reads.
 //!
@@ -15,6 +16,7 @@
 pub mod config;
 pub mod dynamics;
 pub mod env;
+pub mod episode;
 pub mod obs;
 pub mod reward;
 pub mod robot;
@@ -23,7 +25,8 @@ pub mod vec_env;
 pub mod world;
 
 pub use config::{ConfigError, SimConfig};
-pub use env::{EndReason, EpisodeSummary, G1Env, PushEvent, StepOutcome};
+pub use env::G1Env;
+pub use episode::{EndReason, EpisodeSummary, PushEvent, StepOutcome};
 pub use obs::{ACT_DIM, OBS_DIM};
 pub use vec_env::{BatchStep, VecEnv};
 

@@ -9,7 +9,8 @@ use rayon::prelude::*;
 use crate::SimError;
 use crate::config::SimConfig;
 use crate::dynamics::{DynamicsPins, N_TARGETS, normalize_targets};
-use crate::env::{EpisodeSummary, G1Env};
+use crate::env::G1Env;
+use crate::episode::EpisodeSummary;
 use crate::obs::{ACT_DIM, OBS_DIM};
 use crate::robot::RobotDescription;
 
