@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Derive dynamite's 12-joint G1 description from the rev-1.0 29-DoF MJCF.
 
-Usage: python3 tools/g1_model_from_mjcf.py ../shared/reference/g1/mjlab/g1.xml > sim/assets/g1_12dof.toml
+Usage: python3 tools/g1_model_from_mjcf.py <mjlab 1.6.0 g1.xml> > sim/assets/g1_12dof.toml
 
 What it does (standard library only):
 * keeps the floating pelvis and the 12 leg links with their inertials, joint frames and axes;
