@@ -184,6 +184,7 @@ pub struct CheckpointDriver {
     tracker: Option<HistoryTracker>,
     recurrent: Option<RecurrentTracker>,
     streams: Vec<TokenStream>,
+    policy_version: u64,
 }
 
 impl CheckpointDriver {
@@ -211,7 +212,13 @@ impl CheckpointDriver {
             tracker,
             recurrent,
             streams: vec![TokenStream::default(); n_envs],
+            policy_version: meta.policy_version,
         })
+    }
+
+    /// The weights version of the loaded checkpoint.
+    pub fn policy_version(&self) -> u64 {
+        self.policy_version
     }
 
     /// Mean actions for raw observations of every env.

@@ -8,15 +8,12 @@
 
 use std::path::PathBuf;
 
-use candle_core::Device;
-use policy::checkpoint::load_model;
 use serde_json::json;
 use sim::config::RandomizationConfig;
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
 use crate::agent::CheckpointDriver;
 use crate::config::ConfigArgs;
-use crate::train::{obs_layout, sim_identity};
 
 /// Arguments of `dynamite eval`.
 #[derive(Debug, clap::Args)]
@@ -60,7 +57,6 @@ pub fn in_distribution(mut cfg: SimConfig) -> SimConfig {
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let stem = args.ckpt.with_extension("");
     let cfg = in_distribution(args.config.resolve()?);
-    let meta = load_model(&stem, &obs_layout(), Some(&sim_identity(&args.config)), &Device::Cpu)?.1;
     let n_envs = args.envs.min(args.episodes).max(1);
     let per_env: Vec<usize> = (0..n_envs)
         .map(|i| args.episodes / n_envs + usize::from(i < args.episodes % n_envs))
@@ -96,7 +92,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let summary = json!({
         "checkpoint": stem.display().to_string(),
-        "policy_version": meta.policy_version,
+        "policy_version": driver.policy_version(),
         "episodes": eps.len(),
         "timeout_fraction": timeouts as f64 / n,
         "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / n,
