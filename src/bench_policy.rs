@@ -9,7 +9,7 @@ use policy::{ActorCritic, ModelKind, PolicyConfig, PolicyInput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::agent::act;
+use actor::act;
 
 /// Arguments of `dynamite bench-policy`.
 #[derive(Debug, clap::Args)]

@@ -40,6 +40,84 @@ impl Default for TrainConfig {
     }
 }
 
+/// Settings of the distributed services (`learner`, `actor`, `evaluator`, `up`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistConfig {
+    /// Envs per actor process (0: `ppo.n_envs`, one actor fills the batch).
+    pub actor_envs: usize,
+    /// 0: synchronous PPO (every sample of an update from the current weights); k >= 1: chunks
+    /// up to k versions old are used (the ratio uses their stored behaviour log-probs).
+    pub max_policy_lag: u64,
+    /// An iteration proceeds with what arrived after this many seconds (counted).
+    pub iteration_timeout_s: f64,
+    /// Actor heartbeat period.
+    pub heartbeat_s: f64,
+    /// An actor that misses this many heartbeats is dropped from the iteration (counted).
+    pub missed_heartbeats: u32,
+    /// If chunks are missing after this many seconds, the weights are re-sent with a new round
+    /// number so actors whose chunk was lost collect again.
+    pub resend_after_s: f64,
+    /// Largest message accepted, MiB.
+    pub max_message_mib: f64,
+    /// After the last iteration, how long the learner keeps serving checkpoints to an
+    /// evaluator that has not reported the final version yet.
+    pub linger_s: f64,
+    /// Episodes per checkpoint in the evaluator's in-distribution evaluation.
+    pub eval_episodes: usize,
+    /// Threads of the evaluator's env batch.
+    pub eval_threads: usize,
+}
+
+impl Default for DistConfig {
+    fn default() -> Self {
+        Self {
+            actor_envs: 0,
+            max_policy_lag: 0,
+            iteration_timeout_s: 120.0,
+            heartbeat_s: 1.0,
+            missed_heartbeats: 5,
+            resend_after_s: 30.0,
+            max_message_mib: 256.0,
+            linger_s: 600.0,
+            eval_episodes: 16,
+            eval_threads: 1,
+        }
+    }
+}
+
+impl DistConfig {
+    fn validate(&self, n_envs: usize) -> anyhow::Result<()> {
+        if self.actor_envs > n_envs {
+            bail!(
+                "invalid config `dist.actor_envs` = {}: allowed 0..={n_envs} (ppo.n_envs)",
+                self.actor_envs
+            );
+        }
+        for (name, v) in [
+            ("iteration_timeout_s", self.iteration_timeout_s),
+            ("heartbeat_s", self.heartbeat_s),
+            ("resend_after_s", self.resend_after_s),
+            ("max_message_mib", self.max_message_mib),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("invalid config `dist.{name}` = {v}: allowed > 0");
+            }
+        }
+        if self.missed_heartbeats == 0 || self.eval_episodes == 0 || self.eval_threads == 0 {
+            bail!(
+                "invalid config: `dist.missed_heartbeats`, `dist.eval_episodes` and `dist.eval_threads` must be >= 1"
+            );
+        }
+        Ok(())
+    }
+
+    /// Envs each actor runs.
+    pub fn envs_per_actor(&self, n_envs: usize) -> usize {
+        if self.actor_envs == 0 { n_envs } else { self.actor_envs }
+    }
+}
+
 /// A run's whole configuration: the simulation, the model, PPO and the training loop.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunConfig {
@@ -51,6 +129,8 @@ pub struct RunConfig {
     pub ppo: PpoConfig,
     /// Training loop.
     pub train: TrainConfig,
+    /// Distributed services.
+    pub dist: DistConfig,
 }
 
 impl RunConfig {
@@ -60,7 +140,73 @@ impl RunConfig {
         table.insert("model".into(), Value::try_from(&self.model)?);
         table.insert("ppo".into(), Value::try_from(&self.ppo)?);
         table.insert("train".into(), Value::try_from(&self.train)?);
+        table.insert("dist".into(), Value::try_from(&self.dist)?);
         Ok(toml::to_string_pretty(&table)?)
+    }
+
+    /// What defines the experiment's data (simulation, model, PPO) as TOML; its hash is the
+    /// config hash every bus message carries. Budgets and service settings are left out so a
+    /// learner resumed with a longer budget still accepts the running actors.
+    pub fn identity_toml(&self) -> anyhow::Result<String> {
+        let mut table = Table::try_from(&self.sim)?;
+        table.insert("model".into(), Value::try_from(&self.model)?);
+        table.insert("ppo".into(), Value::try_from(&self.ppo)?);
+        Ok(toml::to_string_pretty(&table)?)
+    }
+
+    /// The config hash carried by every bus message of this run.
+    pub fn config_hash(&self) -> anyhow::Result<u64> {
+        Ok(proto::fnv1a64(self.identity_toml()?.as_bytes()))
+    }
+
+    /// Parses and validates a resolved configuration document (a run's `config.toml`, or the
+    /// one an actor receives from the learner).
+    pub fn from_toml(text: &str) -> anyhow::Result<Self> {
+        Self::from_table(text.parse::<Table>().context("parsing the configuration")?)
+    }
+
+    fn from_table(mut table: Table) -> anyhow::Result<Self> {
+        let take = |table: &mut Table, key: &str| table.remove(key).unwrap_or(Value::Table(Table::new()));
+        let model: PolicyConfig = take(&mut table, "model")
+            .try_into()
+            .context("invalid configuration [model]")?;
+        let ppo: PpoConfig = take(&mut table, "ppo")
+            .try_into()
+            .context("invalid configuration [ppo]")?;
+        let train: TrainConfig = take(&mut table, "train")
+            .try_into()
+            .context("invalid configuration [train]")?;
+        let dist: DistConfig = take(&mut table, "dist")
+            .try_into()
+            .context("invalid configuration [dist]")?;
+        let sim: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
+        sim.validate()?;
+        ppo.validate().map_err(anyhow::Error::msg)?;
+        dist.validate(ppo.n_envs)?;
+        if train.sim_threads == 0 {
+            bail!("invalid config `train.sim_threads` = 0: allowed >= 1");
+        }
+        if model.obs_dim != sim::OBS_DIM || model.act_dim != sim::ACT_DIM {
+            bail!(
+                "invalid config `model.obs_dim`/`model.act_dim`: allowed {}/{}",
+                sim::OBS_DIM,
+                sim::ACT_DIM
+            );
+        }
+        let contract: Vec<usize> = sim::dynamics::Factor::ALL.iter().map(|f| f.targets().len()).collect();
+        if model.factor_target_dims != contract {
+            bail!(
+                "invalid config `model.factor_target_dims` = {:?}: allowed {contract:?} (the simulator's factor contract)",
+                model.factor_target_dims
+            );
+        }
+        Ok(RunConfig {
+            sim,
+            model,
+            ppo,
+            train,
+            dist,
+        })
     }
 }
 
@@ -185,6 +331,7 @@ impl ConfigArgs {
             model: PolicyConfig::default(),
             ppo: PpoConfig::default(),
             train: TrainConfig::default(),
+            dist: DistConfig::default(),
         };
         let mut table: Table = defaults.to_toml()?.parse().context("serializing defaults")?;
         merge(&mut table, preset("gains", &self.gains)?);
@@ -208,37 +355,7 @@ impl ConfigArgs {
                 .with_context(|| format!("`--set {o}`: expected KEY=VALUE"))?;
             set_path(&mut table, k.trim(), v.trim())?;
         }
-        let take = |table: &mut Table, key: &str| table.remove(key).unwrap_or(Value::Table(Table::new()));
-        let model: PolicyConfig = take(&mut table, "model")
-            .try_into()
-            .context("invalid configuration [model]")?;
-        let ppo: PpoConfig = take(&mut table, "ppo")
-            .try_into()
-            .context("invalid configuration [ppo]")?;
-        let train: TrainConfig = take(&mut table, "train")
-            .try_into()
-            .context("invalid configuration [train]")?;
-        let sim: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
-        sim.validate()?;
-        ppo.validate().map_err(anyhow::Error::msg)?;
-        if train.sim_threads == 0 {
-            bail!("invalid config `train.sim_threads` = 0: allowed >= 1");
-        }
-        if model.obs_dim != sim::OBS_DIM || model.act_dim != sim::ACT_DIM {
-            bail!(
-                "invalid config `model.obs_dim`/`model.act_dim`: allowed {}/{}",
-                sim::OBS_DIM,
-                sim::ACT_DIM
-            );
-        }
-        let contract: Vec<usize> = sim::dynamics::Factor::ALL.iter().map(|f| f.targets().len()).collect();
-        if model.factor_target_dims != contract {
-            bail!(
-                "invalid config `model.factor_target_dims` = {:?}: allowed {contract:?} (the simulator's factor contract)",
-                model.factor_target_dims
-            );
-        }
-        Ok(RunConfig { sim, model, ppo, train })
+        RunConfig::from_table(table)
     }
 }
 

@@ -12,8 +12,8 @@ use serde_json::json;
 use sim::config::RandomizationConfig;
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
-use crate::agent::CheckpointDriver;
 use crate::config::ConfigArgs;
+use actor::CheckpointDriver;
 
 /// Arguments of `dynamite eval`.
 #[derive(Debug, clap::Args)]
@@ -53,17 +53,24 @@ pub fn in_distribution(mut cfg: SimConfig) -> SimConfig {
     cfg
 }
 
-/// Runs the evaluation and prints (and returns) its summary.
-pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
-    let stem = args.ckpt.with_extension("");
-    let cfg = in_distribution(args.config.resolve()?);
-    let n_envs = args.envs.min(args.episodes).max(1);
+/// Runs `episodes` full episodes of `driver` (mean action) on the in-distribution version of
+/// `task` with eval seed `seed`, and summarizes them (the walking criterion included).
+pub fn evaluate(
+    driver: &mut CheckpointDriver,
+    task: SimConfig,
+    episodes: usize,
+    envs: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<serde_json::Value> {
+    let cfg = in_distribution(task);
+    let n_envs = envs.min(episodes).max(1);
     let per_env: Vec<usize> = (0..n_envs)
-        .map(|i| args.episodes / n_envs + usize::from(i < args.episodes % n_envs))
+        .map(|i| episodes / n_envs + usize::from(i < episodes % n_envs))
         .collect();
-    let mut venv = VecEnv::new(cfg, n_envs, args.seed, 0, args.threads)?;
+    let mut venv = VecEnv::new(cfg, n_envs, seed, 0, threads)?;
+    driver.reset(n_envs);
     let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); n_envs];
-    let mut driver = CheckpointDriver::load(&stem, &args.config, n_envs)?;
     let mut obs = venv.observations();
     while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
         let actions = driver.act(&obs)?;
@@ -90,16 +97,31 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     } else {
         track.iter().sum::<f64>() / track.len() as f64
     };
-    let summary = json!({
-        "checkpoint": stem.display().to_string(),
+    Ok(json!({
         "policy_version": driver.policy_version(),
         "episodes": eps.len(),
+        "eval_seed": seed,
         "timeout_fraction": timeouts as f64 / n,
         "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / n,
         "mean_return": eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n,
         "tracking_error_xy": mean_track,
         "walking": timeouts as f64 / n >= 0.95 && mean_track <= 0.15,
-    });
+    }))
+}
+
+/// Runs the evaluation and prints its summary.
+pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    let stem = args.ckpt.with_extension("");
+    let mut driver = CheckpointDriver::load(&stem, &crate::train::sim_identity(&args.config), 1)?;
+    let mut summary = evaluate(
+        &mut driver,
+        args.config.resolve()?,
+        args.episodes,
+        args.envs,
+        args.seed,
+        args.threads,
+    )?;
+    summary["checkpoint"] = json!(stem.display().to_string());
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }

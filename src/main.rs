@@ -1,13 +1,19 @@
 //! `dynamite`: the command-line entry point. Subcommands are thin: they resolve the
 //! configuration, then call into the library crates.
 
-mod agent;
+mod actor_svc;
 mod bench_policy;
 mod config;
 mod eval;
+mod evaluator_svc;
+mod learner_svc;
+mod net;
 mod render;
+mod router;
 mod sim_cmd;
 mod train;
+mod up;
+mod watch;
 
 use std::process::ExitCode;
 
@@ -50,20 +56,51 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Policy inference and PPO minibatch timings per model.
     BenchPolicy(bench_policy::BenchPolicyArgs),
+    /// A whole experiment on this machine: router, learner, actors and evaluator processes.
+    Up(up::UpArgs),
+    /// A zenoh router for the run's services.
+    Router(router::RouterArgs),
+    /// The learner service: PPO + aux updates on chunks from the bus, weights, checkpoints.
+    Learner(learner_svc::LearnerArgs),
+    /// An actor service: a batch of envs acting with the latest weights, publishing chunks.
+    Actor(actor_svc::ActorArgs),
+    /// The evaluator service: evaluates each announced checkpoint.
+    Evaluator(evaluator_svc::EvaluatorArgs),
+    /// A live view of a run's metrics.
+    Watch(watch::WatchArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     set_tensor_threads(cli.tensor_threads);
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
+    if matches!(
+        cli.command,
+        Command::Up(_)
+            | Command::Router(_)
+            | Command::Learner(_)
+            | Command::Actor(_)
+            | Command::Evaluator(_)
+            | Command::Watch(_)
+    ) {
+        net::install_stop_handler();
+    }
     let res = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::BenchPolicy(args) => bench_policy::run(&args),
+        Command::Up(args) => up::run(&args),
+        Command::Router(args) => router::run(&args),
+        Command::Learner(args) => learner_svc::run(&args),
+        Command::Actor(args) => actor_svc::run(&args),
+        Command::Evaluator(args) => evaluator_svc::run(&args),
+        Command::Watch(args) => watch::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -119,7 +119,11 @@ pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> an
     let mut episodes = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.jsonl"))?);
     let mut actions = vec![0.0f32; args.envs * ACT_DIM];
     let mut driver = match &args.ckpt {
-        Some(path) => Some(crate::agent::CheckpointDriver::load(path, &args.config, args.envs)?),
+        Some(path) => Some(actor::CheckpointDriver::load(
+            path,
+            &crate::train::sim_identity(&args.config),
+            args.envs,
+        )?),
         None => None,
     };
     for t in 0..args.steps {

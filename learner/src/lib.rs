@@ -7,9 +7,12 @@
 pub mod adam;
 pub mod gae;
 pub mod history;
+pub mod ingest;
 pub mod ppo;
 pub mod storage;
+pub mod trainer;
 
 pub use adam::{Adam, AdamParams};
 pub use ppo::{GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update};
 pub use storage::{HistoryStore, RecurrentStore, RolloutStorage, history_input};
+pub use trainer::{Trainer, TrainerSetup, UpdateReport, latest_checkpoint};

@@ -77,20 +77,20 @@ pub fn model_paths(stem: &Path) -> (PathBuf, PathBuf) {
     (stem.with_extension("safetensors"), stem.with_extension("json"))
 }
 
-/// Writes `model` and `meta` (weights first, then the sidecar that makes them visible).
-pub fn save_model(stem: &Path, model: &ActorCritic, meta: &ModelMeta) -> Result<(), CheckpointError> {
-    let (weights, sidecar) = model_paths(stem);
+/// The model's variables as a safetensors buffer (the bytes of its `.safetensors` file).
+pub fn weights_bytes(model: &ActorCritic) -> Result<Vec<u8>, CheckpointError> {
     let tensors: Vec<(String, candle_core::Tensor)> = model
         .named_vars()
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
-    let tmp = weights.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&tensors.into_iter().collect(), &tmp)?;
-    std::fs::rename(&tmp, &weights).map_err(|source| CheckpointError::Io {
-        path: weights.clone(),
-        source,
-    })?;
+    safetensors::serialize(tensors, None).map_err(|e| CheckpointError::Mismatch(format!("serializing weights: {e}")))
+}
+
+/// Writes `model` and `meta` (weights first, then the sidecar that makes them visible).
+pub fn save_model(stem: &Path, model: &ActorCritic, meta: &ModelMeta) -> Result<(), CheckpointError> {
+    let (weights, sidecar) = model_paths(stem);
+    write_atomic(&weights, &weights_bytes(model)?)?;
     let json = serde_json::to_vec_pretty(meta).map_err(|e| CheckpointError::Metadata {
         path: sidecar.clone(),
         message: e.to_string(),
@@ -114,6 +114,23 @@ pub fn load_model(
         path: sidecar.clone(),
         message: e.to_string(),
     })?;
+    let bytes = std::fs::read(&weights).map_err(|source| CheckpointError::Io {
+        path: weights.clone(),
+        source,
+    })?;
+    let model = model_from_bytes(&bytes, &meta, expected_layout, expected_sim, device)?;
+    Ok((model, meta))
+}
+
+/// Builds the model `meta` describes from a safetensors buffer, checking it against the
+/// observation layout and simulation the caller runs, and every tensor's name and shape.
+pub fn model_from_bytes(
+    bytes: &[u8],
+    meta: &ModelMeta,
+    expected_layout: &[String],
+    expected_sim: Option<&str>,
+    device: &Device,
+) -> Result<ActorCritic, CheckpointError> {
     if meta.format_version != MODEL_FORMAT_VERSION {
         return Err(CheckpointError::Mismatch(format!(
             "format version {} (this build reads {MODEL_FORMAT_VERSION})",
@@ -140,7 +157,7 @@ pub fn load_model(
         ));
     }
     let model = ActorCritic::new(&meta.policy, 0, device)?;
-    let file = candle_core::safetensors::load(&weights, device)?;
+    let file = candle_core::safetensors::load_buffer(bytes, device)?;
     let vars = model.named_vars();
     if file.len() != vars.len() {
         return Err(CheckpointError::Mismatch(format!(
@@ -165,7 +182,7 @@ pub fn load_model(
         }
         var.set(t)?;
     }
-    Ok((model, meta))
+    Ok(model)
 }
 
 #[cfg(test)]

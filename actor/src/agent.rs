@@ -78,7 +78,7 @@ pub fn act(
 
 /// After a step, each env's action becomes its a_{t-1} unless its episode ended, in which case
 /// a_{t-1} is zero and the next token or step is the first of an episode.
-fn record_step(prev_act: &mut [f32], first: &mut [bool], actions: &[f32], ended: &[bool]) {
+pub(crate) fn record_step(prev_act: &mut [f32], first: &mut [bool], actions: &[f32], ended: &[bool]) {
     let ad = sim::ACT_DIM;
     for (env, &done) in ended.iter().enumerate() {
         let dst = &mut prev_act[env * ad..(env + 1) * ad];
@@ -189,31 +189,35 @@ pub struct CheckpointDriver {
 
 impl CheckpointDriver {
     /// Loads `path` (a model file stem, with or without extension), checking that it was
-    /// trained on the simulation `config` describes.
-    pub fn load(path: &std::path::Path, config: &crate::config::ConfigArgs, n_envs: usize) -> anyhow::Result<Self> {
+    /// trained on the simulation `sim_identity` names (`task/gains/rewards`).
+    pub fn load(path: &std::path::Path, sim_identity: &str, n_envs: usize) -> anyhow::Result<Self> {
         let stem = path.with_extension("");
-        let (model, meta) = policy::checkpoint::load_model(
-            &stem,
-            &crate::train::obs_layout(),
-            Some(&crate::train::sim_identity(config)),
-            &Device::Cpu,
-        )?;
-        let tracker = meta
-            .policy
-            .uses_history()
-            .then(|| HistoryTracker::new(meta.policy.history_len, n_envs));
-        let recurrent = meta
-            .policy
-            .is_recurrent()
-            .then(|| RecurrentTracker::new(meta.policy.d_model, n_envs));
-        Ok(Self {
+        let (model, meta) =
+            policy::checkpoint::load_model(&stem, &crate::obs_layout(), Some(sim_identity), &Device::Cpu)?;
+        Ok(Self::new(model, meta.normalizer, meta.policy_version, n_envs))
+    }
+
+    /// A driver for `model` with its frozen `normalizer`.
+    pub fn new(model: ActorCritic, normalizer: ObsNormalizer, policy_version: u64, n_envs: usize) -> Self {
+        let cfg = model.config().clone();
+        let tracker = cfg.uses_history().then(|| HistoryTracker::new(cfg.history_len, n_envs));
+        let recurrent = cfg.is_recurrent().then(|| RecurrentTracker::new(cfg.d_model, n_envs));
+        Self {
             model,
-            normalizer: meta.normalizer,
+            normalizer,
             tracker,
             recurrent,
             streams: vec![TokenStream::default(); n_envs],
-            policy_version: meta.policy_version,
-        })
+            policy_version,
+        }
+    }
+
+    /// Forgets every env's history and state, for a batch of `n_envs` envs at episode starts.
+    pub fn reset(&mut self, n_envs: usize) {
+        let cfg = self.model.config().clone();
+        self.tracker = cfg.uses_history().then(|| HistoryTracker::new(cfg.history_len, n_envs));
+        self.recurrent = cfg.is_recurrent().then(|| RecurrentTracker::new(cfg.d_model, n_envs));
+        self.streams = vec![TokenStream::default(); n_envs];
     }
 
     /// The weights version of the loaded checkpoint.

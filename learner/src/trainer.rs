@@ -1,0 +1,263 @@
+//! The learner's state machine, shared by `dynamite train` (one process) and the learner
+//! service (chunks from the bus): the model, our Adam, the observation normalizer, the
+//! adaptive learning rate, iteration and env-step counters and the update's shuffling stream;
+//! one PPO + aux update per call; checkpoints (model file + training-state files, written
+//! atomically) and resume from the newest complete one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, load_model, save_model};
+use policy::{ActorCritic, ModelKind, ObsNormalizer, PolicyConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::ppo::{GradientFlow, PpoConfig, UpdateStats, gradient_flow, ppo_update, select};
+use crate::{Adam, AdamParams, RolloutStorage};
+
+/// What a trainer is built from.
+#[derive(Debug, Clone)]
+pub struct TrainerSetup {
+    /// The policy.
+    pub model: PolicyConfig,
+    /// PPO hyper-parameters.
+    pub ppo: PpoConfig,
+    /// Run seed (weights init and the update's shuffling stream).
+    pub seed: u64,
+    /// Simulation identity stored in checkpoints (`task/gains/rewards`).
+    pub sim_preset: String,
+    /// Observation layout stored in checkpoints.
+    pub obs_layout: Vec<String>,
+}
+
+/// The training-state sidecar written next to every model file.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    /// Iterations completed.
+    pub iteration: u64,
+    /// Env steps consumed.
+    pub env_steps: u64,
+    /// Current learning rate.
+    pub learning_rate: f64,
+    /// Adam steps taken.
+    pub adam_step: u64,
+    /// The update's shuffling stream.
+    pub rng: ChaCha8Rng,
+    /// State owned by the caller (e.g. the single-process trainer's action stream).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+/// One update's report.
+#[derive(Debug, Clone)]
+pub struct UpdateReport {
+    /// Loss statistics.
+    pub stats: UpdateStats,
+    /// Gradient-flow diagnostics (on the iterations they are due).
+    pub gradient_flow: Vec<GradientFlow>,
+    /// Seconds in the update (GAE, batch, epochs, normalizer).
+    pub seconds: f64,
+    /// Mean action standard deviation after the update.
+    pub action_std: f32,
+}
+
+/// The learner's state.
+pub struct Trainer {
+    setup: TrainerSetup,
+    model: ActorCritic,
+    adam: Adam,
+    normalizer: ObsNormalizer,
+    learning_rate: f64,
+    iteration: u64,
+    env_steps: u64,
+    rng: ChaCha8Rng,
+}
+
+fn train_state_paths(stem: &Path) -> (PathBuf, PathBuf) {
+    (
+        stem.with_extension("train.safetensors"),
+        stem.with_extension("train.json"),
+    )
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// The newest checkpoint stem in `ckpt_dir` whose model and training state are both complete.
+pub fn latest_checkpoint(ckpt_dir: &Path) -> anyhow::Result<Option<PathBuf>> {
+    if !ckpt_dir.exists() {
+        return Ok(None);
+    }
+    let mut stems: Vec<PathBuf> = std::fs::read_dir(ckpt_dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter_map(|p| {
+            p.to_str()
+                .and_then(|s| s.strip_suffix(".train.json"))
+                .map(PathBuf::from)
+        })
+        .filter(|stem| policy::checkpoint::model_paths(stem).1.exists())
+        .collect();
+    stems.sort();
+    Ok(stems.pop())
+}
+
+impl Trainer {
+    /// A fresh trainer: initialized weights, identity normalizer, iteration 0.
+    pub fn new(setup: TrainerSetup) -> anyhow::Result<Self> {
+        let model = ActorCritic::new(&setup.model, setup.seed, &Device::Cpu)?;
+        let adam = Adam::new(model.named_vars(), AdamParams::default())?;
+        Ok(Self {
+            normalizer: ObsNormalizer::new(setup.model.obs_dim),
+            learning_rate: setup.ppo.learning_rate,
+            rng: ChaCha8Rng::seed_from_u64(setup.seed ^ 0x0bad_5eed_0f_ab),
+            iteration: 0,
+            env_steps: 0,
+            model,
+            adam,
+            setup,
+        })
+    }
+
+    /// The trainer saved at `stem`, and the caller's extra state.
+    pub fn resume(setup: TrainerSetup, stem: &Path) -> anyhow::Result<(Self, serde_json::Value)> {
+        let (model, meta) = load_model(stem, &setup.obs_layout, Some(&setup.sim_preset), &Device::Cpu)?;
+        if meta.policy != setup.model {
+            anyhow::bail!(
+                "{}: the checkpoint's model configuration differs from the run's",
+                stem.display()
+            );
+        }
+        let (tensors, json) = train_state_paths(stem);
+        let state: TrainState =
+            serde_json::from_slice(&std::fs::read(&json)?).map_err(|e| anyhow::anyhow!("{}: {e}", json.display()))?;
+        if state.iteration != meta.policy_version {
+            anyhow::bail!(
+                "{}: training state is for iteration {}, weights for {}",
+                stem.display(),
+                state.iteration,
+                meta.policy_version
+            );
+        }
+        let moments: HashMap<String, Tensor> = candle_core::safetensors::load(&tensors, &Device::Cpu)?;
+        let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
+        adam.load_state(&moments, state.adam_step)?;
+        let trainer = Self {
+            setup,
+            model,
+            adam,
+            normalizer: meta.normalizer,
+            learning_rate: state.learning_rate,
+            iteration: state.iteration,
+            env_steps: state.env_steps,
+            rng: state.rng,
+        };
+        Ok((trainer, state.extra))
+    }
+
+    /// The model (its weights are the current version).
+    pub fn model(&self) -> &ActorCritic {
+        &self.model
+    }
+
+    /// The normalizer to freeze for the next rollout.
+    pub fn normalizer(&self) -> &ObsNormalizer {
+        &self.normalizer
+    }
+
+    /// Iterations completed (= the version of the current weights).
+    pub fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    /// Env steps consumed so far.
+    pub fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+
+    /// Current learning rate.
+    pub fn learning_rate(&self) -> f64 {
+        self.learning_rate
+    }
+
+    /// The model file's metadata for the current version.
+    pub fn meta(&self) -> ModelMeta {
+        ModelMeta {
+            format_version: MODEL_FORMAT_VERSION,
+            policy_version: self.iteration,
+            policy: self.setup.model.clone(),
+            normalizer: self.normalizer.clone(),
+            obs_layout: self.setup.obs_layout.clone(),
+            sim_preset: self.setup.sim_preset.clone(),
+        }
+    }
+
+    /// One PPO + aux update on a rollout collected with the current version and the normalizer
+    /// as it was frozen for it; then the normalizer learns from the rollout's raw observations.
+    pub fn update(&mut self, storage: &RolloutStorage, last_values: &[f32]) -> anyhow::Result<UpdateReport> {
+        let t0 = Instant::now();
+        let ppo = &self.setup.ppo;
+        let log_std: Vec<f32> = self.model.log_std().to_vec1()?;
+        let batch = storage.to_batch(&self.normalizer, last_values, &log_std, ppo)?;
+        let iteration = self.iteration + 1;
+        let want_flow = self.setup.model.kind == ModelKind::Dynamite
+            && ppo.grad_flow_every > 0
+            && iteration % ppo.grad_flow_every == 1 % ppo.grad_flow_every;
+        let flow = if want_flow {
+            let rows = (batch.old_log_prob.dim(0)? / ppo.minibatches).max(1);
+            let idx = Tensor::arange(0u32, rows as u32, &Device::Cpu)?;
+            let mb = select(&batch, &idx)?;
+            gradient_flow(&self.model, &mb, ppo, &self.setup.model.factor_target_dims, "encoder.")?
+        } else {
+            Vec::new()
+        };
+        let stats = ppo_update(
+            &self.model,
+            &mut self.adam,
+            &batch,
+            ppo,
+            self.learning_rate,
+            &mut self.rng,
+        )?;
+        self.learning_rate = stats.learning_rate;
+        self.normalizer.update(&storage.obs);
+        self.iteration = iteration;
+        self.env_steps += (storage.t * storage.n) as u64;
+        let std: Vec<f32> = self.model.log_std().exp()?.to_vec1()?;
+        Ok(UpdateReport {
+            stats,
+            gradient_flow: flow,
+            seconds: t0.elapsed().as_secs_f64(),
+            action_std: std.iter().sum::<f32>() / std.len().max(1) as f32,
+        })
+    }
+
+    /// Writes the model file and the training state of the current version to
+    /// `ckpt_dir/v<iteration>`; returns the stem.
+    pub fn save(&self, ckpt_dir: &Path, extra: serde_json::Value) -> anyhow::Result<PathBuf> {
+        std::fs::create_dir_all(ckpt_dir)?;
+        let stem = ckpt_dir.join(format!("v{:06}", self.iteration));
+        // Training state first: a model file only counts once its state is complete.
+        let (tensors, json) = train_state_paths(&stem);
+        let tmp = tensors.with_extension("tmp");
+        candle_core::safetensors::save(&self.adam.state_tensors().into_iter().collect(), &tmp)?;
+        std::fs::rename(&tmp, &tensors)?;
+        let state = TrainState {
+            iteration: self.iteration,
+            env_steps: self.env_steps,
+            learning_rate: self.learning_rate,
+            adam_step: self.adam.step,
+            rng: self.rng.clone(),
+            extra,
+        };
+        write_atomic(&json, &serde_json::to_vec(&state)?)?;
+        save_model(&stem, &self.model, &self.meta())?;
+        Ok(stem)
+    }
+}

@@ -1,0 +1,414 @@
+//! Decoding with validation: every message from the bus goes through here, and anything that
+//! does not fit the run is a typed [`DecodeError`] (counted and logged by the receiver, never
+//! used).
+
+use prost::Message;
+
+use crate::v1::{
+    CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, Tensor, TrajectoryChunk,
+    Weights,
+};
+
+/// Why a message was rejected.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum DecodeError {
+    /// Larger than the receiver accepts (checked before decoding).
+    #[error("message of {size} bytes exceeds the limit of {limit}")]
+    Oversized {
+        /// Bytes received.
+        size: usize,
+        /// Limit.
+        limit: usize,
+    },
+    /// Not a protobuf message of the expected type.
+    #[error("malformed message: {0}")]
+    Malformed(String),
+    /// No header.
+    #[error("message has no header")]
+    MissingHeader,
+    /// From another run.
+    #[error("message of run {got:?}, expected {want:?}")]
+    ForeignRun {
+        /// Its run id.
+        got: String,
+        /// Ours.
+        want: String,
+    },
+    /// From another configuration of this run.
+    #[error("message for configuration {got:016x}, expected {want:016x}")]
+    ForeignConfig {
+        /// Its hash.
+        got: u64,
+        /// Ours.
+        want: u64,
+    },
+    /// A field does not have the run's shape.
+    #[error("field {field}: shape {got:?}, expected {want:?}")]
+    Shape {
+        /// Field name.
+        field: &'static str,
+        /// Shape received.
+        got: Vec<u32>,
+        /// Shape expected.
+        want: Vec<u32>,
+    },
+    /// A field's contents are invalid (non-finite floats, flags not 0/1, bad ids...).
+    #[error("field {field}: {why}")]
+    Invalid {
+        /// Field name.
+        field: &'static str,
+        /// What is wrong.
+        why: String,
+    },
+}
+
+impl DecodeError {
+    /// A short label for counters (`rejected_<kind>`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Oversized { .. } => "oversized",
+            Self::Malformed(_) => "malformed",
+            Self::MissingHeader => "no_header",
+            Self::ForeignRun { .. } => "foreign_run",
+            Self::ForeignConfig { .. } => "foreign_config",
+            Self::Shape { .. } => "shape",
+            Self::Invalid { .. } => "invalid",
+        }
+    }
+}
+
+/// Size limits of a receiver.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Largest message accepted, in bytes.
+    pub max_message_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 256 << 20,
+        }
+    }
+}
+
+/// What the run expects of a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkShape {
+    /// Observation size.
+    pub obs_dim: usize,
+    /// Action size.
+    pub act_dim: usize,
+    /// Factor targets per sample.
+    pub n_targets: usize,
+    /// History window length (history models), else 0.
+    pub history_len: usize,
+    /// LSTM hidden size (recurrent models), else 0.
+    pub hidden: usize,
+    /// Steps per chunk.
+    pub steps: usize,
+    /// Most env columns one actor may send.
+    pub max_envs: usize,
+}
+
+/// Who a receiver is: the run and configuration it accepts.
+#[derive(Debug, Clone)]
+pub struct Expect {
+    /// Run id.
+    pub run_id: String,
+    /// Configuration hash.
+    pub config_hash: u64,
+    /// Size limits.
+    pub limits: Limits,
+}
+
+fn decode<M: Message + Default>(bytes: &[u8], limits: &Limits) -> Result<M, DecodeError> {
+    if bytes.len() > limits.max_message_bytes {
+        return Err(DecodeError::Oversized {
+            size: bytes.len(),
+            limit: limits.max_message_bytes,
+        });
+    }
+    M::decode(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))
+}
+
+fn check_header(header: Option<&Header>, expect: &Expect) -> Result<(), DecodeError> {
+    let h = header.ok_or(DecodeError::MissingHeader)?;
+    if h.run_id != expect.run_id {
+        return Err(DecodeError::ForeignRun {
+            got: h.run_id.clone(),
+            want: expect.run_id.clone(),
+        });
+    }
+    if h.config_hash != expect.config_hash {
+        return Err(DecodeError::ForeignConfig {
+            got: h.config_hash,
+            want: expect.config_hash,
+        });
+    }
+    Ok(())
+}
+
+/// A message type that carries a [`Header`].
+pub trait Headed: Message + Default {
+    /// Its header.
+    fn header(&self) -> Option<&Header>;
+}
+
+macro_rules! headed {
+    ($($t:ty),*) => {$(
+        impl Headed for $t {
+            fn header(&self) -> Option<&Header> {
+                self.header.as_ref()
+            }
+        }
+    )*};
+}
+headed!(
+    RunSpec,
+    Weights,
+    TrajectoryChunk,
+    Heartbeat,
+    CheckpointAnnounce,
+    CheckpointBytes,
+    Metrics,
+    RunControl
+);
+
+/// Decodes a message and checks that it belongs to the expected run and configuration.
+pub fn decode_for_run<M: Headed>(bytes: &[u8], expect: &Expect) -> Result<M, DecodeError> {
+    let m: M = decode(bytes, &expect.limits)?;
+    check_header(m.header(), expect)?;
+    Ok(m)
+}
+
+/// Decodes a [`RunSpec`] of run `run_id`. Its config hash is what the receiver adopts; the
+/// receiver checks it by hashing the configuration it parses from `config_toml`.
+pub fn decode_spec(bytes: &[u8], run_id: &str, limits: &Limits) -> Result<RunSpec, DecodeError> {
+    let spec: RunSpec = decode(bytes, limits)?;
+    let h = spec.header.as_ref().ok_or(DecodeError::MissingHeader)?;
+    if h.run_id != run_id {
+        return Err(DecodeError::ForeignRun {
+            got: h.run_id.clone(),
+            want: run_id.to_string(),
+        });
+    }
+    Ok(spec)
+}
+
+/// Decodes weights and checks their checksum.
+pub fn decode_weights(bytes: &[u8], expect: &Expect) -> Result<Weights, DecodeError> {
+    let w: Weights = decode_for_run(bytes, expect)?;
+    if crate::fnv1a64(&w.safetensors) != w.checksum {
+        return Err(DecodeError::Invalid {
+            field: "safetensors",
+            why: "checksum mismatch".into(),
+        });
+    }
+    Ok(w)
+}
+
+/// Decodes checkpoint bytes and checks their checksum.
+pub fn decode_checkpoint(bytes: &[u8], expect: &Expect) -> Result<CheckpointBytes, DecodeError> {
+    let c: CheckpointBytes = decode_for_run(bytes, expect)?;
+    if crate::fnv1a64(&c.safetensors) != c.checksum {
+        return Err(DecodeError::Invalid {
+            field: "safetensors",
+            why: "checksum mismatch".into(),
+        });
+    }
+    Ok(c)
+}
+
+fn shape_of(field: &'static str, t: Option<&Tensor>, want: &[usize]) -> Result<(), DecodeError> {
+    let want: Vec<u32> = want.iter().map(|&d| d as u32).collect();
+    let got = t.map(|t| t.shape.clone()).unwrap_or_default();
+    if got != want {
+        return Err(DecodeError::Shape { field, got, want });
+    }
+    let t = t.ok_or(DecodeError::Shape {
+        field,
+        got: Vec::new(),
+        want: want.clone(),
+    })?;
+    let values = t.to_f32().ok_or_else(|| DecodeError::Invalid {
+        field,
+        why: format!("{} bytes for {} floats", t.data.len(), t.numel()),
+    })?;
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(DecodeError::Invalid {
+            field,
+            why: "non-finite value".into(),
+        });
+    }
+    Ok(())
+}
+
+fn flags_of(field: &'static str, bytes: &[u8], len: usize) -> Result<(), DecodeError> {
+    if bytes.len() != len {
+        return Err(DecodeError::Shape {
+            field,
+            got: vec![bytes.len() as u32],
+            want: vec![len as u32],
+        });
+    }
+    if crate::unflags(bytes).is_none() {
+        return Err(DecodeError::Invalid {
+            field,
+            why: "flag bytes must be 0 or 1".into(),
+        });
+    }
+    Ok(())
+}
+
+/// Decodes a trajectory chunk and checks every field against the run's shapes.
+pub fn decode_chunk(bytes: &[u8], expect: &Expect, shape: &ChunkShape) -> Result<TrajectoryChunk, DecodeError> {
+    let c: TrajectoryChunk = decode_for_run(bytes, expect)?;
+    check_chunk(&c, shape)?;
+    Ok(c)
+}
+
+/// Checks a decoded chunk's shapes and contents.
+pub fn check_chunk(c: &TrajectoryChunk, s: &ChunkShape) -> Result<(), DecodeError> {
+    if !crate::keys::valid_id(&c.actor_id) {
+        return Err(DecodeError::Invalid {
+            field: "actor_id",
+            why: format!("{:?} is not a valid id", c.actor_id),
+        });
+    }
+    let (t, n) = (c.steps as usize, c.n_envs as usize);
+    if t != s.steps {
+        return Err(DecodeError::Shape {
+            field: "steps",
+            got: vec![c.steps],
+            want: vec![s.steps as u32],
+        });
+    }
+    if n == 0 || n > s.max_envs {
+        return Err(DecodeError::Invalid {
+            field: "n_envs",
+            why: format!("{n} env columns, expected 1..={}", s.max_envs),
+        });
+    }
+    shape_of("obs", c.obs.as_ref(), &[t, n, s.obs_dim])?;
+    shape_of("actions", c.actions.as_ref(), &[t, n, s.act_dim])?;
+    shape_of("log_probs", c.log_probs.as_ref(), &[t, n])?;
+    shape_of("values", c.values.as_ref(), &[t, n])?;
+    shape_of("means", c.means.as_ref(), &[t, n, s.act_dim])?;
+    shape_of("rewards", c.rewards.as_ref(), &[t, n])?;
+    shape_of("prev_actions", c.prev_actions.as_ref(), &[t, n, s.act_dim])?;
+    flags_of("episode_start", &c.episode_start, t * n)?;
+    flags_of("terminated", &c.terminated, t * n)?;
+    flags_of("truncated", &c.truncated, t * n)?;
+    if s.n_targets > 0 {
+        shape_of("targets", c.targets.as_ref(), &[t, n, s.n_targets])?;
+        shape_of("target_mask", c.target_mask.as_ref(), &[s.n_targets])?;
+    }
+    if s.history_len > 0 {
+        let p = s.history_len - 1;
+        shape_of("prefix_obs", c.prefix_obs.as_ref(), &[n, p, s.obs_dim])?;
+        shape_of("prefix_prev_act", c.prefix_prev_act.as_ref(), &[n, p, s.act_dim])?;
+        flags_of("prefix_first", &c.prefix_first, n * p)?;
+        if c.prefix_len.len() != n || c.prefix_len.iter().any(|&l| l as usize > p) {
+            return Err(DecodeError::Invalid {
+                field: "prefix_len",
+                why: format!("{} entries (each <= {p}), expected {n}", c.prefix_len.len()),
+            });
+        }
+    }
+    if s.hidden > 0 {
+        shape_of("h0", c.h0.as_ref(), &[n, s.hidden])?;
+        shape_of("c0", c.c0.as_ref(), &[n, s.hidden])?;
+    }
+    shape_of("bootstrap_values", c.bootstrap_values.as_ref(), &[n])?;
+    shape_of("next_obs", c.next_obs.as_ref(), &[n, s.obs_dim])?;
+    let truncated = crate::unflags(&c.truncated).unwrap_or_default();
+    let terminated = crate::unflags(&c.terminated).unwrap_or_default();
+    let mut seen = vec![false; t * n];
+    for to in &c.timeouts {
+        let (step, env) = (to.step as usize, to.env as usize);
+        if step >= t || env >= n {
+            return Err(DecodeError::Invalid {
+                field: "timeouts",
+                why: format!("time-out at step {step} env {env} outside the chunk"),
+            });
+        }
+        let i = step * n + env;
+        if !truncated[i] || terminated[i] || seen[i] {
+            return Err(DecodeError::Invalid {
+                field: "timeouts",
+                why: format!("step {step} env {env} is not a (single) time-out"),
+            });
+        }
+        seen[i] = true;
+        shape_of("timeouts.final_obs", to.final_obs.as_ref(), &[s.obs_dim])?;
+        if !to.value.is_finite() {
+            return Err(DecodeError::Invalid {
+                field: "timeouts.value",
+                why: "non-finite".into(),
+            });
+        }
+        if s.hidden > 0 {
+            shape_of("timeouts.h", to.h.as_ref(), &[s.hidden])?;
+            shape_of("timeouts.c", to.c.as_ref(), &[s.hidden])?;
+        }
+    }
+    let n_truncations = (0..t * n).filter(|&i| truncated[i] && !terminated[i]).count();
+    if n_truncations != c.timeouts.len() {
+        return Err(DecodeError::Invalid {
+            field: "timeouts",
+            why: format!("{} time-outs flagged, {} carried", n_truncations, c.timeouts.len()),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn expect() -> Expect {
+        Expect {
+            run_id: "r".into(),
+            config_hash: 7,
+            limits: Limits::default(),
+        }
+    }
+
+    #[test]
+    fn foreign_and_malformed_messages_are_typed_errors() {
+        let hb = Heartbeat {
+            header: Some(Header::new("other", 7)),
+            ..Default::default()
+        };
+        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).unwrap_err();
+        assert_eq!(err.kind(), "foreign_run");
+        let hb = Heartbeat {
+            header: Some(Header::new("r", 8)),
+            ..Default::default()
+        };
+        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).unwrap_err();
+        assert_eq!(err.kind(), "foreign_config");
+        let err = decode_for_run::<Heartbeat>(&[0xff, 0xff, 0xff], &expect()).unwrap_err();
+        assert_eq!(err.kind(), "malformed");
+        let err = decode_for_run::<Heartbeat>(&[], &expect()).unwrap_err();
+        assert_eq!(err.kind(), "no_header");
+        let small = Expect {
+            limits: Limits { max_message_bytes: 4 },
+            ..expect()
+        };
+        let err = decode_for_run::<Heartbeat>(&[0; 5], &small).unwrap_err();
+        assert_eq!(err.kind(), "oversized");
+    }
+
+    #[test]
+    fn a_spec_of_another_run_is_refused() {
+        let spec = RunSpec {
+            header: Some(Header::new("r", 1)),
+            ..Default::default()
+        };
+        assert!(decode_spec(&spec.encode_to_vec(), "r", &Limits::default()).is_ok());
+        let err = decode_spec(&spec.encode_to_vec(), "q", &Limits::default()).unwrap_err();
+        assert_eq!(err.kind(), "foreign_run");
+    }
+}

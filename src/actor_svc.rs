@@ -1,0 +1,292 @@
+//! `dynamite actor`: fetches the run's configuration and the latest weights from the learner,
+//! steps its batch of envs with them, publishes trajectory chunks and heartbeats, and follows
+//! new weights without restarting. In synchronous mode it collects one chunk per weights
+//! version (and round); in asynchronous mode it keeps collecting with the newest it has.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use actor::Collector;
+use actor::chunk::{ChunkOrigin, to_chunk};
+use anyhow::Context;
+use candle_core::Device;
+use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, model_from_bytes};
+use policy::{ActorCritic, ObsNormalizer};
+use prost::Message;
+use proto::validate::{Expect, decode_for_run, decode_spec, decode_weights};
+use proto::{Header, Heartbeat, RunControl, Weights};
+
+use crate::config::RunConfig;
+use crate::net::{BusArgs, Counters, announce_ready, get_until, limits, stopping};
+
+/// Arguments of `dynamite actor`.
+#[derive(Debug, clap::Args)]
+pub struct ActorArgs {
+    #[command(flatten)]
+    bus: BusArgs,
+    /// This actor's index: its id is `a<index>` and its env columns start at
+    /// `index * envs` (env seeds derive from the column), so indices must be distinct.
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    /// Envs to simulate (default: the run's `dist.actor_envs`).
+    #[arg(long)]
+    envs: Option<usize>,
+    /// Simulation threads (default: the run's `train.sim_threads`).
+    #[arg(long)]
+    sim_threads: Option<usize>,
+    /// Seconds to wait for the learner's configuration and weights.
+    #[arg(long, default_value_t = 300.0)]
+    wait_s: f64,
+}
+
+/// The weights an actor acts with.
+struct Policy {
+    model: ActorCritic,
+    normalizer: ObsNormalizer,
+    version: u64,
+    /// (learner epoch, version, round): a change means "collect again".
+    identity: (u64, u64, u32),
+}
+
+fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
+    let meta = ModelMeta {
+        format_version: MODEL_FORMAT_VERSION,
+        policy_version: w.version,
+        policy: serde_json::from_str(&w.model_json).context("weights: model configuration")?,
+        normalizer: serde_json::from_str(&w.normalizer_json).context("weights: normalizer")?,
+        obs_layout: actor::obs_layout(),
+        sim_preset: sim_preset.to_string(),
+    };
+    let model = model_from_bytes(
+        &w.safetensors,
+        &meta,
+        &actor::obs_layout(),
+        Some(sim_preset),
+        &Device::Cpu,
+    )?;
+    Ok(Policy {
+        model,
+        normalizer: meta.normalizer,
+        version: w.version,
+        identity: (w.learner_epoch, w.version, w.round),
+    })
+}
+
+/// Shared with the heartbeat thread.
+#[derive(Debug, Default)]
+struct Status {
+    version: AtomicU64,
+    newest_seen: AtomicU64,
+    chunks_sent: AtomicU64,
+    steps_per_s_milli: AtomicU64,
+}
+
+/// Runs the actor until the learner finishes the run or it is stopped.
+pub fn run(args: &ActorArgs) -> anyhow::Result<()> {
+    let keys = args.bus.keys()?;
+    let bus = Arc::new(args.bus.open()?);
+    let wait = Duration::from_secs_f64(args.wait_s);
+    let spec_bytes =
+        get_until(&bus, &keys.spec(), wait)?.context("no learner answered with the run's configuration")?;
+    let spec = decode_spec(&spec_bytes, &args.bus.run, &proto::Limits::default())?;
+    let cfg = RunConfig::from_toml(&spec.config_toml).context("the learner's configuration")?;
+    let header = spec.header.clone().context("spec without header")?;
+    if cfg.config_hash()? != header.config_hash {
+        anyhow::bail!("the learner's configuration does not match its hash");
+    }
+    let expect = Expect {
+        run_id: args.bus.run.clone(),
+        config_hash: header.config_hash,
+        limits: limits(&cfg),
+    };
+    let n_envs = args.envs.unwrap_or_else(|| cfg.dist.envs_per_actor(cfg.ppo.n_envs));
+    let env_offset = args.index * n_envs;
+    let actor_id = format!("a{}", args.index);
+    let threads = args.sim_threads.unwrap_or(cfg.train.sim_threads);
+    let mut collector = Collector::new(
+        cfg.sim.clone(),
+        &cfg.model,
+        n_envs,
+        cfg.ppo.rollout_len,
+        cfg.train.seed,
+        env_offset,
+        threads,
+    )?;
+    let weights_sub = bus.subscribe(&keys.weights(), 64)?;
+    let control_sub = bus.subscribe(&keys.control(), 16)?;
+    let mut counters = Counters::default();
+    let latest = get_until(&bus, &keys.weights_latest(), wait)?.context("no weights from the learner")?;
+    let mut policy = policy_from(&decode_weights(&latest, &expect)?, &spec.sim_preset)?;
+    let status = Arc::new(Status::default());
+    status.version.store(policy.version, Ordering::SeqCst);
+    status.newest_seen.store(policy.version, Ordering::SeqCst);
+    let heartbeat = spawn_heartbeat(
+        bus.clone(),
+        keys.heartbeat(&actor_id),
+        header.clone(),
+        actor_id.clone(),
+        n_envs,
+        status.clone(),
+        Duration::from_secs_f64(cfg.dist.heartbeat_s),
+    );
+    announce_ready("actor", &format!("{actor_id} envs {n_envs} offset {env_offset}"));
+    let sync = cfg.dist.max_policy_lag == 0;
+    let mut last_collected: Option<(u64, u64, u32)> = None;
+    let mut seq = 0u64;
+    let mut last_query = Instant::now();
+    let finished = |counters: &mut Counters| -> bool {
+        while let Some(m) = control_sub.try_recv() {
+            match decode_for_run::<RunControl>(&m.bytes, &expect) {
+                Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => return true,
+                Ok(_) => {}
+                Err(e) => {
+                    counters.add(&format!("rejected_{}", e.kind()), 1);
+                    tracing::warn!("rejected control message: {e}");
+                }
+            }
+        }
+        false
+    };
+    while !stopping() {
+        if finished(&mut counters) {
+            break;
+        }
+        // Follow the newest weights on the bus.
+        let mut newest: Option<Weights> = None;
+        while let Some(m) = weights_sub.try_recv() {
+            match decode_weights(&m.bytes, &expect) {
+                Ok(w) => newest = Some(w),
+                Err(e) => {
+                    counters.add(&format!("rejected_{}", e.kind()), 1);
+                    tracing::warn!("rejected weights: {e}");
+                }
+            }
+        }
+        if newest.is_none()
+            && sync
+            && last_collected == Some(policy.identity)
+            && last_query.elapsed() > Duration::from_secs(5)
+        {
+            // A broadcast may have been lost (router restart): ask for the latest.
+            last_query = Instant::now();
+            if let Some(bytes) = bus.get(&keys.weights_latest(), Duration::from_secs(2))? {
+                match decode_weights(&bytes, &expect) {
+                    Ok(w) => newest = Some(w),
+                    Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
+                }
+            }
+        }
+        if let Some(w) = newest
+            && (w.learner_epoch, w.version, w.round) != policy.identity
+        {
+            status.newest_seen.store(w.version, Ordering::SeqCst);
+            match policy_from(&w, &spec.sim_preset) {
+                Ok(p) => policy = p,
+                Err(e) => {
+                    counters.add("rejected_weights", 1);
+                    tracing::warn!("weights version {} unusable: {e:#}", w.version);
+                }
+            }
+            status.version.store(policy.version, Ordering::SeqCst);
+        }
+        if sync && last_collected == Some(policy.identity) {
+            if let Some(m) = weights_sub.recv_timeout(Duration::from_millis(50)) {
+                // Put it back in play on the next pass.
+                match decode_weights(&m.bytes, &expect) {
+                    Ok(w) if (w.learner_epoch, w.version, w.round) != policy.identity => {
+                        status.newest_seen.store(w.version, Ordering::SeqCst);
+                        if let Ok(p) = policy_from(&w, &spec.sim_preset) {
+                            policy = p;
+                            status.version.store(policy.version, Ordering::SeqCst);
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
+                }
+            }
+            continue;
+        }
+        let t0 = Instant::now();
+        let rollout = collector.collect(&policy.model, &policy.normalizer)?;
+        let origin = ChunkOrigin {
+            header: &header,
+            actor_id: &actor_id,
+            seq,
+            policy_version: policy.version,
+            env_offset,
+            diverged_total: collector.n_diverged(),
+        };
+        let history_len = if cfg.model.uses_history() {
+            cfg.model.history_len
+        } else {
+            0
+        };
+        let chunk = to_chunk(&rollout, &origin, history_len);
+        bus.put(&keys.traj(&actor_id), chunk.encode_to_vec())?;
+        seq += 1;
+        last_collected = Some(policy.identity);
+        let rate = (rollout.storage.t * rollout.storage.n) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        status.steps_per_s_milli.store((rate * 1000.0) as u64, Ordering::SeqCst);
+        status.chunks_sent.store(seq, Ordering::SeqCst);
+    }
+    heartbeat.stop();
+    println!("finished actor {actor_id} chunks {seq}");
+    Ok(())
+}
+
+/// The heartbeat thread; stops when dropped or asked.
+struct HeartbeatThread {
+    stop: Arc<Mutex<bool>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl HeartbeatThread {
+    fn stop(mut self) {
+        if let Ok(mut s) = self.stop.lock() {
+            *s = true;
+        }
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn spawn_heartbeat(
+    bus: Arc<bus::Bus>,
+    key: String,
+    header: Header,
+    actor_id: String,
+    n_envs: usize,
+    status: Arc<Status>,
+    period: Duration,
+) -> HeartbeatThread {
+    let stop = Arc::new(Mutex::new(false));
+    let stop2 = stop.clone();
+    let handle = std::thread::spawn(move || {
+        loop {
+            if stop2.lock().map(|s| *s).unwrap_or(true) {
+                break;
+            }
+            let version = status.version.load(Ordering::SeqCst);
+            let hb = Heartbeat {
+                header: Some(header.clone()),
+                actor_id: actor_id.clone(),
+                n_envs: n_envs as u32,
+                env_steps_per_s: status.steps_per_s_milli.load(Ordering::SeqCst) as f64 / 1000.0,
+                policy_version: version,
+                lag: status.newest_seen.load(Ordering::SeqCst).saturating_sub(version),
+                chunks_sent: status.chunks_sent.load(Ordering::SeqCst),
+                pid: std::process::id(),
+            };
+            if let Err(e) = bus.put(&key, hb.encode_to_vec()) {
+                tracing::warn!("heartbeat: {e}");
+            }
+            std::thread::sleep(period);
+        }
+    });
+    HeartbeatThread {
+        stop,
+        handle: Some(handle),
+    }
+}

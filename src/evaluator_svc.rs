@@ -1,0 +1,195 @@
+//! `dynamite evaluator`: follows the learner's checkpoint announcements, fetches each
+//! checkpoint's bytes over the bus (no shared filesystem), runs the in-distribution evaluation
+//! on it, writes `runs/<run>/eval/v<version>.json` and publishes the result as metrics. When
+//! several checkpoints are waiting it evaluates the newest and counts the ones it skipped.
+
+use std::collections::BTreeSet;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use actor::CheckpointDriver;
+use anyhow::Context;
+use candle_core::Device;
+use policy::checkpoint::{ModelMeta, model_from_bytes};
+use prost::Message;
+use proto::validate::{Expect, decode_checkpoint, decode_for_run, decode_spec};
+use proto::{CheckpointAnnounce, Metrics, RunControl};
+use serde_json::json;
+
+use crate::config::RunConfig;
+use crate::net::{BusArgs, Counters, announce_ready, get_until, limits, stopping};
+
+/// Arguments of `dynamite evaluator`.
+#[derive(Debug, clap::Args)]
+pub struct EvaluatorArgs {
+    #[command(flatten)]
+    bus: BusArgs,
+    /// Directory holding run directories (results go to `<runs-dir>/<run>/eval/`).
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Episodes per checkpoint (default: the run's `dist.eval_episodes`).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Evaluation seed.
+    #[arg(long, default_value_t = 12345)]
+    seed: u64,
+    /// Seconds to wait for the learner's configuration.
+    #[arg(long, default_value_t = 300.0)]
+    wait_s: f64,
+}
+
+/// Runs the evaluator until the learner finishes the run (and its final checkpoint is
+/// evaluated) or it is stopped.
+pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
+    let keys = args.bus.keys()?;
+    let bus = args.bus.open()?;
+    let spec_bytes = get_until(&bus, &keys.spec(), Duration::from_secs_f64(args.wait_s))?
+        .context("no learner answered with the run's configuration")?;
+    let spec = decode_spec(&spec_bytes, &args.bus.run, &proto::Limits::default())?;
+    let cfg = RunConfig::from_toml(&spec.config_toml)?;
+    let header = spec.header.clone().context("spec without header")?;
+    let expect = Expect {
+        run_id: args.bus.run.clone(),
+        config_hash: header.config_hash,
+        limits: limits(&cfg),
+    };
+    let announces = bus.subscribe(&keys.ckpt_announce(), 256)?;
+    let control = bus.subscribe(&keys.control(), 16)?;
+    let out_dir = args.runs_dir.join(&args.bus.run).join("eval");
+    std::fs::create_dir_all(&out_dir)?;
+    let episodes = args.episodes.unwrap_or(cfg.dist.eval_episodes);
+    let mut counters = Counters::default();
+    let mut waiting: BTreeSet<u64> = BTreeSet::new();
+    let mut final_version: Option<u64> = None;
+    let mut done_up_to = 0u64;
+    let publish = |bus: &bus::Bus, version: u64, env_steps: u64, line: &serde_json::Value| -> anyhow::Result<()> {
+        let mut scalars = std::collections::BTreeMap::new();
+        crate::learner_svc::flatten("", line, &mut scalars);
+        let m = Metrics {
+            header: Some(header.clone()),
+            source: "evaluator".into(),
+            iteration: version,
+            env_steps,
+            scalars: scalars.into_iter().collect(),
+            json: line.to_string(),
+        };
+        bus.put(&keys.metrics("evaluator"), m.encode_to_vec())?;
+        Ok(())
+    };
+    // Tell the learner an evaluator follows this run (it keeps serving the final checkpoint).
+    publish(&bus, 0, 0, &json!({ "ready": true }))?;
+    announce_ready("evaluator", &args.bus.run);
+    let mut env_steps_of = std::collections::BTreeMap::new();
+    while !stopping() {
+        while let Some(m) = control.try_recv() {
+            match decode_for_run::<RunControl>(&m.bytes, &expect) {
+                Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => final_version = Some(c.final_version),
+                Ok(_) => {}
+                Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
+            }
+        }
+        if let Some(m) = announces.recv_timeout(Duration::from_millis(200)) {
+            match decode_for_run::<CheckpointAnnounce>(&m.bytes, &expect) {
+                Ok(a) if a.version > done_up_to => {
+                    env_steps_of.insert(a.version, a.env_steps);
+                    waiting.insert(a.version);
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    counters.add(&format!("rejected_{}", e.kind()), 1);
+                    tracing::warn!("rejected checkpoint announcement: {e}");
+                }
+            }
+            continue;
+        }
+        if let Some(f) = final_version {
+            if done_up_to >= f {
+                break;
+            }
+            waiting.insert(f);
+        }
+        let Some(&version) = waiting.iter().next_back() else {
+            continue;
+        };
+        counters.add("checkpoints_skipped", (waiting.len() - 1) as u64);
+        waiting.clear();
+        match evaluate_version(
+            &bus,
+            &keys,
+            &expect,
+            &spec.sim_preset,
+            &cfg,
+            version,
+            episodes,
+            args.seed,
+        ) {
+            Ok(mut line) => {
+                line["counters"] = json!(counters.0);
+                let path = out_dir.join(format!("v{version:06}.json"));
+                let tmp = path.with_extension("json.tmp");
+                std::fs::write(&tmp, serde_json::to_vec_pretty(&line)?)?;
+                std::fs::rename(&tmp, &path)?;
+                let mut log = std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(out_dir.join("eval.jsonl"))?;
+                writeln!(log, "{line}")?;
+                publish(&bus, version, env_steps_of.get(&version).copied().unwrap_or(0), &line)?;
+                tracing::info!(
+                    "v{version}: timeouts {:.2}, tracking {:.3} m/s",
+                    line["timeout_fraction"].as_f64().unwrap_or(f64::NAN),
+                    line["tracking_error_xy"].as_f64().unwrap_or(f64::NAN)
+                );
+                done_up_to = version;
+            }
+            Err(e) => {
+                counters.add("checkpoints_failed", 1);
+                tracing::warn!("checkpoint v{version}: {e:#}");
+                done_up_to = done_up_to.max(version);
+            }
+        }
+    }
+    println!("finished evaluator up to v{done_up_to}");
+    Ok(())
+}
+
+/// Fetches checkpoint `version` over the bus and evaluates it.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_version(
+    bus: &bus::Bus,
+    keys: &proto::keys::Keys,
+    expect: &Expect,
+    sim_preset: &str,
+    cfg: &RunConfig,
+    version: u64,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
+    let bytes = get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30))?
+        .with_context(|| format!("checkpoint v{version} not served"))?;
+    let ckpt = decode_checkpoint(&bytes, expect)?;
+    let meta: ModelMeta = serde_json::from_str(&ckpt.meta_json).context("checkpoint metadata")?;
+    if meta.policy_version != version {
+        anyhow::bail!("asked for v{version}, got v{}", meta.policy_version);
+    }
+    let model = model_from_bytes(
+        &ckpt.safetensors,
+        &meta,
+        &actor::obs_layout(),
+        Some(sim_preset),
+        &Device::Cpu,
+    )?;
+    let mut driver = CheckpointDriver::new(model, meta.normalizer, version, 1);
+    let t0 = std::time::Instant::now();
+    let mut line = crate::eval::evaluate(
+        &mut driver,
+        cfg.sim.clone(),
+        episodes,
+        episodes,
+        seed,
+        cfg.dist.eval_threads,
+    )?;
+    line["eval_seconds"] = json!(t0.elapsed().as_secs_f64());
+    Ok(line)
+}
