@@ -80,7 +80,10 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
         let n_params: usize = model.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
         let infer_in = input(&cfg, 512, 1, &mut rng)?;
-        let infer = median_ms(|| act(&model, &infer_in, Some(&mut rng.clone())).map(|_| ()), args.reps)?;
+        let infer = median_ms(
+            || act(&model, &infer_in, actor::agent::Sampling::Shared(&mut rng.clone())).map(|_| ()),
+            args.reps,
+        )?;
         let s = 3072;
         let batch = PpoBatch {
             input: input(&cfg, s, 24, &mut rng)?,

@@ -206,7 +206,7 @@ impl Learner {
             }
             self.update(&batch, t_iter, start)?;
             let it = self.trainer.iteration();
-            if it % self.cfg.train.checkpoint_every == 0 {
+            if it.is_multiple_of(self.cfg.train.checkpoint_every) {
                 self.checkpoint()?;
                 last_saved = it;
             }

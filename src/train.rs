@@ -146,8 +146,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
-        if let Some(rng) = extra.get("action_rng") {
-            collector.set_rng(serde_json::from_value(rng.clone()).context("the checkpoint's action stream")?);
+        if let Some(rngs) = extra.get("action_rngs") {
+            collector.set_rngs(serde_json::from_value(rngs.clone()).context("the checkpoint's action streams")?)?;
         }
         trainer
     } else {
@@ -252,7 +252,7 @@ fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Colle
         bar.set_message(progress_message(&line));
         let out_of_time = cfg.train.minutes > 0.0 && start.elapsed().as_secs_f64() > cfg.train.minutes * 60.0;
         if iteration % cfg.train.checkpoint_every == 0 || iteration == cfg.train.iterations || out_of_time {
-            trainer.save(&dir.join("ckpt"), json!({ "action_rng": collector.rng() }))?;
+            trainer.save(&dir.join("ckpt"), json!({ "action_rngs": collector.rngs() }))?;
         }
         if out_of_time {
             break;

@@ -42,24 +42,39 @@ pub fn values(model: &ActorCritic, input: &PolicyInput) -> anyhow::Result<Vec<f3
     Ok(model.forward_input(input)?.value.to_vec1()?)
 }
 
-/// Acts on a batch of inputs; samples from the Gaussian with `rng`, or takes the mean.
-pub fn act(
-    model: &ActorCritic,
-    input: &PolicyInput,
-    rng: Option<&mut rand_chacha::ChaCha8Rng>,
-) -> anyhow::Result<Acted> {
+/// How actions are chosen.
+pub enum Sampling<'a> {
+    /// The mean action (evaluation).
+    Mean,
+    /// Gaussian samples from one stream, row after row.
+    Shared(&'a mut rand_chacha::ChaCha8Rng),
+    /// Gaussian samples, row `i` from stream `i` (one stream per env column, so a column's
+    /// actions do not depend on how columns are split over actors).
+    PerRow(&'a mut [rand_chacha::ChaCha8Rng]),
+}
+
+/// Acts on a batch of inputs: samples from the Gaussian, or takes the mean.
+pub fn act(model: &ActorCritic, input: &PolicyInput, sampling: Sampling<'_>) -> anyhow::Result<Acted> {
     let out = model.forward_input(input)?;
     let mean = out.mean.detach();
     let means: Vec<f32> = mean.flatten_all()?.to_vec1()?;
     let std: Vec<f32> = model.log_std().exp()?.to_vec1()?;
     let act_dim = std.len();
-    let actions: Vec<f32> = match rng {
-        Some(rng) => means
+    let actions: Vec<f32> = match sampling {
+        Sampling::Shared(rng) => means
             .iter()
             .enumerate()
             .map(|(i, m)| m + std[i % act_dim] * rng.sample::<f32, _>(StandardNormal))
             .collect(),
-        None => means.clone(),
+        Sampling::PerRow(rngs) => {
+            assert_eq!(rngs.len() * act_dim, means.len(), "one stream per row");
+            means
+                .iter()
+                .enumerate()
+                .map(|(i, m)| m + std[i % act_dim] * rngs[i / act_dim].sample::<f32, _>(StandardNormal))
+                .collect()
+        }
+        Sampling::Mean => means.clone(),
     };
     let a = Tensor::from_vec(actions.clone(), mean.dims(), &Device::Cpu)?;
     let log_probs = log_prob(&mean, &model.log_std().detach(), &a)?.to_vec1()?;
@@ -228,7 +243,7 @@ impl CheckpointDriver {
     /// Mean actions for raw observations of every env.
     pub fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
         if let Some(r) = &mut self.recurrent {
-            let acted = act(&self.model, &r.input(obs, &self.normalizer)?, None)?;
+            let acted = act(&self.model, &r.input(obs, &self.normalizer)?, Sampling::Mean)?;
             r.set_state(acted.state);
             return Ok(acted.actions);
         }
@@ -243,7 +258,7 @@ impl CheckpointDriver {
             }
             None => obs_input(obs, &self.normalizer)?,
         };
-        Ok(act(&self.model, &input, None)?.actions)
+        Ok(act(&self.model, &input, Sampling::Mean)?.actions)
     }
 
     /// Records which envs ended their episode at the last step.
@@ -345,7 +360,7 @@ mod tests {
         let mut storage = RolloutStorage::new(t, n, 48, 12);
         for _ in 0..t {
             let obs = raw(&mut rng);
-            let acted = act(&model, &obs_input(&obs, &normalizer)?, Some(&mut rng))?;
+            let acted = act(&model, &obs_input(&obs, &normalizer)?, Sampling::Shared(&mut rng))?;
             storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
             for i in 0..n {
                 storage.set_outcome(i, 0.0, i % 7 == 0, false, 0.0);
@@ -397,7 +412,7 @@ mod tests {
                 let obs: Vec<f32> = (0..n * 48).map(|_| rng.random_range(-3.0..3.0)).collect();
                 let store = storage.history.as_mut().expect("history store");
                 let input = tracker.push_and_window(&mut store.streams, &obs, &normalizer)?;
-                let acted = act(&model, &input, Some(&mut rng))?;
+                let acted = act(&model, &input, Sampling::Shared(&mut rng))?;
                 storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
                 let ended: Vec<bool> = (0..n).map(|e| (e + step + chunk) % 4 == 0).collect();
                 for (e, &d) in ended.iter().enumerate() {
@@ -454,7 +469,7 @@ mod tests {
                 let obs: Vec<f32> = (0..n * 48).map(|_| rng.random_range(-3.0..3.0)).collect();
                 store.prev_act.extend_from_slice(&tracker.prev_act);
                 store.first.extend_from_slice(&tracker.first);
-                let mut acted = act(&model, &tracker.input(&obs, &normalizer)?, Some(&mut rng))?;
+                let mut acted = act(&model, &tracker.input(&obs, &normalizer)?, Sampling::Shared(&mut rng))?;
                 tracker.set_state(acted.state.take());
                 storage.push_step(&obs, &acted.actions, &acted.log_probs, &acted.values, &acted.means);
                 let ended: Vec<bool> = (0..n).map(|e| (e + step + chunk) % 3 == 0).collect();

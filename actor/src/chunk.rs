@@ -96,7 +96,7 @@ pub fn to_chunk(r: &Rollout, origin: &ChunkOrigin<'_>, history_len: usize) -> Tr
         .map(|(env, ep)| Episode {
             env: *env as u32,
             total_reward: ep.total_reward,
-            length: ep.length as u32,
+            length: ep.length,
             terminated: ep.reason.is_termination(),
             tracking_error_xy: ep.tracking_error_xy,
             tracking_error_yaw: ep.tracking_error_yaw,

@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
-use crate::agent::{HistoryTracker, RecurrentTracker, act, obs_input, values};
+use crate::agent::{HistoryTracker, RecurrentTracker, Sampling, act, obs_input, values};
 
 /// One time-out inside a rollout.
 #[derive(Debug, Clone)]
@@ -65,13 +65,13 @@ pub struct Collector {
     recurrent: Option<RecurrentTracker>,
     prev_act: Vec<f32>,
     first: Vec<bool>,
-    rng: ChaCha8Rng,
+    rngs: Vec<ChaCha8Rng>,
 }
 
-/// The sampling stream of the envs starting at `env_offset` of run `seed`.
-pub fn action_rng(seed: u64, env_offset: usize) -> ChaCha8Rng {
+/// The action-sampling stream of global env column `env` of run `seed`.
+pub fn action_rng(seed: u64, env: usize) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_EED0_FAC7);
-    rng.set_stream(env_offset as u64);
+    rng.set_stream(env as u64);
     rng
 }
 
@@ -103,7 +103,7 @@ impl Collector {
                 .then(|| RecurrentTracker::new(model.d_model, n_envs)),
             prev_act: vec![0.0; n_envs * sim::ACT_DIM],
             first: vec![true; n_envs],
-            rng: action_rng(seed, env_offset),
+            rngs: (env_offset..env_offset + n_envs).map(|e| action_rng(seed, e)).collect(),
         })
     }
 
@@ -117,14 +117,18 @@ impl Collector {
         self.venv.n_diverged()
     }
 
-    /// The action-sampling stream (saved with training state).
-    pub fn rng(&self) -> &ChaCha8Rng {
-        &self.rng
+    /// The action-sampling streams, one per env column (saved with training state).
+    pub fn rngs(&self) -> &[ChaCha8Rng] {
+        &self.rngs
     }
 
-    /// Replaces the action-sampling stream (resume).
-    pub fn set_rng(&mut self, rng: ChaCha8Rng) {
-        self.rng = rng;
+    /// Replaces the action-sampling streams (resume); their number must match the envs.
+    pub fn set_rngs(&mut self, rngs: Vec<ChaCha8Rng>) -> anyhow::Result<()> {
+        if rngs.len() != self.rngs.len() {
+            anyhow::bail!("{} action streams for {} envs", rngs.len(), self.rngs.len());
+        }
+        self.rngs = rngs;
+        Ok(())
     }
 
     /// Runs one rollout with `model` and the normalizer `frozen` for this weights version.
@@ -165,7 +169,7 @@ impl Collector {
                 }
                 _ => obs_input(&self.obs, frozen)?,
             };
-            let mut acted = act(model, &input, Some(&mut self.rng))?;
+            let mut acted = act(model, &input, Sampling::PerRow(&mut self.rngs))?;
             if let Some(r) = &mut self.recurrent {
                 r.set_state(acted.state.take());
             }
@@ -220,7 +224,7 @@ impl Collector {
                 r.after_step(&acted.actions, &ended);
             }
             crate::agent::record_step(&mut self.prev_act, &mut self.first, &acted.actions, &ended);
-            episodes.extend(step.episodes.into_iter());
+            episodes.extend(step.episodes);
             self.obs = step.obs;
         }
         if self.want_targets {

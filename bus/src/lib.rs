@@ -208,10 +208,10 @@ impl Bus {
             .declare_queryable(key)
             .callback(move |query| {
                 let k = query.key_expr().as_str().to_string();
-                if let Some(bytes) = answer(&k) {
-                    if let Err(e) = query.reply(k.clone(), bytes).wait() {
-                        tracing::warn!("reply on {k} failed: {e}");
-                    }
+                if let Some(bytes) = answer(&k)
+                    && let Err(e) = query.reply(k.clone(), bytes).wait()
+                {
+                    tracing::warn!("reply on {k} failed: {e}");
                 }
             })
             .wait()

@@ -39,13 +39,12 @@ pub fn assemble(chunks: &[&TrajectoryChunk], history_len: usize, obs_dim: usize,
         let (mut obs, mut act, mut lp, mut val, mut mean) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for c in &cols {
-            let (cn, r) = (c.n, step * c.n..(step + 1) * c.n);
+            let r = step * c.n..(step + 1) * c.n;
             obs.extend_from_slice(&c.obs[r.start * obs_dim..r.end * obs_dim]);
             act.extend_from_slice(&c.actions[r.start * act_dim..r.end * act_dim]);
             lp.extend_from_slice(&c.log_probs[r.clone()]);
             val.extend_from_slice(&c.values[r.clone()]);
             mean.extend_from_slice(&c.means[r.start * act_dim..r.end * act_dim]);
-            let _ = cn;
         }
         s.push_step(&obs, &act, &lp, &val, &mean);
         let mut col = 0;

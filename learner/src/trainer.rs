@@ -116,7 +116,7 @@ impl Trainer {
         Ok(Self {
             normalizer: ObsNormalizer::new(setup.model.obs_dim),
             learning_rate: setup.ppo.learning_rate,
-            rng: ChaCha8Rng::seed_from_u64(setup.seed ^ 0x0bad_5eed_0f_ab),
+            rng: ChaCha8Rng::seed_from_u64(setup.seed ^ 0x0bad_5eed_0fab),
             iteration: 0,
             env_steps: 0,
             model,

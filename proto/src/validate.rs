@@ -412,3 +412,157 @@ mod tests {
         assert_eq!(err.kind(), "foreign_run");
     }
 }
+
+/// The decoder and validator driven by random and mutated bytes: never a panic, and whatever
+/// is accepted satisfies every shape check.
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use crate::{Tensor, Timeout};
+
+    /// A tiny deterministic generator (xorshift64*), so the test needs no extra dependency.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n.max(1) as u64) as usize
+        }
+    }
+
+    fn shape() -> ChunkShape {
+        ChunkShape {
+            obs_dim: 3,
+            act_dim: 2,
+            n_targets: 0,
+            history_len: 0,
+            hidden: 0,
+            steps: 2,
+            max_envs: 4,
+        }
+    }
+
+    fn valid_chunk() -> TrajectoryChunk {
+        let (t, n) = (2, 2);
+        let f = |shape: &[usize]| Some(Tensor::from_f32(shape, &vec![0.5; shape.iter().product()]));
+        let mut truncated = vec![0u8; t * n];
+        truncated[3] = 1;
+        TrajectoryChunk {
+            header: Some(Header::new("r", 7)),
+            actor_id: "a0".into(),
+            n_envs: n as u32,
+            steps: t as u32,
+            obs: f(&[t, n, 3]),
+            actions: f(&[t, n, 2]),
+            log_probs: f(&[t, n]),
+            values: f(&[t, n]),
+            means: f(&[t, n, 2]),
+            rewards: f(&[t, n]),
+            prev_actions: f(&[t, n, 2]),
+            episode_start: vec![0; t * n],
+            terminated: vec![0; t * n],
+            truncated,
+            bootstrap_values: f(&[n]),
+            next_obs: f(&[n, 3]),
+            timeouts: vec![Timeout {
+                step: 1,
+                env: 1,
+                final_obs: f(&[3]),
+                value: 0.25,
+                ..Default::default()
+            }],
+            ..Default::default()
+        }
+    }
+
+    fn expect() -> Expect {
+        Expect {
+            run_id: "r".into(),
+            config_hash: 7,
+            limits: Limits::default(),
+        }
+    }
+
+    #[test]
+    fn the_reference_chunk_is_valid_and_its_broken_variants_are_not() {
+        let good = valid_chunk();
+        assert_eq!(
+            decode_chunk(&good.encode_to_vec(), &expect(), &shape()),
+            Ok(good.clone())
+        );
+        let mut c = good.clone();
+        c.obs = Some(Tensor::from_f32(&[2, 2, 4], &[0.0; 16]));
+        assert_eq!(
+            decode_chunk(&c.encode_to_vec(), &expect(), &shape())
+                .unwrap_err()
+                .kind(),
+            "shape"
+        );
+        let mut c = good.clone();
+        c.timeouts.clear();
+        assert_eq!(
+            decode_chunk(&c.encode_to_vec(), &expect(), &shape())
+                .unwrap_err()
+                .kind(),
+            "invalid"
+        );
+        let mut c = good.clone();
+        c.rewards = Some(Tensor::from_f32(&[2, 2], &[0.0, f32::NAN, 0.0, 0.0]));
+        assert_eq!(
+            decode_chunk(&c.encode_to_vec(), &expect(), &shape())
+                .unwrap_err()
+                .kind(),
+            "invalid"
+        );
+        let mut c = good;
+        c.terminated[0] = 2;
+        assert_eq!(
+            decode_chunk(&c.encode_to_vec(), &expect(), &shape())
+                .unwrap_err()
+                .kind(),
+            "invalid"
+        );
+    }
+
+    #[test]
+    fn random_and_mutated_bytes_never_panic_and_never_pass_unchecked() {
+        let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+        let good = valid_chunk().encode_to_vec();
+        let mut accepted = 0;
+        for i in 0..20_000 {
+            let bytes: Vec<u8> = if i % 2 == 0 {
+                (0..rng.below(300)).map(|_| rng.next() as u8).collect()
+            } else {
+                let mut b = good.clone();
+                for _ in 0..1 + rng.below(4) {
+                    match rng.below(3) {
+                        0 => {
+                            let k = rng.below(b.len());
+                            b[k] = rng.next() as u8;
+                        }
+                        1 => b.truncate(rng.below(b.len())),
+                        _ => {
+                            let k = rng.below(b.len());
+                            b.insert(k, rng.next() as u8);
+                        }
+                    }
+                }
+                b
+            };
+            if let Ok(c) = decode_chunk(&bytes, &expect(), &shape()) {
+                accepted += 1;
+                assert!(check_chunk(&c, &shape()).is_ok());
+                assert_eq!(c.header.as_ref().map(|h| h.run_id.as_str()), Some("r"));
+            }
+            let _ = decode_for_run::<Heartbeat>(&bytes, &expect());
+            let _ = decode_weights(&bytes, &expect());
+            let _ = decode_spec(&bytes, "r", &Limits::default());
+        }
+        // Most mutations break the message; a few (inside float payloads) keep it valid.
+        assert!(accepted < 10_000, "{accepted} accepted");
+    }
+}
