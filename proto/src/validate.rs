@@ -381,23 +381,23 @@ mod tests {
             header: Some(Header::new("other", 7)),
             ..Default::default()
         };
-        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).unwrap_err();
+        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).expect_err("rejected");
         assert_eq!(err.kind(), "foreign_run");
         let hb = Heartbeat {
             header: Some(Header::new("r", 8)),
             ..Default::default()
         };
-        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).unwrap_err();
+        let err = decode_for_run::<Heartbeat>(&hb.encode_to_vec(), &expect()).expect_err("rejected");
         assert_eq!(err.kind(), "foreign_config");
-        let err = decode_for_run::<Heartbeat>(&[0xff, 0xff, 0xff], &expect()).unwrap_err();
+        let err = decode_for_run::<Heartbeat>(&[0xff, 0xff, 0xff], &expect()).expect_err("rejected");
         assert_eq!(err.kind(), "malformed");
-        let err = decode_for_run::<Heartbeat>(&[], &expect()).unwrap_err();
+        let err = decode_for_run::<Heartbeat>(&[], &expect()).expect_err("rejected");
         assert_eq!(err.kind(), "no_header");
         let small = Expect {
             limits: Limits { max_message_bytes: 4 },
             ..expect()
         };
-        let err = decode_for_run::<Heartbeat>(&[0; 5], &small).unwrap_err();
+        let err = decode_for_run::<Heartbeat>(&[0; 5], &small).expect_err("rejected");
         assert_eq!(err.kind(), "oversized");
     }
 
@@ -408,7 +408,7 @@ mod tests {
             ..Default::default()
         };
         assert!(decode_spec(&spec.encode_to_vec(), "r", &Limits::default()).is_ok());
-        let err = decode_spec(&spec.encode_to_vec(), "q", &Limits::default()).unwrap_err();
+        let err = decode_spec(&spec.encode_to_vec(), "q", &Limits::default()).expect_err("rejected");
         assert_eq!(err.kind(), "foreign_run");
     }
 }
@@ -498,7 +498,7 @@ mod fuzz {
         c.obs = Some(Tensor::from_f32(&[2, 2, 4], &[0.0; 16]));
         assert_eq!(
             decode_chunk(&c.encode_to_vec(), &expect(), &shape())
-                .unwrap_err()
+                .expect_err("rejected")
                 .kind(),
             "shape"
         );
@@ -506,7 +506,7 @@ mod fuzz {
         c.timeouts.clear();
         assert_eq!(
             decode_chunk(&c.encode_to_vec(), &expect(), &shape())
-                .unwrap_err()
+                .expect_err("rejected")
                 .kind(),
             "invalid"
         );
@@ -514,7 +514,7 @@ mod fuzz {
         c.rewards = Some(Tensor::from_f32(&[2, 2], &[0.0, f32::NAN, 0.0, 0.0]));
         assert_eq!(
             decode_chunk(&c.encode_to_vec(), &expect(), &shape())
-                .unwrap_err()
+                .expect_err("rejected")
                 .kind(),
             "invalid"
         );
@@ -522,7 +522,7 @@ mod fuzz {
         c.terminated[0] = 2;
         assert_eq!(
             decode_chunk(&c.encode_to_vec(), &expect(), &shape())
-                .unwrap_err()
+                .expect_err("rejected")
                 .kind(),
             "invalid"
         );
