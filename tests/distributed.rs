@@ -1,0 +1,379 @@
+//! The distributed system end to end: real `dynamite` processes (router, learner, actors) on
+//! loopback, observed through the bus like any other client. Each test waits on readiness lines
+//! and on the learner's published metrics, never on fixed sleeps.
+//!
+//! - an actor killed with SIGKILL: training continues with the other, the loss is counted, and a
+//!   restarted actor rejoins with the latest weights;
+//! - the learner killed with SIGKILL and restarted with `--resume`: it continues from its last
+//!   checkpoint's iteration, and the running actor follows it;
+//! - the router killed and restarted: every service reconnects, the gap is counted, training
+//!   goes on;
+//! - malformed bytes, wrong shapes, another run id, another configuration and an oversized
+//!   message on the bus: each rejected and counted, nothing crashes, no sample is accepted.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use proto::{Metrics, RunSpec, Tensor, TrajectoryChunk};
+
+const PATIENCE: Duration = Duration::from_secs(180);
+
+/// A small, fast configuration: 2 actors x 4 envs x 8 steps per iteration.
+const CONFIG: &[&str] = &[
+    "--set",
+    "ppo.n_envs=8",
+    "--set",
+    "ppo.rollout_len=8",
+    "--set",
+    "ppo.minibatches=2",
+    "--set",
+    "ppo.epochs=1",
+    "--set",
+    "train.checkpoint_every=2",
+    "--set",
+    "train.iterations=100000",
+    "--set",
+    "train.sim_threads=1",
+    "--set",
+    "dist.actor_envs=4",
+    "--set",
+    "dist.heartbeat_s=0.2",
+    "--set",
+    "dist.missed_heartbeats=10",
+    "--set",
+    "dist.iteration_timeout_s=30",
+    "--set",
+    "dist.resend_after_s=5",
+    "--set",
+    "dist.max_message_mib=1",
+    "--set",
+    "model.hidden=[64, 64]",
+];
+
+/// One service process; killed when dropped.
+struct Proc {
+    name: String,
+    child: Child,
+    lines: Receiver<String>,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Proc {
+    fn start(dir: &Path, name: &str, args: &[String]) -> Proc {
+        let log = std::fs::File::create(dir.join(format!("{name}.log"))).expect("log file");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dynamite"))
+            .current_dir(dir)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(log))
+            .spawn()
+            .expect("the binary starts");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, rx) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let mut p = Proc {
+            name: name.to_string(),
+            child,
+            lines: rx,
+        };
+        p.wait_line("ready ", dir);
+        p
+    }
+
+    fn wait_line(&mut self, prefix: &str, dir: &Path) -> String {
+        let start = Instant::now();
+        while start.elapsed() < PATIENCE {
+            if let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100))
+                && line.starts_with(prefix)
+            {
+                return line;
+            }
+            if let Ok(Some(status)) = self.child.try_wait() {
+                let log = std::fs::read_to_string(dir.join(format!("{}.log", self.name))).unwrap_or_default();
+                panic!("{} exited with {status} before `{prefix}`:\n{log}", self.name);
+            }
+        }
+        panic!("{} printed no `{prefix}` line", self.name);
+    }
+
+    fn alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+/// A test's scratch directory, router port and process arguments.
+struct Cluster {
+    dir: PathBuf,
+    endpoint: String,
+    run: String,
+}
+
+impl Cluster {
+    fn new(name: &str) -> Cluster {
+        let dir = std::env::temp_dir().join(format!("dynamite-dist-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("scratch dir");
+        let port = bus::free_local_port().expect("a free port");
+        Cluster {
+            dir,
+            endpoint: format!("tcp/127.0.0.1:{port}"),
+            run: name.to_string(),
+        }
+    }
+
+    fn args(&self, role: &str, extra: &[&str]) -> Vec<String> {
+        let mut v: Vec<String> = vec![role.into()];
+        if role == "router" {
+            v.extend(["--listen".into(), self.endpoint.clone()]);
+        } else {
+            v.extend([
+                "--run".into(),
+                self.run.clone(),
+                "--connect".into(),
+                self.endpoint.clone(),
+            ]);
+        }
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    }
+
+    fn router(&self) -> Proc {
+        Proc::start(&self.dir, "router", &self.args("router", &[]))
+    }
+
+    fn learner(&self, name: &str, extra: &[&str]) -> Proc {
+        let mut a = self.args("learner", CONFIG);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        Proc::start(&self.dir, name, &a)
+    }
+
+    fn actor(&self, index: usize) -> Proc {
+        Proc::start(
+            &self.dir,
+            &format!("actor{index}"),
+            &self.args("actor", &["--index", &index.to_string()]),
+        )
+    }
+
+    fn client(&self) -> bus::Bus {
+        bus::Bus::open(&bus::BusConfig {
+            connect: vec![self.endpoint.clone()],
+            ..bus::BusConfig::default()
+        })
+        .expect("test client joins the bus")
+    }
+
+    fn keys(&self) -> proto::keys::Keys {
+        proto::keys::Keys::new(&self.run).expect("valid run id")
+    }
+}
+
+/// The learner's metrics as (iteration, scalars), from a subscription.
+struct LearnerMetrics {
+    sub: bus::Subscription,
+    last: HashMap<String, f64>,
+    iteration: u64,
+}
+
+impl LearnerMetrics {
+    fn new(bus: &bus::Bus, keys: &proto::keys::Keys) -> Self {
+        Self {
+            sub: bus.subscribe(&keys.metrics("learner"), 4096).expect("subscribe"),
+            last: HashMap::new(),
+            iteration: 0,
+        }
+    }
+
+    /// Waits until `pred(iteration, scalars)` holds for a published line; returns it.
+    fn wait(
+        &mut self,
+        what: &str,
+        mut pred: impl FnMut(u64, &HashMap<String, f64>) -> bool,
+    ) -> (u64, HashMap<String, f64>) {
+        let start = Instant::now();
+        while start.elapsed() < PATIENCE {
+            if let Some(m) = self.sub.recv_timeout(Duration::from_millis(100)) {
+                let m = Metrics::decode(m.bytes.as_slice()).expect("learner metrics decode");
+                self.iteration = m.iteration;
+                self.last = m.scalars.into_iter().collect();
+                if pred(self.iteration, &self.last) {
+                    return (self.iteration, self.last.clone());
+                }
+            }
+        }
+        panic!(
+            "timed out waiting for {what}; last iteration {} metrics {:?}",
+            self.iteration, self.last
+        );
+    }
+}
+
+fn counter(m: &HashMap<String, f64>, name: &str) -> f64 {
+    m.get(&format!("bus/counters/{name}")).copied().unwrap_or(0.0)
+}
+
+fn batch(m: &HashMap<String, f64>) -> f64 {
+    m.get("batch_env_steps").copied().unwrap_or(0.0)
+}
+
+#[test]
+fn a_killed_actor_is_dropped_and_a_restarted_one_rejoins_with_the_latest_weights() {
+    let c = Cluster::new("actor-kill");
+    let _router = c.router();
+    let bus = c.client();
+    let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+    let _learner = c.learner("learner", &[]);
+    let _a0 = c.actor(0);
+    let mut a1 = c.actor(1);
+    let (it, _) = metrics.wait("3 full iterations", |it, m| it >= 3 && batch(m) == 64.0);
+    a1.child.kill().expect("SIGKILL actor 1");
+    let _ = a1.child.wait();
+    let (lost_at, _) = metrics.wait("actor 1 counted as lost", |_, m| counter(m, "actors_lost") >= 1.0);
+    assert!(lost_at >= it);
+    let (short_at, m) = metrics.wait("iterations with actor 0 alone", |it, m| {
+        it >= lost_at + 3 && batch(m) == 32.0
+    });
+    assert_eq!(m.get("bus/actors_live"), Some(&1.0));
+    drop(a1);
+    let _a1 = c.actor(1);
+    // Its chunks are only admitted if produced by the current weights (synchronous mode).
+    let (back_at, m) = metrics.wait("actor 1 back in the batch", |it, m| it > short_at && batch(m) == 64.0);
+    assert!(
+        counter(&m, "actors_rejoined") + counter(&m, "actor_restarts") >= 1.0,
+        "{m:?}"
+    );
+    // A chunk the restarted actor made with weights that were already replaced is counted as
+    // stale and dropped: the batch is exactly the two actors' columns.
+    assert!(batch(&m) == 64.0);
+    metrics.wait("training goes on", |it, m| it >= back_at + 2 && batch(m) == 64.0);
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
+    let c = Cluster::new("learner-kill");
+    let _router = c.router();
+    let bus = c.client();
+    let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+    let mut learner = c.learner("learner", &[]);
+    let _a0 = c.actor(0);
+    let _a1 = c.actor(1);
+    metrics.wait("5 iterations", |it, _| it >= 5);
+    learner.child.kill().expect("SIGKILL the learner");
+    let _ = learner.child.wait();
+    drop(learner);
+    let ckpt = learner::latest_checkpoint(&c.dir.join("runs").join(&c.run).join("ckpt"))
+        .expect("reading checkpoints")
+        .expect("a complete checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.with_extension("train.json")).expect("train state")).expect("json");
+    let saved = state["iteration"].as_u64().expect("iteration");
+    assert!(saved >= 4 && saved % 2 == 0, "checkpoint at {saved}");
+    let mut resumed = c.learner("learner2", &["--resume"]);
+    // The readiness line already said where it starts; the first update is the next iteration.
+    let _ = resumed.alive();
+    let (it, m) = metrics.wait("an iteration after the restart", |it, m| {
+        it <= saved + 1 && m.get("env_steps").copied() == Some(((saved + 1) * 64) as f64)
+    });
+    assert_eq!(it, saved + 1);
+    assert_eq!(batch(&m), 64.0, "both running actors follow the restarted learner");
+    metrics.wait("training goes on", |it, _| it >= saved + 3);
+}
+
+#[test]
+fn a_restarted_router_is_rejoined_by_every_service_and_the_gap_is_counted() {
+    let c = Cluster::new("router-restart");
+    let mut router = c.router();
+    let _learner = c.learner("learner", &[]);
+    let _a0 = c.actor(0);
+    let _a1 = c.actor(1);
+    {
+        let bus = c.client();
+        let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+        metrics.wait("3 iterations", |it, _| it >= 3);
+    }
+    router.child.kill().expect("SIGKILL the router");
+    let _ = router.child.wait();
+    drop(router);
+    let _router = Proc::start(&c.dir, "router2", &c.args("router", &[]));
+    let bus = c.client();
+    let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+    let (it, m) = metrics.wait("the disconnect counted", |_, m| counter(m, "bus_disconnects") >= 1.0);
+    assert!(counter(&m, "bus_reconnects") >= 1.0, "{m:?}");
+    metrics.wait("full iterations after the restart", |i, m| {
+        i >= it + 3 && batch(m) == 64.0
+    });
+}
+
+#[test]
+fn garbage_on_the_bus_is_rejected_counted_and_never_trained_on() {
+    let c = Cluster::new("garbage");
+    let _router = c.router();
+    let bus = c.client();
+    let keys = c.keys();
+    let mut metrics = LearnerMetrics::new(&bus, &keys);
+    let mut learner = c.learner("learner", &[]);
+    let mut a0 = c.actor(0);
+    let mut a1 = c.actor(1);
+    metrics.wait("2 iterations", |it, _| it >= 2);
+    let spec = RunSpec::decode(
+        bus.get(&keys.spec(), Duration::from_secs(10))
+            .expect("get")
+            .expect("the learner serves its spec")
+            .as_slice(),
+    )
+    .expect("spec decodes");
+    let header = spec.header.expect("header");
+    let evil = keys.traj("evil");
+    let chunk = |header: proto::Header, obs_dim: usize| TrajectoryChunk {
+        header: Some(header),
+        actor_id: "evil".into(),
+        n_envs: 1,
+        steps: 8,
+        obs: Some(Tensor::from_f32(&[8, 1, obs_dim], &vec![0.0; 8 * obs_dim])),
+        ..Default::default()
+    };
+    bus.put(&evil, vec![0xde, 0xad, 0xbe, 0xef, 0xff, 0xff]).expect("put");
+    bus.put(&evil, chunk(header.clone(), 47).encode_to_vec()).expect("put");
+    bus.put(
+        &evil,
+        chunk(proto::Header::new("another-run", header.config_hash), 48).encode_to_vec(),
+    )
+    .expect("put");
+    bus.put(
+        &evil,
+        chunk(proto::Header::new(&c.run, header.config_hash ^ 1), 48).encode_to_vec(),
+    )
+    .expect("put");
+    bus.put(&evil, vec![0u8; 2 << 20]).expect("put");
+    bus.put(&keys.weights(), vec![1, 2, 3]).expect("put");
+    bus.put(&keys.heartbeat("evil"), vec![9; 17]).expect("put");
+    let (_, m) = metrics.wait("every kind of garbage counted", |_, m| {
+        ["malformed", "shape", "foreign_run", "foreign_config", "oversized"]
+            .iter()
+            .all(|k| counter(m, &format!("rejected_{k}")) >= 1.0)
+    });
+    let (it, _) = metrics.wait("training goes on", |it, _| it >= 2);
+    let (_, m2) = metrics.wait("more iterations", |i, _| i >= it + 2);
+    assert_eq!(batch(&m2), 64.0, "no garbage sample in the batch");
+    assert_eq!(
+        m.get("bus/actors_live"),
+        Some(&2.0),
+        "the garbage did not register an actor"
+    );
+    assert!(learner.alive() && a0.alive() && a1.alive(), "nothing crashed");
+}
