@@ -282,7 +282,7 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(ckpt.with_extension("train.json")).expect("train state")).expect("json");
     let saved = state["iteration"].as_u64().expect("iteration");
-    assert!(saved >= 4 && saved % 2 == 0, "checkpoint at {saved}");
+    assert!(saved >= 4 && saved.is_multiple_of(2), "checkpoint at {saved}");
     let mut resumed = c.learner("learner2", &["--resume"]);
     // The readiness line already said where it starts; the first update is the next iteration.
     let _ = resumed.alive();
