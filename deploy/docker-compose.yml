@@ -1,0 +1,48 @@
+# A run on one Docker host: router, learner, two actors and the evaluator on a private network.
+# From the repository root:
+#   docker build -f deploy/Dockerfile -t dynamite .
+#   docker-compose -f deploy/docker-compose.yml up
+# Scale out by adding actor services with distinct --index (env columns and seeds derive from
+# it) and matching dist.actor_envs; on other machines point --connect at the router's address.
+x-service: &service
+  image: dynamite
+  volumes:
+    - ../runs:/work/runs
+  networks: [dynamite]
+  restart: on-failure
+
+services:
+  router:
+    <<: *service
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    ports: ["7447:7447"]
+
+  learner:
+    <<: *service
+    depends_on: [router]
+    command:
+      - learner
+      - --run=compose
+      - --connect=tcp/router:7447
+      - --task=flat
+      - --model=mlp
+      - --set=dist.actor_envs=256
+      - --set=train.sim_threads=1
+
+  actor0:
+    <<: *service
+    depends_on: [learner]
+    command: ["actor", "--run=compose", "--connect=tcp/router:7447", "--index=0"]
+
+  actor1:
+    <<: *service
+    depends_on: [learner]
+    command: ["actor", "--run=compose", "--connect=tcp/router:7447", "--index=1"]
+
+  evaluator:
+    <<: *service
+    depends_on: [learner]
+    command: ["evaluator", "--run=compose", "--connect=tcp/router:7447"]
+
+networks:
+  dynamite: {}
