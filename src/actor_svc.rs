@@ -47,6 +47,8 @@ struct Policy {
     version: u64,
     /// (learner epoch, version, round): a change means "collect again".
     identity: (u64, u64, u32),
+    /// When the learner published it (Unix ns).
+    sent_unix_ns: u64,
 }
 
 fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
@@ -70,6 +72,7 @@ fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
         normalizer: meta.normalizer,
         version: w.version,
         identity: (w.learner_epoch, w.version, w.round),
+        sent_unix_ns: w.sent_unix_ns,
     })
 }
 
@@ -80,6 +83,7 @@ struct Status {
     newest_seen: AtomicU64,
     chunks_sent: AtomicU64,
     steps_per_s_milli: AtomicU64,
+    weights_latency_us: AtomicU64,
 }
 
 /// Runs the actor until the learner finishes the run or it is stopped.
@@ -207,6 +211,11 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<()> {
             }
             continue;
         }
+        if last_collected.map(|(e, v, _)| (e, v)) != Some((policy.identity.0, policy.identity.1)) {
+            // First use of these weights: publication-to-acting latency.
+            let latency_ns = crate::learner_svc::unix_ns().saturating_sub(policy.sent_unix_ns);
+            status.weights_latency_us.store(latency_ns / 1000, Ordering::SeqCst);
+        }
         let t0 = Instant::now();
         let rollout = collector.collect(&policy.model, &policy.normalizer)?;
         let origin = ChunkOrigin {
@@ -278,6 +287,7 @@ fn spawn_heartbeat(
                 lag: status.newest_seen.load(Ordering::SeqCst).saturating_sub(version),
                 chunks_sent: status.chunks_sent.load(Ordering::SeqCst),
                 pid: std::process::id(),
+                weights_latency_ms: status.weights_latency_us.load(Ordering::SeqCst) as f64 / 1000.0,
             };
             if let Err(e) = bus.put(&key, hb.encode_to_vec()) {
                 tracing::warn!("heartbeat: {e}");

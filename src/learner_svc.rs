@@ -91,6 +91,8 @@ struct Learner {
     connected: bool,
     /// Clients watch their link to the router (peers may have none).
     watch_router: bool,
+    /// This iteration's chunk decoding: (seconds, bytes, messages).
+    ingest: (f64, u64, u64),
 }
 
 /// Runs the learner until its budget is spent or it is stopped.
@@ -134,9 +136,12 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         let version: u64 = key.rsplit('/').next()?.parse().ok()?;
         checkpoint_bytes(&ckpt_dir, version, &ckpt_header)
     })?;
+    // A resumed run appends to the metrics of the iterations before it.
     let metrics_file = std::fs::OpenOptions::new()
         .create(true)
-        .append(true)
+        .append(args.resume)
+        .write(true)
+        .truncate(!args.resume)
         .open(dir.join("metrics.jsonl"))?;
     let epoch = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -159,6 +164,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         metrics: std::io::BufWriter::new(metrics_file),
         connected: true,
         watch_router: args.bus.mode == bus::Mode::Client,
+        ingest: (0.0, 0, 0),
     };
     learner.run_loop()
 }
@@ -250,6 +256,7 @@ impl Learner {
             normalizer_json: serde_json::to_string(self.trainer.normalizer())?,
             learner_epoch: self.epoch,
             round,
+            sent_unix_ns: unix_ns(),
         }
         .encode_to_vec())
     }
@@ -398,7 +405,12 @@ impl Learner {
                 last_check = Instant::now();
             }
             if let Some(m) = chunks.recv_timeout(Duration::from_millis(20)) {
-                match decode_chunk(&m.bytes, &self.expect, &self.shape) {
+                let t_decode = Instant::now();
+                let decoded = decode_chunk(&m.bytes, &self.expect, &self.shape);
+                self.ingest.0 += t_decode.elapsed().as_secs_f64();
+                self.ingest.1 += m.bytes.len() as u64;
+                self.ingest.2 += 1;
+                match decoded {
                     Err(e) => self.reject("chunk", &e),
                     Ok(c) if !m.key.ends_with(&format!("/{}", c.actor_id)) => {
                         self.counters.add("rejected_invalid", 1);
@@ -487,6 +499,11 @@ impl Learner {
         line["env_steps_per_s"] = json!(steps as f64 / t_iter.elapsed().as_secs_f64().max(1e-9));
         line["batch_env_steps"] = json!(steps);
         line["time_waiting_s"] = json!(t_wait);
+        let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
+        line["ingest"] = json!({
+            "messages": msgs, "bytes": bytes, "decode_s": secs,
+            "mb_per_s": if secs > 0.0 { bytes as f64 / secs / 1e6 } else { 0.0 },
+        });
         let actors: serde_json::Map<String, serde_json::Value> = self
             .actors
             .iter()
@@ -496,6 +513,7 @@ impl Learner {
                     json!({
                         "envs": a.heartbeat.n_envs, "env_steps_per_s": a.heartbeat.env_steps_per_s,
                         "version": a.heartbeat.policy_version, "lag": a.heartbeat.lag, "lost": a.lost,
+                        "weights_latency_ms": a.heartbeat.weights_latency_ms,
                     }),
                 )
             })
@@ -538,6 +556,14 @@ impl Learner {
         self.bus.put(&self.keys.ckpt_announce(), announce.encode_to_vec())?;
         Ok(())
     }
+}
+
+/// Wall-clock time in Unix nanoseconds.
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
 }
 
 /// Numeric leaves of a JSON value as `a/b/c` keys.

@@ -2,6 +2,7 @@
 //! configuration, then call into the library crates.
 
 mod actor_svc;
+mod bench_bus;
 mod bench_policy;
 mod config;
 mod eval;
@@ -68,6 +69,8 @@ enum Command {
     Evaluator(evaluator_svc::EvaluatorArgs),
     /// A live view of a run's metrics.
     Watch(watch::WatchArgs),
+    /// Bus overhead: `train` in one process vs `up` with actor processes, same work.
+    BenchBus(bench_bus::BenchBusArgs),
 }
 
 fn main() -> ExitCode {
@@ -101,6 +104,7 @@ fn main() -> ExitCode {
         Command::Actor(args) => actor_svc::run(&args),
         Command::Evaluator(args) => evaluator_svc::run(&args),
         Command::Watch(args) => watch::run(&args),
+        Command::BenchBus(args) => bench_bus::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
