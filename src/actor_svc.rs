@@ -300,3 +300,91 @@ fn spawn_heartbeat(
         handle: Some(handle),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The weights contract: what an actor rebuilds from a `Weights` message acts exactly like
+    /// the learner's model, with the learner's normalizer for that version.
+    #[test]
+    fn an_actor_acts_exactly_like_the_learner_from_a_weights_message() -> anyhow::Result<()> {
+        for kind in [
+            policy::ModelKind::Mlp,
+            policy::ModelKind::Dynamite,
+            policy::ModelKind::Lstm,
+        ] {
+            let cfg = policy::PolicyConfig {
+                kind,
+                ..policy::PolicyConfig::default()
+            };
+            let model = ActorCritic::new(&cfg, 11, &Device::Cpu)?;
+            let mut normalizer = ObsNormalizer::new(sim::OBS_DIM);
+            let batch: Vec<f32> = (0..64 * sim::OBS_DIM)
+                .map(|i| ((i * 37) % 101) as f32 / 17.0 - 3.0)
+                .collect();
+            normalizer.update(&batch);
+            let header = Header::new("r", 5);
+            let w = crate::learner_svc::weights_message(&model, &normalizer, 42, &header, (7, 1))?;
+            let expect = Expect {
+                run_id: "r".into(),
+                config_hash: 5,
+                limits: proto::Limits::default(),
+            };
+            let w = decode_weights(&w.encode_to_vec(), &expect)?;
+            let p = policy_from(&w, "flat/train/isaaclab")?;
+            assert_eq!((p.version, p.identity), (42, (7, 42, 1)));
+            assert_eq!(p.normalizer.count, normalizer.count);
+            assert_eq!(p.normalizer.mean, normalizer.mean);
+            assert_eq!(p.normalizer.variance(), normalizer.variance());
+            let input = actor::obs_input(&batch[..8 * sim::OBS_DIM], &normalizer)?;
+            let input = match (kind, input) {
+                (policy::ModelKind::Mlp, i) => i,
+                (_, policy::PolicyInput::Obs(o)) => {
+                    // History and recurrent models: a one-token window / one step from zero state.
+                    if kind == policy::ModelKind::Lstm {
+                        policy::PolicyInput::Sequence {
+                            obs: o.unsqueeze(1)?,
+                            prev_act: candle_core::Tensor::zeros(
+                                (8, 1, sim::ACT_DIM),
+                                candle_core::DType::F32,
+                                &Device::Cpu,
+                            )?,
+                            first: candle_core::Tensor::ones((8, 1), candle_core::DType::F32, &Device::Cpu)?,
+                            h0: candle_core::Tensor::zeros((8, cfg.d_model), candle_core::DType::F32, &Device::Cpu)?,
+                            c0: candle_core::Tensor::zeros((8, cfg.d_model), candle_core::DType::F32, &Device::Cpu)?,
+                        }
+                    } else {
+                        let l = cfg.history_len;
+                        let pad = candle_core::Tensor::zeros(
+                            (8, l - 1, sim::OBS_DIM),
+                            candle_core::DType::F32,
+                            &Device::Cpu,
+                        )?;
+                        let mut mask = vec![0f32; 8 * l];
+                        for r in 0..8 {
+                            mask[r * l + l - 1] = 1.0;
+                        }
+                        policy::PolicyInput::History {
+                            obs: candle_core::Tensor::cat(&[pad, o.unsqueeze(1)?], 1)?,
+                            prev_act: candle_core::Tensor::zeros(
+                                (8, l, sim::ACT_DIM),
+                                candle_core::DType::F32,
+                                &Device::Cpu,
+                            )?,
+                            mask: candle_core::Tensor::from_vec(mask, (8, l), &Device::Cpu)?,
+                        }
+                    }
+                }
+                (_, other) => other,
+            };
+            let a: Vec<f32> = model.forward_input(&input)?.mean.flatten_all()?.to_vec1()?;
+            let b: Vec<f32> = p.model.forward_input(&input)?.mean.flatten_all()?.to_vec1()?;
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{kind:?} actions differ"
+            );
+        }
+        Ok(())
+    }
+}

@@ -245,20 +245,14 @@ impl Learner {
     }
 
     fn weights_message(&self, round: u32) -> anyhow::Result<Vec<u8>> {
-        let model = self.trainer.model();
-        let safetensors = policy::checkpoint::weights_bytes(model)?;
-        Ok(Weights {
-            header: Some(self.header.clone()),
-            version: self.trainer.iteration(),
-            checksum: proto::fnv1a64(&safetensors),
-            safetensors,
-            model_json: serde_json::to_string(model.config())?,
-            normalizer_json: serde_json::to_string(self.trainer.normalizer())?,
-            learner_epoch: self.epoch,
-            round,
-            sent_unix_ns: unix_ns(),
-        }
-        .encode_to_vec())
+        let w = weights_message(
+            self.trainer.model(),
+            self.trainer.normalizer(),
+            self.trainer.iteration(),
+            &self.header,
+            (self.epoch, round),
+        )?;
+        Ok(w.encode_to_vec())
     }
 
     fn publish_weights(&mut self, round: u32) -> anyhow::Result<()> {
@@ -556,6 +550,29 @@ impl Learner {
         self.bus.put(&self.keys.ckpt_announce(), announce.encode_to_vec())?;
         Ok(())
     }
+}
+
+/// The weights message of `model` at `version`, with the normalizer frozen for it;
+/// `(epoch, round)` identify the learner process and the re-send.
+pub fn weights_message(
+    model: &policy::ActorCritic,
+    normalizer: &policy::ObsNormalizer,
+    version: u64,
+    header: &Header,
+    (epoch, round): (u64, u32),
+) -> anyhow::Result<Weights> {
+    let safetensors = policy::checkpoint::weights_bytes(model)?;
+    Ok(Weights {
+        header: Some(header.clone()),
+        version,
+        checksum: proto::fnv1a64(&safetensors),
+        safetensors,
+        model_json: serde_json::to_string(model.config())?,
+        normalizer_json: serde_json::to_string(normalizer)?,
+        learner_epoch: epoch,
+        round,
+        sent_unix_ns: unix_ns(),
+    })
 }
 
 /// Wall-clock time in Unix nanoseconds.
