@@ -539,6 +539,9 @@ mod fuzz {
             } else {
                 let mut b = good.clone();
                 for _ in 0..1 + rng.below(4) {
+                    if b.is_empty() {
+                        break;
+                    }
                     match rng.below(3) {
                         0 => {
                             let k = rng.below(b.len());
