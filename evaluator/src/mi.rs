@@ -3,10 +3,10 @@
 //! I(X; Y) = ψ(k) + ψ(N) − ⟨ψ(n_x + 1) + ψ(n_y + 1)⟩, in nats. Brute-force neighbour search,
 //! O(N²): meant for the few thousand latent samples an evaluation collects.
 
-/// The digamma function ψ(x) for x > 0 (recurrence to x ≥ 6, then the asymptotic series).
+/// The digamma function ψ(x) for x > 0 (recurrence to x ≥ 10, then the asymptotic series).
 pub fn digamma(mut x: f64) -> f64 {
     let mut r = 0.0;
-    while x < 6.0 {
+    while x < 10.0 {
         r -= 1.0 / x;
         x += 1.0;
     }
@@ -93,11 +93,17 @@ mod tests {
 
     #[test]
     fn ksg_on_bivariate_gaussians_matches_the_closed_form() {
-        for (rho, seed) in [(0.0, 1), (0.5, 2), (0.9, 3)] {
-            let (x, y) = gaussian_pair(rho, 1500, seed);
+        // The estimator's spread at N = 1000 is a few hundredths of a nat: average 4 draws.
+        for rho in [0.0, 0.5, 0.9] {
             let truth = -0.5 * (1.0f64 - rho * rho).ln();
-            let est = ksg(&x, 1, &y, 1, 5).expect("enough samples");
-            assert!((est - truth).abs() < 0.04, "rho {rho}: {est} vs {truth}");
+            let est = (0..4)
+                .map(|seed| {
+                    let (x, y) = gaussian_pair(rho, 1000, seed);
+                    ksg(&x, 1, &y, 1, 5).expect("enough samples")
+                })
+                .sum::<f64>()
+                / 4.0;
+            assert!((est - truth).abs() < 0.03, "rho {rho}: {est} vs {truth}");
         }
     }
 }

@@ -33,7 +33,9 @@ impl Ridge {
     /// Fits `y ≈ x w + b` on the rows of `x` (`n × d`) with penalty `alpha`.
     pub fn fit(x: &[f64], d: usize, y: &[f64], alpha: f64) -> Ridge {
         let n = y.len();
-        let mean: Vec<f64> = (0..d).map(|j| (0..n).map(|i| x[i * d + j]).sum::<f64>() / n as f64).collect();
+        let mean: Vec<f64> = (0..d)
+            .map(|j| (0..n).map(|i| x[i * d + j]).sum::<f64>() / n as f64)
+            .collect();
         let scale: Vec<f64> = (0..d)
             .map(|j| {
                 let v = (0..n).map(|i| (x[i * d + j] - mean[j]).powi(2)).sum::<f64>() / n as f64;
@@ -87,7 +89,9 @@ pub fn r2(y: &[f64], pred: &[f64]) -> f64 {
 }
 
 fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
-    idx.iter().flat_map(|&i| x[i * d..(i + 1) * d].iter().copied()).collect()
+    idx.iter()
+        .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
+        .collect()
 }
 
 /// The penalties tried by the inner cross-validation.
@@ -159,8 +163,12 @@ mod tests {
         let groups: Vec<u64> = (0..500).map(|i| (i / 7) as u64).collect();
         let folds = grouped_folds(&groups, 5, 9);
         for g in 0..=(499 / 7) {
-            let f: std::collections::BTreeSet<usize> =
-                groups.iter().zip(&folds).filter(|(x, _)| **x == g as u64).map(|(_, f)| *f).collect();
+            let f: std::collections::BTreeSet<usize> = groups
+                .iter()
+                .zip(&folds)
+                .filter(|(x, _)| **x == g as u64)
+                .map(|(_, f)| *f)
+                .collect();
             assert_eq!(f.len(), 1, "episode {g} in folds {f:?}");
         }
         let used: std::collections::BTreeSet<usize> = folds.iter().copied().collect();

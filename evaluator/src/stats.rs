@@ -365,7 +365,12 @@ pub fn factorial_2x2(
     aux: &[(u64, f64)],
     neither: &[(u64, f64)],
 ) -> Result<Factorial, StatsError> {
-    let cells = [("dynamite", both), ("no_aux", bottleneck), ("aux_only", aux), ("no_latent", neither)];
+    let cells = [
+        ("dynamite", both),
+        ("no_aux", bottleneck),
+        ("aux_only", aux),
+        ("no_latent", neither),
+    ];
     let maps: Vec<BTreeMap<u64, f64>> = cells.iter().map(|(n, v)| by_seed(n, v)).collect::<Result<_, _>>()?;
     for (i, (name_i, _)) in cells.iter().enumerate() {
         for (j, _) in cells.iter().enumerate() {
@@ -485,13 +490,23 @@ mod tests {
                 .map(|(s, n)| (s as u64, 1.0 + b + a + i + n * (1.0 + b)))
                 .collect()
         };
-        let f = factorial_2x2(&cell(0.1, 0.2, 0.05), &cell(0.1, 0.0, 0.0), &cell(0.0, 0.2, 0.0), &cell(0.0, 0.0, 0.0))
-            .expect("factorial");
+        let f = factorial_2x2(
+            &cell(0.1, 0.2, 0.05),
+            &cell(0.1, 0.0, 0.0),
+            &cell(0.0, 0.2, 0.0),
+            &cell(0.0, 0.0, 0.0),
+        )
+        .expect("factorial");
         close(f.bottleneck.mean_diff, 0.1 + 0.025, 0.01);
         close(f.aux.mean_diff, 0.2 + 0.025, 0.01);
         close(f.interaction.mean_diff, 0.05, 0.01);
-        let err = factorial_2x2(&cell(0.1, 0.2, 0.05), &cell(0.1, 0.0, 0.0)[1..], &cell(0.0, 0.2, 0.0), &cell(0.0, 0.0, 0.0))
-            .expect_err("missing seed");
+        let err = factorial_2x2(
+            &cell(0.1, 0.2, 0.05),
+            &cell(0.1, 0.0, 0.0)[1..],
+            &cell(0.0, 0.2, 0.0),
+            &cell(0.0, 0.0, 0.0),
+        )
+        .expect_err("missing seed");
         assert!(matches!(err, StatsError::Unpaired { seed: 0, .. }), "{err:?}");
     }
 }
