@@ -116,7 +116,7 @@ pub fn ridge_probe(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, see
             train.iter().map(|&i| y[i]).collect::<Vec<_>>(),
             train.iter().map(|&i| groups[i]).collect::<Vec<_>>(),
         );
-        let alpha = best_alpha(&xt, d, &yt, &gt, k.min(3).max(2), seed ^ (f as u64 + 1));
+        let alpha = best_alpha(&xt, d, &yt, &gt, k.clamp(2, 3), seed ^ (f as u64 + 1));
         chosen.push(alpha);
         let model = Ridge::fit(&xt, d, &yt, alpha);
         for (&i, p) in test.iter().zip(model.predict(&rows(x, d, &test))) {
