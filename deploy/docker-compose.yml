@@ -1,7 +1,9 @@
 # A run on one Docker host: router, learner, two actors and the evaluator on a private network.
 # From the repository root:
 #   docker build -f deploy/Dockerfile -t dynamite .
-#   docker-compose -f deploy/docker-compose.yml up
+#   MINUTES=10 docker-compose -f deploy/docker-compose.yml up
+# (without registry access: `cargo build --release && deploy/local-image.sh` builds the image
+# from the local binary instead.)
 # Scale out by adding actor services with distinct --index (env columns and seeds derive from
 # it) and matching dist.actor_envs; on other machines point --connect at the router's address.
 x-service: &service
@@ -28,6 +30,7 @@ services:
       - --model=mlp
       - --set=dist.actor_envs=256
       - --set=train.sim_threads=1
+      - --set=train.minutes=${MINUTES:-60}
 
   actor0:
     <<: *service
