@@ -35,6 +35,14 @@ pub struct EvalArgs {
     /// Simulation threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// `id`: the in-distribution evaluation (walking criterion); `sweeps`: the OOD sweeps;
+    /// `push`: push recovery; `all`: sweeps and push recovery. Episodes are per level.
+    #[arg(long, default_value = "id", value_parser = ["id", "sweeps", "push", "all"])]
+    suite: String,
+    /// Where `--suite` writes suite.json, suite.md and the plots (default: next to the checkpoint,
+    /// `<stem>.eval/`).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// The walking-criterion evaluation settings applied to a task config.
@@ -113,6 +121,27 @@ pub fn evaluate(
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let stem = args.ckpt.with_extension("");
     let mut driver = CheckpointDriver::load(&stem, &crate::train::sim_identity(&args.config), 1)?;
+    if args.suite != "id" {
+        let out = args.out.clone().unwrap_or_else(|| stem.with_extension("eval"));
+        let report = crate::suite::run_suite(
+            &mut driver,
+            args.config.resolve()?,
+            &args.suite,
+            args.episodes,
+            args.seed,
+            args.threads,
+            &stem.display().to_string(),
+            &out,
+        )?;
+        println!("{}", crate::suite::markdown(&report));
+        println!(
+            "wrote {} ({:.0} s, {:.0} s per 1000 episodes)",
+            out.display(),
+            report["wall_s"].as_f64().unwrap_or(0.0),
+            report["seconds_per_1000_episodes"].as_f64().unwrap_or(0.0)
+        );
+        return Ok(());
+    }
     let mut summary = evaluate(
         &mut driver,
         args.config.resolve()?,

@@ -12,6 +12,7 @@ mod net;
 mod render;
 mod router;
 mod sim_cmd;
+mod suite;
 mod train;
 mod up;
 mod watch;

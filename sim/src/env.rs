@@ -158,6 +158,15 @@ impl G1Env {
         self.command
     }
 
+    /// The current velocity-tracking error ||v_xy - cmd_xy|| (m/s) from the true state: base
+    /// velocity in the yaw-aligned frame (the definition the episode summaries average).
+    pub fn tracking_error_xy(&self) -> f32 {
+        let pose = self.world.base_pose();
+        let yaw_rot = Rotation::from_rotation_z(yaw_of(&pose.rotation));
+        let v = rotate_inv(&yaw_rot, self.world.base_linvel_world());
+        (v[0] - self.command[0]).hypot(v[1] - self.command[1])
+    }
+
     /// Control steps into the current episode.
     pub fn step_in_episode(&self) -> u32 {
         self.step_in_episode
