@@ -311,20 +311,13 @@ pub struct PushOutcome {
     pub post_push_return: f32,
 }
 
-/// Scores one env's post-push trace: per-step tracking errors, rewards and whether the step
-/// ended the episode by a fall; `hold` steps below `threshold` in a row count as recovered.
-pub fn score_push(
-    errors: &[f32],
-    rewards: &[f32],
-    fell_at: Option<usize>,
-    threshold: f32,
-    hold: usize,
-    dt: f32,
-) -> PushOutcome {
-    let end = fell_at.map(|f| f + 1).unwrap_or(errors.len()).min(errors.len());
-    let peak_error = errors[..end].iter().copied().fold(0.0, f32::max);
-    let post_push_return = rewards[..end].iter().sum();
-    if fell_at.is_some() {
+/// Scores one env's post-push trace: the tracking errors of the steps it stood through, the
+/// rewards of every window step (the fall step included), and whether it fell in the window;
+/// `hold` steps below `threshold` in a row count as recovered, unless it fell.
+pub fn score_push(errors: &[f32], rewards: &[f32], fell: bool, threshold: f32, hold: usize, dt: f32) -> PushOutcome {
+    let peak_error = errors.iter().copied().fold(0.0, f32::max);
+    let post_push_return = rewards.iter().sum();
+    if fell {
         // A fall is a failure, whatever the error did before it.
         return PushOutcome {
             fell: true,
@@ -372,8 +365,10 @@ pub fn run_push_recovery(
             .collect();
         let mut errors = vec![Vec::with_capacity(window); episodes];
         let mut rewards = vec![Vec::with_capacity(window); episodes];
-        let mut fell_at: Vec<Option<usize>> = vec![None; episodes];
+        let mut fell = vec![false; episodes];
         let mut fell_before = vec![false; episodes];
+        // The episode step each env is at (an env that just ended has already been reset).
+        let mut at = vec![0u32; episodes];
         run_episodes(
             driver,
             cfg,
@@ -383,38 +378,28 @@ pub fn run_push_recovery(
             threads,
             |venv, step, finished| {
                 for i in 0..episodes {
-                    if finished[i] || fell_at[i].is_some() {
+                    if finished[i] || fell[i] || fell_before[i] {
                         continue;
                     }
-                    let t = venv.envs()[i].step_in_episode();
-                    let ended = step.terminated[i] || step.truncated[i];
-                    // `step_in_episode` has already been reset for an env that just ended; its
-                    // window position is the length of what was recorded so far.
-                    let in_window = if ended {
-                        !errors[i].is_empty()
-                    } else {
-                        t > push_step && (t as usize) <= push_step as usize + window
-                    };
-                    if ended && errors[i].is_empty() && step.terminated[i] {
-                        fell_before[i] = true;
-                    }
-                    if in_window && errors[i].len() < window {
-                        errors[i].push(if ended {
-                            f32::INFINITY
-                        } else {
-                            venv.envs()[i].tracking_error_xy()
-                        });
-                        rewards[i].push(step.rewards[i]);
-                        if step.terminated[i] {
-                            fell_at[i] = Some(errors[i].len() - 1);
+                    at[i] += 1;
+                    let in_window = at[i] > push_step && (at[i] as usize) <= push_step as usize + window;
+                    if step.terminated[i] {
+                        if in_window {
+                            fell[i] = true;
+                            rewards[i].push(step.rewards[i]);
+                        } else if at[i] <= push_step {
+                            fell_before[i] = true;
                         }
+                    } else if in_window {
+                        errors[i].push(venv.envs()[i].tracking_error_xy());
+                        rewards[i].push(step.rewards[i]);
                     }
                 }
             },
         )?;
         let outcomes: Vec<PushOutcome> = (0..episodes)
-            .filter(|&i| !fell_before[i] && !errors[i].is_empty())
-            .map(|i| score_push(&errors[i], &rewards[i], fell_at[i], protocol.threshold, hold, dt))
+            .filter(|&i| !fell_before[i])
+            .map(|i| score_push(&errors[i], &rewards[i], fell[i], protocol.threshold, hold, dt))
             .collect();
         let n = outcomes.len().max(1) as f64;
         let recovered: Vec<f64> = outcomes.iter().filter_map(|o| o.recovery_s.map(f64::from)).collect();
@@ -426,14 +411,21 @@ pub fn run_push_recovery(
             "fall_rate": outcomes.iter().filter(|o| o.fell).count() as f64 / n,
             "recovery_rate": recovered.len() as f64 / n,
             "mean_recovery_s": if recovered.is_empty() { None } else { Some(recovered.iter().sum::<f64>() / recovered.len() as f64) },
-            "mean_peak_error": outcomes.iter().map(|o| o.peak_error.min(1e3) as f64).sum::<f64>() / n,
+            "mean_peak_error": outcomes.iter().map(|o| o.peak_error as f64).sum::<f64>() / n,
             "mean_post_push_return": outcomes.iter().map(|o| o.post_push_return as f64).sum::<f64>() / n,
         }));
     }
     Ok(json!({
-        "protocol": { "settle_s": protocol.settle_s, "window_s": protocol.window_s, "threshold_m_s": protocol.threshold, "hold_s": protocol.hold_s },
+        "protocol": {
+            "settle_s": round6(protocol.settle_s), "window_s": round6(protocol.window_s),
+            "threshold_m_s": round6(protocol.threshold), "hold_s": round6(protocol.hold_s),
+        },
         "magnitudes": out,
     }))
+}
+
+fn round6(x: f32) -> f64 {
+    (f64::from(x) * 1e6).round() / 1e6
 }
 
 /// Markdown tables of a suite result.
@@ -701,12 +693,12 @@ mod tests {
 
     #[test]
     fn a_fall_is_a_failure_never_a_recovery() {
-        // The error drops below the threshold and stays there, but the robot falls at step 5.
+        // The error drops below the threshold and stays there, then the robot falls.
         let errors = [2.0, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1];
-        let rewards = [0.1; 8];
-        let fell = score_push(&errors, &rewards, Some(5), 0.3, 2, 0.02);
+        let rewards = [0.1; 9];
+        let fell = score_push(&errors, &rewards, true, 0.3, 2, 0.02);
         assert!(fell.fell && fell.recovery_s.is_none());
-        let ok = score_push(&errors, &rewards, None, 0.3, 2, 0.02);
+        let ok = score_push(&errors, &rewards[..8], false, 0.3, 2, 0.02);
         assert!(!ok.fell);
         assert_eq!(ok.recovery_s, Some(2.0 * 0.02));
         assert_eq!(ok.peak_error, 2.0);
@@ -715,9 +707,9 @@ mod tests {
     #[test]
     fn recovery_needs_the_whole_hold_period() {
         let errors = [0.1, 0.5, 0.1, 0.1, 0.5, 0.1, 0.1, 0.1];
-        let out = score_push(&errors, &[0.0; 8], None, 0.3, 3, 0.02);
+        let out = score_push(&errors, &[0.0; 8], false, 0.3, 3, 0.02);
         assert_eq!(out.recovery_s, Some(5.0 * 0.02));
-        let never = score_push(&[0.1, 0.5, 0.1, 0.5], &[0.0; 4], None, 0.3, 2, 0.02);
+        let never = score_push(&[0.1, 0.5, 0.1, 0.5], &[0.0; 4], false, 0.3, 2, 0.02);
         assert_eq!(never.recovery_s, None);
     }
 
