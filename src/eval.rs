@@ -36,8 +36,10 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// `id`: the in-distribution evaluation (walking criterion); `sweeps`: the OOD sweeps;
-    /// `push`: push recovery; `all`: sweeps and push recovery. Episodes are per level.
-    #[arg(long, default_value = "id", value_parser = ["id", "sweeps", "push", "all"])]
+    /// `push`: push recovery; `all`: sweeps and push recovery (episodes are per level);
+    /// `representation`: probes, mutual information, disentanglement and geometry of the
+    /// policy's latent on the task with its domain randomization.
+    #[arg(long, default_value = "id", value_parser = ["id", "sweeps", "push", "all", "representation"])]
     suite: String,
     /// Where `--suite` writes suite.json, suite.md and the plots (default: next to the checkpoint,
     /// `<stem>.eval/`).

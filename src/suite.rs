@@ -428,6 +428,112 @@ fn round6(x: f32) -> f64 {
     (f64::from(x) * 1e6).round() / 1e6
 }
 
+/// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
+/// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
+/// true factor values and episode ids, and analyses it: per factor target a ridge probe (R²,
+/// 5 folds grouped by episode) and the KSG mutual information (per dimension: its best
+/// dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
+/// episodes, scored on odd ones), and the geometry of the representation.
+pub fn run_representation(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<serde_json::Value> {
+    use evaluator::{disentangle, geometry, mi, probe};
+    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
+    driver.reset(envs);
+    let (mut z, mut v, mut groups) = (Vec::new(), Vec::new(), Vec::new());
+    let mut dim = 0;
+    let mut episode_of = vec![0u64; envs];
+    let mut obs = venv.observations();
+    for _ in 0..steps {
+        let targets = venv.factor_targets();
+        let acted = driver.act_full(&obs)?;
+        let Some((features, d)) = acted.features.clone() else {
+            return Ok(json!({ "skipped": "this model has no representation to analyse (MLP)" }));
+        };
+        dim = d;
+        z.extend(features.iter().map(|&x| f64::from(x)));
+        v.extend(targets.iter().map(|&x| f64::from(x)));
+        groups.extend((0..envs).map(|e| e as u64 * 1_000_000 + episode_of[e]));
+        let step = venv.step(&acted.actions);
+        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        for (e, done) in ended.iter().enumerate() {
+            episode_of[e] += u64::from(*done);
+        }
+        driver.after_step(&acted.actions, &ended);
+        obs = step.obs;
+    }
+    let n = groups.len();
+    let nt = sim::dynamics::N_TARGETS;
+    let column = |k: usize| -> Vec<f64> { (0..n).map(|i| v[i * nt + k]).collect() };
+    let varying: Vec<usize> = (0..nt)
+        .filter(|&k| {
+            let c = column(k);
+            c.iter().any(|x| (x - c[0]).abs() > 1e-9)
+        })
+        .collect();
+    // KSG is O(N²): a fixed, evenly spaced subsample.
+    let stride = (n / 2000).max(1);
+    let sub: Vec<usize> = (0..n).step_by(stride).collect();
+    let z_sub: Vec<f64> = sub
+        .iter()
+        .flat_map(|&i| z[i * dim..(i + 1) * dim].iter().copied())
+        .collect();
+    let mut per_target = Vec::new();
+    for &k in &varying {
+        let y = column(k);
+        let (r2, alphas) = probe::ridge_probe(&z, dim, &y, &groups, 5, seed);
+        let y_sub: Vec<f64> = sub.iter().map(|&i| y[i]).collect();
+        let per_dim = mi::per_dimension(&z_sub, dim, &y_sub, 5);
+        let best = per_dim.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+        per_target.push(json!({
+            "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas,
+            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_sub, dim, &y_sub, 1, 5),
+        }));
+    }
+    let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
+    let test: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 1).collect();
+    let m = varying.len();
+    let take = |rows: &[usize], src: &[f64], w: usize, cols: Option<&[usize]>| -> Vec<f64> {
+        rows.iter()
+            .flat_map(|&i| match cols {
+                Some(c) => c.iter().map(|&k| src[i * w + k]).collect::<Vec<_>>(),
+                None => src[i * w..(i + 1) * w].to_vec(),
+            })
+            .collect()
+    };
+    let (z_tr, z_te) = (take(&train, &z, dim, None), take(&test, &z, dim, None));
+    let (v_tr, v_te) = (
+        take(&train, &v, nt, Some(&varying)),
+        take(&test, &v, nt, Some(&varying)),
+    );
+    let v_all = take(&(0..n).collect::<Vec<_>>(), &v, nt, Some(&varying));
+    let disentanglement = if m > 0 && !train.is_empty() && !test.is_empty() {
+        let dci = disentangle::dci(&z_tr, &z_te, dim, &v_tr, &v_te, m, 1.0);
+        json!({
+            "mig": disentangle::mig(&z, dim, &v_all, m, 20),
+            "dci_disentanglement": dci.disentanglement, "dci_completeness": dci.completeness,
+            "dci_informativeness": dci.informativeness,
+            "sap": disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
+        })
+    } else {
+        json!(null)
+    };
+    let g = geometry::geometry(&z, dim);
+    Ok(json!({
+        "samples": n, "episodes": groups.iter().collect::<std::collections::BTreeSet<_>>().len(), "dim": dim,
+        "targets": per_target, "disentanglement": disentanglement,
+        "geometry": {
+            "effective_rank": g.effective_rank, "study_rank_ratio": g.study_rank_ratio,
+            "participation_ratio": g.participation_ratio, "condition_number": g.condition_number,
+        },
+    }))
+}
+
 /// Markdown tables of a suite result.
 pub fn markdown(report: &serde_json::Value) -> String {
     let mut s = String::new();
@@ -474,6 +580,48 @@ pub fn markdown(report: &serde_json::Value) -> String {
                 f(&d["worst_case"], 2),
                 f(&d["degradation"], 2),
                 f(&d["retention"], 3)
+            );
+        }
+    }
+    if let Some(rep) = report.get("representation") {
+        let _ = writeln!(
+            s,
+            "## Representation ({} samples, {} episodes, {} dims)\n",
+            rep["samples"], rep["episodes"], rep["dim"]
+        );
+        if let Some(skip) = rep["skipped"].as_str() {
+            let _ = writeln!(s, "{skip}\n");
+        }
+        if let Some(t) = rep["targets"].as_array() {
+            let _ = writeln!(
+                s,
+                "| factor target | ridge R² (5 folds by episode) | KSG MI best dim (nats) | KSG MI joint (nats) |"
+            );
+            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            for r in t {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} |",
+                    r["target"].as_str().unwrap_or("?"),
+                    f(&r["ridge_r2"], 3),
+                    f(&r["ksg_mi_best_dim_nats"], 3),
+                    f(&r["ksg_mi_joint_nats"], 3)
+                );
+            }
+            let d = &rep["disentanglement"];
+            let g = &rep["geometry"];
+            let _ = writeln!(
+                s,
+                "\nMIG {} | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
+                f(&d["mig"], 3),
+                f(&d["dci_disentanglement"], 3),
+                f(&d["dci_completeness"], 3),
+                f(&d["dci_informativeness"], 3),
+                f(&d["sap"], 3),
+                f(&g["effective_rank"], 2),
+                f(&g["study_rank_ratio"], 2),
+                f(&g["participation_ratio"], 2),
+                f(&g["condition_number"], 1)
             );
         }
     }
@@ -647,7 +795,7 @@ pub fn run_suite(
     checkpoint: &str,
     out: &Path,
 ) -> anyhow::Result<serde_json::Value> {
-    let cfg = crate::eval::in_distribution(task);
+    let cfg = crate::eval::in_distribution(task.clone());
     std::fs::create_dir_all(out)?;
     let t0 = Instant::now();
     let mut report = json!({
@@ -671,6 +819,14 @@ pub fn run_suite(
             PushProtocol::default(),
         )?;
         total_episodes += magnitudes.len() * episodes;
+    }
+    if suite == "representation" {
+        // Randomized dynamics (the factors must vary), the run's own command distribution, no
+        // observation noise and no pushes.
+        let mut rcfg = task.clone();
+        rcfg.task.observation.noise = false;
+        rcfg.task.pushes.enabled = false;
+        report["representation"] = run_representation(driver, &rcfg, 32, 400, seed, threads)?;
     }
     let wall = t0.elapsed().as_secs_f64();
     report["wall_s"] = json!(wall);

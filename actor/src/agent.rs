@@ -23,6 +23,9 @@ pub struct Acted {
     pub means: Vec<f32>,
     /// The recurrent state after this step, `(h, c)` `[B * hidden]` (LSTM).
     pub state: Option<(Vec<f32>, Vec<f32>)>,
+    /// The representation `[B * dim]` and its width: DynaMITE's latent z, the Transformer's
+    /// pooled features, or the LSTM's hidden state; `None` for the MLP.
+    pub features: Option<(Vec<f32>, usize)>,
 }
 
 /// Normalized observations as a feed-forward model input `[B, obs]`.
@@ -78,9 +81,14 @@ pub fn act(model: &ActorCritic, input: &PolicyInput, sampling: Sampling<'_>) -> 
     };
     let a = Tensor::from_vec(actions.clone(), mean.dims(), &Device::Cpu)?;
     let log_probs = log_prob(&mean, &model.log_std().detach(), &a)?.to_vec1()?;
-    let state = match &out.state {
+    let state: Option<(Vec<f32>, Vec<f32>)> = match &out.state {
         Some((h, c)) => Some((h.flatten_all()?.to_vec1()?, c.flatten_all()?.to_vec1()?)),
         None => None,
+    };
+    let features = match (&out.features, &state) {
+        (Some(f), _) => Some((f.flatten_all()?.to_vec1()?, f.dim(1)?)),
+        (None, Some((h, _))) => Some((h.clone(), h.len() / out.value.dim(0)?.max(1))),
+        _ => None,
     };
     Ok(Acted {
         actions,
@@ -88,6 +96,7 @@ pub fn act(model: &ActorCritic, input: &PolicyInput, sampling: Sampling<'_>) -> 
         values: out.value.to_vec1()?,
         means,
         state,
+        features,
     })
 }
 
@@ -242,10 +251,15 @@ impl CheckpointDriver {
 
     /// Mean actions for raw observations of every env.
     pub fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
+        Ok(self.act_full(obs)?.actions)
+    }
+
+    /// Mean actions and everything else the model produced (its representation included).
+    pub fn act_full(&mut self, obs: &[f32]) -> anyhow::Result<Acted> {
         if let Some(r) = &mut self.recurrent {
             let acted = act(&self.model, &r.input(obs, &self.normalizer)?, Sampling::Mean)?;
-            r.set_state(acted.state);
-            return Ok(acted.actions);
+            r.set_state(acted.state.clone());
+            return Ok(acted);
         }
         let input = match &self.tracker {
             Some(h) => {
@@ -258,7 +272,7 @@ impl CheckpointDriver {
             }
             None => obs_input(obs, &self.normalizer)?,
         };
-        Ok(act(&self.model, &input, Sampling::Mean)?.actions)
+        act(&self.model, &input, Sampling::Mean)
     }
 
     /// Records which envs ended their episode at the last step.
