@@ -10,6 +10,7 @@ mod evaluator_svc;
 mod learner_svc;
 mod net;
 mod render;
+mod report;
 mod router;
 mod sim_cmd;
 mod suite;
@@ -72,6 +73,8 @@ enum Command {
     Watch(watch::WatchArgs),
     /// Bus overhead: `train` in one process vs `up` with actor processes, same work.
     BenchBus(bench_bus::BenchBusArgs),
+    /// Aggregates suite results of models x seeds into tables and paired tests.
+    Report(report::ReportArgs),
 }
 
 fn main() -> ExitCode {
@@ -106,6 +109,7 @@ fn main() -> ExitCode {
         Command::Evaluator(args) => evaluator_svc::run(&args),
         Command::Watch(args) => watch::run(&args),
         Command::BenchBus(args) => bench_bus::run(&args),
+        Command::Report(args) => report::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
