@@ -137,10 +137,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         )?;
         println!("{}", crate::suite::markdown(&report));
         println!(
-            "wrote {} ({:.0} s, {:.0} s per 1000 episodes)",
+            "wrote {} ({:.0} s{})",
             out.display(),
             report["wall_s"].as_f64().unwrap_or(0.0),
-            report["seconds_per_1000_episodes"].as_f64().unwrap_or(0.0)
+            report["seconds_per_1000_episodes"]
+                .as_f64()
+                .map(|x| format!(", {x:.0} s per 1000 episodes"))
+                .unwrap_or_default()
         );
         return Ok(());
     }

@@ -14,6 +14,7 @@
 //!
 //! Results go to `<out>/suite.json`, `<out>/suite.md` and `<out>/*.png`.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
@@ -431,8 +432,8 @@ fn round6(x: f32) -> f64 {
 /// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
 /// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
 /// true factor values and episode ids, and analyses it: per factor target a ridge probe (R²,
-/// 5 folds grouped by episode) and the KSG mutual information (per dimension: its best
-/// dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
+/// 5 folds grouped by episode) and the KSG mutual information at the episode level (per
+/// dimension: its best dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
 /// episodes, scored on odd ones), and the geometry of the representation.
 pub fn run_representation(
     driver: &mut CheckpointDriver,
@@ -476,23 +477,38 @@ pub fn run_representation(
             c.iter().any(|x| (x - c[0]).abs() > 1e-9)
         })
         .collect();
-    // KSG is O(N²): a fixed, evenly spaced subsample.
-    let stride = (n / 2000).max(1);
-    let sub: Vec<usize> = (0..n).step_by(stride).collect();
-    let z_sub: Vec<f64> = sub
-        .iter()
-        .flat_map(|&i| z[i * dim..(i + 1) * dim].iter().copied())
+    // KSG needs independent samples with distinct values: consecutive samples of an episode are
+    // near-copies with the same factor value (ties make the estimate meaningless), so MI is
+    // estimated at the episode level — each episode's mean representation against its factor
+    // value, with a 1e-9-relative jitter that breaks ties of discrete factors (the delay).
+    let mut episodes: BTreeMap<u64, (Vec<f64>, usize, usize)> = BTreeMap::new();
+    for i in 0..n {
+        let e = episodes.entry(groups[i]).or_insert_with(|| (vec![0.0; dim], 0, i));
+        for (acc, x) in e.0.iter_mut().zip(&z[i * dim..(i + 1) * dim]) {
+            *acc += x;
+        }
+        e.1 += 1;
+    }
+    let z_ep: Vec<f64> = episodes
+        .values()
+        .flat_map(|(sum, count, _)| sum.iter().map(move |x| x / *count as f64))
         .collect();
+    let first_row: Vec<usize> = episodes.values().map(|(_, _, first)| *first).collect();
+    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b73_67);
     let mut per_target = Vec::new();
     for &k in &varying {
         let y = column(k);
         let (r2, alphas) = probe::ridge_probe(&z, dim, &y, &groups, 5, seed);
-        let y_sub: Vec<f64> = sub.iter().map(|&i| y[i]).collect();
-        let per_dim = mi::per_dimension(&z_sub, dim, &y_sub, 5);
+        let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
+        let y_ep: Vec<f64> = first_row
+            .iter()
+            .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
+            .collect();
+        let per_dim = mi::per_dimension(&z_ep, dim, &y_ep, 5);
         let best = per_dim.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
         per_target.push(json!({
             "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas,
-            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_sub, dim, &y_sub, 1, 5),
+            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_ep, dim, &y_ep, 1, 5),
         }));
     }
     let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
@@ -831,7 +847,11 @@ pub fn run_suite(
     let wall = t0.elapsed().as_secs_f64();
     report["wall_s"] = json!(wall);
     report["episodes_total"] = json!(total_episodes);
-    report["seconds_per_1000_episodes"] = json!(wall / total_episodes.max(1) as f64 * 1000.0);
+    report["seconds_per_1000_episodes"] = if total_episodes > 0 {
+        json!(wall / total_episodes as f64 * 1000.0)
+    } else {
+        json!(null)
+    };
     std::fs::write(out.join("suite.json"), serde_json::to_vec_pretty(&report)?)?;
     std::fs::write(out.join("suite.md"), markdown(&report))?;
     if report.get("sweeps").is_some() {

@@ -18,13 +18,32 @@ fn max_norm(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
 
+/// Each column scaled to unit standard deviation (the max-norm neighbourhoods of KSG are not
+/// scale invariant; constant columns are left as they are).
+fn standardized(v: &[f64], d: usize) -> Vec<f64> {
+    let n = v.len() / d;
+    let mut out = v.to_vec();
+    for j in 0..d {
+        let m = (0..n).map(|i| v[i * d + j]).sum::<f64>() / n as f64;
+        let sd = ((0..n).map(|i| (v[i * d + j] - m).powi(2)).sum::<f64>() / n as f64).sqrt();
+        if sd > 0.0 {
+            for i in 0..n {
+                out[i * d + j] = (v[i * d + j] - m) / sd;
+            }
+        }
+    }
+    out
+}
+
 /// KSG estimate of I(X; Y) in nats for `n` samples: `x` is `n × dx`, `y` is `n × dy`
-/// (row-major). Returns `None` if there are not more than `k` samples.
+/// (row-major); every column is first scaled to unit standard deviation. Returns `None` if
+/// there are not more than `k` samples.
 pub fn ksg(x: &[f64], dx: usize, y: &[f64], dy: usize, k: usize) -> Option<f64> {
     let n = x.len() / dx;
     if n <= k || y.len() / dy != n || k == 0 {
         return None;
     }
+    let (x, y) = (standardized(x, dx), standardized(y, dy));
     let xi = |i: usize| &x[i * dx..(i + 1) * dx];
     let yi = |i: usize| &y[i * dy..(i + 1) * dy];
     let mut acc = 0.0;
