@@ -494,7 +494,7 @@ pub fn run_representation(
         .flat_map(|(sum, count, _)| sum.iter().map(move |x| x / *count as f64))
         .collect();
     let first_row: Vec<usize> = episodes.values().map(|(_, _, first)| *first).collect();
-    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b73_67);
+    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006b_7367);
     let mut per_target = Vec::new();
     for &k in &varying {
         let y = column(k);
