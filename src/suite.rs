@@ -12,6 +12,10 @@
 //!   below the threshold for the hold period), peak error, post-push return; a fall is a
 //!   failure, never a recovery.
 //!
+//! - **Representation**: the latent with the true factors on the task's domain randomization
+//!   (probes, mutual information, disentanglement, geometry), and interventions that clamp each
+//!   DynaMITE factor subspace to its mean.
+//!
 //! Results go to `<out>/suite.json`, `<out>/suite.md` and `<out>/*.png`.
 
 use std::collections::BTreeMap;
@@ -550,6 +554,98 @@ pub fn run_representation(
     }))
 }
 
+/// Runs the policy `steps` control steps on `envs` envs with an optional latent clamp; returns
+/// (mean reward per step, falls per 1000 env steps, RMS change of the mean action against the
+/// unclamped model on the same inputs, mean latent).
+fn intervention_run(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    clamp: Option<&policy::LatentClamp>,
+    (envs, steps, seed, threads): (usize, usize, u64, usize),
+) -> anyhow::Result<(f64, f64, f64, Vec<f64>)> {
+    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
+    driver.reset(envs);
+    let (mut reward, mut falls, mut sq, mut count) = (0.0f64, 0usize, 0.0f64, 0usize);
+    let mut z_sum: Vec<f64> = Vec::new();
+    let mut obs = venv.observations();
+    for _ in 0..steps {
+        let (acted, free) = driver.act_intervened(&obs, clamp)?;
+        if let Some((z, d)) = &acted.features {
+            if z_sum.is_empty() {
+                z_sum = vec![0.0; *d];
+            }
+            for row in z.chunks_exact(*d) {
+                for (acc, x) in z_sum.iter_mut().zip(row) {
+                    *acc += f64::from(*x);
+                }
+            }
+        }
+        if let Some(free) = free {
+            sq += acted
+                .means
+                .iter()
+                .zip(&free)
+                .map(|(a, b)| f64::from(a - b).powi(2))
+                .sum::<f64>();
+            count += free.len();
+        }
+        let step = venv.step(&acted.actions);
+        reward += step.rewards.iter().map(|&r| f64::from(r)).sum::<f64>();
+        falls += step.terminated.iter().filter(|&&t| t).count();
+        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        driver.after_step(&acted.actions, &ended);
+        obs = step.obs;
+    }
+    let samples = (envs * steps) as f64;
+    let z_mean = z_sum.iter().map(|s| s / samples).collect();
+    Ok((
+        reward / samples,
+        falls as f64 / samples * 1000.0,
+        (sq / count.max(1) as f64).sqrt(),
+        z_mean,
+    ))
+}
+
+/// Interventions on DynaMITE's factor subspaces: each subspace in turn is clamped to its mean
+/// over an unclamped run (same envs, same seed), and the change in reward per step, in falls
+/// and in the mean action (RMS against the unclamped model on the same inputs) is reported.
+pub fn run_interventions(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<serde_json::Value> {
+    let pc = driver.config().clone();
+    if pc.kind != policy::ModelKind::Dynamite || pc.latent != policy::LatentKind::Factorized || !pc.heads_use_latent {
+        return Ok(json!({ "skipped": "interventions need DynaMITE heads conditioned on a factorized latent" }));
+    }
+    let run = (envs, steps, seed, threads);
+    let (base_reward, base_falls, _, z_mean) = intervention_run(driver, cfg, None, run)?;
+    let names = ["friction", "mass", "motor", "contact", "delay"];
+    let mut start = 0;
+    let mut rows = Vec::new();
+    for (name, &width) in names.iter().zip(&pc.factor_latent_dims) {
+        let clamp = policy::LatentClamp {
+            start,
+            values: z_mean[start..start + width].iter().map(|&x| x as f32).collect(),
+        };
+        let (reward, falls, action_rms, _) = intervention_run(driver, cfg, Some(&clamp), run)?;
+        rows.push(json!({
+            "factor": name, "dims": [start, start + width], "reward_per_step": reward,
+            "delta_reward_per_step": reward - base_reward, "falls_per_1000_steps": falls,
+            "delta_falls_per_1000_steps": falls - base_falls, "action_change_rms": action_rms,
+        }));
+        start += width;
+    }
+    Ok(json!({
+        "envs": envs, "steps": steps, "baseline_reward_per_step": base_reward,
+        "baseline_falls_per_1000_steps": base_falls, "clamped_to": "the subspace's mean over the unclamped run",
+        "factors": rows,
+    }))
+}
+
 /// Markdown tables of a suite result.
 pub fn markdown(report: &serde_json::Value) -> String {
     let mut s = String::new();
@@ -639,6 +735,35 @@ pub fn markdown(report: &serde_json::Value) -> String {
                 f(&g["participation_ratio"], 2),
                 f(&g["condition_number"], 1)
             );
+        }
+    }
+    if let Some(iv) = report.get("interventions") {
+        let _ = writeln!(s, "## Interventions (each factor subspace clamped to its mean)\n");
+        if let Some(skip) = iv["skipped"].as_str() {
+            let _ = writeln!(s, "{skip}\n");
+        } else {
+            let _ = writeln!(
+                s,
+                "baseline: reward per step {} | falls per 1000 env steps {}\n",
+                f(&iv["baseline_reward_per_step"], 4),
+                f(&iv["baseline_falls_per_1000_steps"], 2)
+            );
+            let _ = writeln!(
+                s,
+                "| factor subspace | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
+            );
+            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            for r in iv["factors"].as_array().into_iter().flatten() {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} |",
+                    r["factor"].as_str().unwrap_or("?"),
+                    f(&r["delta_reward_per_step"], 4),
+                    f(&r["delta_falls_per_1000_steps"], 2),
+                    f(&r["action_change_rms"], 4)
+                );
+            }
+            let _ = writeln!(s);
         }
     }
     if let Some(push) = report["push_recovery"]["magnitudes"].as_array() {
@@ -843,6 +968,7 @@ pub fn run_suite(
         rcfg.task.observation.noise = false;
         rcfg.task.pushes.enabled = false;
         report["representation"] = run_representation(driver, &rcfg, 32, 400, seed, threads)?;
+        report["interventions"] = run_interventions(driver, &rcfg, 32, 400, seed, threads)?;
     }
     let wall = t0.elapsed().as_secs_f64();
     report["wall_s"] = json!(wall);

@@ -58,7 +58,17 @@ pub enum Sampling<'a> {
 
 /// Acts on a batch of inputs: samples from the Gaussian, or takes the mean.
 pub fn act(model: &ActorCritic, input: &PolicyInput, sampling: Sampling<'_>) -> anyhow::Result<Acted> {
-    let out = model.forward_input(input)?;
+    act_clamped(model, input, sampling, None)
+}
+
+/// [`act`] with an intervention on the latent (see `policy::LatentClamp`).
+pub fn act_clamped(
+    model: &ActorCritic,
+    input: &PolicyInput,
+    sampling: Sampling<'_>,
+    clamp: Option<&policy::LatentClamp>,
+) -> anyhow::Result<Acted> {
+    let out = model.forward_clamped(input, clamp)?;
     let mean = out.mean.detach();
     let means: Vec<f32> = mean.flatten_all()?.to_vec1()?;
     let std: Vec<f32> = model.log_std().exp()?.to_vec1()?;
@@ -256,10 +266,20 @@ impl CheckpointDriver {
 
     /// Mean actions and everything else the model produced (its representation included).
     pub fn act_full(&mut self, obs: &[f32]) -> anyhow::Result<Acted> {
+        self.act_intervened(obs, None).map(|(a, _)| a)
+    }
+
+    /// Mean actions with the latent clamped, and the actions the unclamped model would have
+    /// taken on the same inputs (`None` without a clamp).
+    pub fn act_intervened(
+        &mut self,
+        obs: &[f32],
+        clamp: Option<&policy::LatentClamp>,
+    ) -> anyhow::Result<(Acted, Option<Vec<f32>>)> {
         if let Some(r) = &mut self.recurrent {
             let acted = act(&self.model, &r.input(obs, &self.normalizer)?, Sampling::Mean)?;
             r.set_state(acted.state.clone());
-            return Ok(acted);
+            return Ok((acted, None));
         }
         let input = match &self.tracker {
             Some(h) => {
@@ -272,7 +292,17 @@ impl CheckpointDriver {
             }
             None => obs_input(obs, &self.normalizer)?,
         };
-        act(&self.model, &input, Sampling::Mean)
+        let acted = act_clamped(&self.model, &input, Sampling::Mean, clamp)?;
+        let free = match clamp {
+            Some(_) => Some(act(&self.model, &input, Sampling::Mean)?.means),
+            None => None,
+        };
+        Ok((acted, free))
+    }
+
+    /// The model's configuration.
+    pub fn config(&self) -> &policy::PolicyConfig {
+        self.model.config()
     }
 
     /// Records which envs ended their episode at the last step.

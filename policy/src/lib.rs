@@ -11,5 +11,5 @@ pub mod model;
 pub mod normalizer;
 pub mod transformer;
 
-pub use model::{ActorCritic, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
+pub use model::{ActorCritic, LatentClamp, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
 pub use normalizer::ObsNormalizer;

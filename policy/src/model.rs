@@ -143,6 +143,33 @@ pub enum PolicyInput {
     },
 }
 
+/// Latent dimensions held at fixed values (an intervention).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LatentClamp {
+    /// First clamped dimension.
+    pub start: usize,
+    /// The values of dimensions `start..start + values.len()`.
+    pub values: Vec<f32>,
+}
+
+impl LatentClamp {
+    /// `z` `[B, D]` with the clamped dimensions replaced.
+    pub fn apply(&self, z: &Tensor) -> Result<Tensor> {
+        let (b, d) = z.dims2()?;
+        let len = self.values.len();
+        let fixed = Tensor::from_vec(self.values.clone(), (1, len), z.device())?.broadcast_as((b, len))?;
+        let mut parts = Vec::with_capacity(3);
+        if self.start > 0 {
+            parts.push(z.narrow(1, 0, self.start)?);
+        }
+        parts.push(fixed.contiguous()?);
+        if self.start + len < d {
+            parts.push(z.narrow(1, self.start + len, d - self.start - len)?);
+        }
+        Tensor::cat(&parts, 1)
+    }
+}
+
 /// What a forward pass produces for a batch.
 #[derive(Debug, Clone)]
 pub struct PolicyOutput {
@@ -319,6 +346,13 @@ impl ActorCritic {
 
     /// Forward pass.
     pub fn forward_input(&self, input: &PolicyInput) -> Result<PolicyOutput> {
+        self.forward_clamped(input, None)
+    }
+
+    /// A forward pass with latent dimensions `clamp.dims` replaced by `clamp.values` before the
+    /// policy and value heads (an intervention on a factor subspace; DynaMITE only — other
+    /// models ignore it).
+    pub fn forward_clamped(&self, input: &PolicyInput, clamp: Option<&LatentClamp>) -> Result<PolicyOutput> {
         match (&self.body, input) {
             (Body::Mlp { actor, critic }, PolicyInput::Obs(obs)) => Ok(PolicyOutput {
                 mean: actor.forward(obs)?,
@@ -388,7 +422,10 @@ impl ActorCritic {
                             .zip(&lat.aux_heads)
                             .map(|(z, a)| a.forward(z))
                             .collect::<Result<Vec<_>>>()?;
-                        let z = Tensor::cat(&zs, D::Minus1)?;
+                        let mut z = Tensor::cat(&zs, D::Minus1)?;
+                        if let Some(c) = clamp {
+                            z = c.apply(&z)?;
+                        }
                         let head_in = if self.cfg.heads_use_latent {
                             Tensor::cat(&[&pooled, &z], D::Minus1)?
                         } else {

@@ -185,3 +185,43 @@ fn same_seed_gives_the_same_initial_weights_and_small_action_means() -> Result<(
     assert!(mean < 0.1, "output gain keeps initial means small: {mean}");
     Ok(())
 }
+
+/// An intervention replaces exactly the clamped latent dimensions, and the heads see it.
+#[test]
+fn a_latent_clamp_replaces_its_dimensions_and_changes_the_action() -> Result<()> {
+    let z = Tensor::from_vec((0..12).map(|x| x as f32).collect::<Vec<_>>(), (2, 6), &Device::Cpu)?;
+    let clamp = LatentClamp {
+        start: 2,
+        values: vec![-1.0, -2.0],
+    };
+    let out: Vec<Vec<f32>> = clamp.apply(&z)?.to_vec2()?;
+    assert_eq!(
+        out,
+        vec![
+            vec![0.0, 1.0, -1.0, -2.0, 4.0, 5.0],
+            vec![6.0, 7.0, -1.0, -2.0, 10.0, 11.0]
+        ]
+    );
+    let cfg = PolicyConfig {
+        kind: ModelKind::Dynamite,
+        output_gain: 1.0,
+        ..PolicyConfig::default()
+    };
+    let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+    let input = history_input(4, cfg.history_len, 5)?;
+    let free = model.forward_input(&input)?;
+    let friction = LatentClamp {
+        start: 0,
+        values: vec![0.9; 4],
+    };
+    let held = model.forward_clamped(&input, Some(&friction))?;
+    let z_held: Vec<Vec<f32>> = held.features.as_ref().expect("latent").to_vec2()?;
+    let z_free: Vec<Vec<f32>> = free.features.as_ref().expect("latent").to_vec2()?;
+    assert!(z_held.iter().all(|r| r[..4] == [0.9; 4]) && z_held[0][4..] == z_free[0][4..]);
+    let diff = (held.mean - free.mean)?.abs()?.sum_all()?.to_scalar::<f32>()?;
+    assert!(
+        diff > 1e-3,
+        "clamping the friction subspace changed the action by {diff}"
+    );
+    Ok(())
+}
