@@ -139,6 +139,7 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<()> {
     let mut last_collected: Option<(u64, u64, u32)> = None;
     let mut seq = 0u64;
     let mut last_query = Instant::now();
+    let mut waited: Option<Vec<u8>> = None;
     let finished = |counters: &mut Counters| -> bool {
         while let Some(m) = control_sub.try_recv() {
             match decode_for_run::<RunControl>(&m.bytes, &expect) {
@@ -156,28 +157,27 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<()> {
         if finished(&mut counters) {
             break;
         }
-        // Follow the newest weights on the bus.
-        let mut newest: Option<Weights> = None;
+        // Follow the newest weights on the bus (and the one a wait below may have received).
+        let mut received: Vec<Vec<u8>> = waited.take().into_iter().collect();
         while let Some(m) = weights_sub.try_recv() {
-            match decode_weights(&m.bytes, &expect) {
-                Ok(w) => newest = Some(w),
-                Err(e) => {
-                    counters.add(&format!("rejected_{}", e.kind()), 1);
-                    tracing::warn!("rejected weights: {e}");
-                }
-            }
+            received.push(m.bytes);
         }
-        if newest.is_none()
+        if received.is_empty()
             && sync
             && last_collected == Some(policy.identity)
             && last_query.elapsed() > Duration::from_secs(5)
         {
             // A broadcast may have been lost (router restart): ask for the latest.
             last_query = Instant::now();
-            if let Some(bytes) = bus.get(&keys.weights_latest(), Duration::from_secs(2))? {
-                match decode_weights(&bytes, &expect) {
-                    Ok(w) => newest = Some(w),
-                    Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
+            received.extend(bus.get(&keys.weights_latest(), Duration::from_secs(2))?);
+        }
+        let mut newest: Option<Weights> = None;
+        for bytes in received {
+            match decode_weights(&bytes, &expect) {
+                Ok(w) => newest = Some(w),
+                Err(e) => {
+                    counters.add(&format!("rejected_{}", e.kind()), 1);
+                    tracing::warn!("rejected weights: {e}");
                 }
             }
         }
@@ -195,20 +195,8 @@ pub fn run(args: &ActorArgs) -> anyhow::Result<()> {
             status.version.store(policy.version, Ordering::SeqCst);
         }
         if sync && last_collected == Some(policy.identity) {
-            if let Some(m) = weights_sub.recv_timeout(Duration::from_millis(50)) {
-                // Put it back in play on the next pass.
-                match decode_weights(&m.bytes, &expect) {
-                    Ok(w) if (w.learner_epoch, w.version, w.round) != policy.identity => {
-                        status.newest_seen.store(w.version, Ordering::SeqCst);
-                        if let Ok(p) = policy_from(&w, &spec.sim_preset) {
-                            policy = p;
-                            status.version.store(policy.version, Ordering::SeqCst);
-                        }
-                    }
-                    Ok(_) => {}
-                    Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
-                }
-            }
+            // Synchronous PPO: this version's chunk is sent; wait for the next weights.
+            waited = weights_sub.recv_timeout(Duration::from_millis(50)).map(|m| m.bytes);
             continue;
         }
         if last_collected.map(|(e, v, _)| (e, v)) != Some((policy.identity.0, policy.identity.1)) {

@@ -1,0 +1,319 @@
+//! `dynamite eval --suite …`: the study's evaluation protocols on the simulation, done right.
+//!
+//! - **Sweeps** (friction, push magnitude, action delay, unseen action delay, motor strength,
+//!   combined shift): each level pins its factor in the physics (every other factor nominal,
+//!   no observation noise, commands vx ~ U(0.5, 1.0)), runs a fixed number of full episodes
+//!   (one per env, in parallel over the env batch) with the mean action, and reports mean
+//!   return with its 95 % t-interval, fall rate, tracking error and length; derived per sweep:
+//!   sensitivity (max − min), severe mean (two worst levels), worst case, degradation
+//!   (level 0 − severe) and retention (severe / level 0).
+//! - **Push recovery**: walk for 3 s, one push of exact magnitude in a random horizontal
+//!   direction, then a 3 s window: recovery time (first step from which the tracking error stays
+//!   below the threshold for the hold period), peak error, post-push return; a fall is a
+//!   failure, never a recovery.
+//!
+//! - **Representation**: the latent with the true factors on the task's domain randomization
+//!   (probes, mutual information, disentanglement, geometry), and interventions that clamp each
+//!   DynaMITE factor subspace to its mean.
+//!
+//! Results go to `<out>/suite.json`, `<out>/suite.md` and `<out>/*.png`.
+
+mod plot;
+mod push;
+mod representation;
+mod sweeps;
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+use actor::CheckpointDriver;
+use serde_json::json;
+use sim::SimConfig;
+
+pub use plot::{plot_push, plot_sweeps};
+pub use push::{PushProtocol, run_push_recovery};
+pub use representation::{run_interventions, run_representation};
+pub use sweeps::{run_sweeps, study_sweeps};
+
+fn round6(x: f32) -> f64 {
+    (f64::from(x) * 1e6).round() / 1e6
+}
+
+/// Markdown tables of a suite result.
+pub fn markdown(report: &serde_json::Value) -> String {
+    let mut s = String::new();
+    let f = |v: &serde_json::Value, p: usize| v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
+    let _ = writeln!(
+        s,
+        "# Evaluation suite: {} (policy version {})\n",
+        report["checkpoint"].as_str().unwrap_or("?"),
+        report["policy_version"]
+    );
+    if let Some(sweeps) = report["sweeps"].as_array() {
+        let _ = writeln!(
+            s,
+            "## OOD sweeps ({} episodes per level, mean action, eval seed {})\n",
+            report["episodes_per_level"], report["seed"]
+        );
+        for sw in sweeps {
+            let _ = writeln!(s, "### {}\n", sw["name"].as_str().unwrap_or("?"));
+            let _ = writeln!(
+                s,
+                "| level | mean return | 95% CI | fall rate | tracking error (m/s) | length |"
+            );
+            let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: |");
+            for l in sw["levels"].as_array().into_iter().flatten() {
+                let ci = &l["ci95_return"];
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | [{}, {}] | {} | {} | {} |",
+                    l["label"].as_str().unwrap_or("?"),
+                    f(&l["mean_return"], 2),
+                    f(&ci[0], 2),
+                    f(&ci[1], 2),
+                    f(&l["fall_rate"], 2),
+                    f(&l["tracking_error_xy"], 3),
+                    f(&l["mean_length"], 0)
+                );
+            }
+            let d = &sw["derived"];
+            let _ = writeln!(
+                s,
+                "\nsensitivity {} | severe mean {} | worst case {} | degradation {} | retention {}\n",
+                f(&d["sensitivity"], 2),
+                f(&d["severe_mean"], 2),
+                f(&d["worst_case"], 2),
+                f(&d["degradation"], 2),
+                f(&d["retention"], 3)
+            );
+        }
+    }
+    if let Some(rep) = report.get("representation") {
+        let _ = writeln!(
+            s,
+            "## Representation ({} samples, {} episodes, {} dims)\n",
+            rep["samples"], rep["episodes"], rep["dim"]
+        );
+        if let Some(skip) = rep["skipped"].as_str() {
+            let _ = writeln!(s, "{skip}\n");
+        }
+        if let Some(t) = rep["targets"].as_array() {
+            let _ = writeln!(
+                s,
+                "| factor target | ridge R² (5 folds by episode) | KSG MI best dim (nats) | KSG MI joint (nats) |"
+            );
+            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            for r in t {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} |",
+                    r["target"].as_str().unwrap_or("?"),
+                    f(&r["ridge_r2"], 3),
+                    f(&r["ksg_mi_best_dim_nats"], 3),
+                    f(&r["ksg_mi_joint_nats"], 3)
+                );
+            }
+            let d = &rep["disentanglement"];
+            let g = &rep["geometry"];
+            let _ = writeln!(
+                s,
+                "\nMIG {} | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
+                f(&d["mig"], 3),
+                f(&d["dci_disentanglement"], 3),
+                f(&d["dci_completeness"], 3),
+                f(&d["dci_informativeness"], 3),
+                f(&d["sap"], 3),
+                f(&g["effective_rank"], 2),
+                f(&g["study_rank_ratio"], 2),
+                f(&g["participation_ratio"], 2),
+                f(&g["condition_number"], 1)
+            );
+        }
+    }
+    if let Some(iv) = report.get("interventions") {
+        let _ = writeln!(s, "## Interventions (each factor subspace clamped to its mean)\n");
+        if let Some(skip) = iv["skipped"].as_str() {
+            let _ = writeln!(s, "{skip}\n");
+        } else {
+            let _ = writeln!(
+                s,
+                "baseline: reward per step {} | falls per 1000 env steps {}\n",
+                f(&iv["baseline_reward_per_step"], 4),
+                f(&iv["baseline_falls_per_1000_steps"], 2)
+            );
+            let _ = writeln!(
+                s,
+                "| factor subspace | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
+            );
+            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            for r in iv["factors"].as_array().into_iter().flatten() {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} |",
+                    r["factor"].as_str().unwrap_or("?"),
+                    f(&r["delta_reward_per_step"], 4),
+                    f(&r["delta_falls_per_1000_steps"], 2),
+                    f(&r["action_change_rms"], 4)
+                );
+            }
+            let _ = writeln!(s);
+        }
+    }
+    if let Some(push) = report["push_recovery"]["magnitudes"].as_array() {
+        let p = &report["push_recovery"]["protocol"];
+        let _ = writeln!(
+            s,
+            "## Push recovery (walk {} s, one push, {} s window; recovered = error < {} m/s for {} s; a fall is a failure)\n",
+            p["settle_s"], p["window_s"], p["threshold_m_s"], p["hold_s"]
+        );
+        let _ = writeln!(
+            s,
+            "| push (m/s) | pushed | fall rate | recovery rate | mean recovery (s) | peak error (m/s) | post-push return |"
+        );
+        let _ = writeln!(s, "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+        for m in push {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} |",
+                m["magnitude"],
+                m["pushed"],
+                f(&m["fall_rate"], 2),
+                f(&m["recovery_rate"], 2),
+                f(&m["mean_recovery_s"], 2),
+                f(&m["mean_peak_error"], 2),
+                f(&m["mean_post_push_return"], 2)
+            );
+        }
+    }
+    s
+}
+
+/// Runs the chosen suites on a checkpoint and writes JSON, Markdown and plots to `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_suite(
+    driver: &mut CheckpointDriver,
+    task: SimConfig,
+    suite: &str,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    checkpoint: &str,
+    out: &Path,
+) -> anyhow::Result<serde_json::Value> {
+    let cfg = crate::eval::in_distribution(task.clone());
+    std::fs::create_dir_all(out)?;
+    let t0 = Instant::now();
+    let mut report = json!({
+        "checkpoint": checkpoint, "policy_version": driver.policy_version(),
+        "episodes_per_level": episodes, "seed": seed,
+    });
+    let mut total_episodes = 0usize;
+    if suite == "sweeps" || suite == "all" {
+        report["sweeps"] = run_sweeps(driver, &cfg, episodes, seed, threads)?;
+        total_episodes += study_sweeps().iter().map(|s| s.levels.len()).sum::<usize>() * episodes;
+    }
+    if suite == "push" || suite == "all" {
+        let magnitudes = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0];
+        report["push_recovery"] = run_push_recovery(
+            driver,
+            &cfg,
+            &magnitudes,
+            episodes,
+            seed,
+            threads,
+            PushProtocol::default(),
+        )?;
+        total_episodes += magnitudes.len() * episodes;
+    }
+    if suite == "representation" {
+        // Randomized dynamics (the factors must vary), the run's own command distribution, no
+        // observation noise and no pushes.
+        let mut rcfg = task.clone();
+        rcfg.task.observation.noise = false;
+        rcfg.task.pushes.enabled = false;
+        report["representation"] = run_representation(driver, &rcfg, 32, 400, seed, threads)?;
+        report["interventions"] = run_interventions(driver, &rcfg, 32, 400, seed, threads)?;
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    report["wall_s"] = json!(wall);
+    report["episodes_total"] = json!(total_episodes);
+    report["seconds_per_1000_episodes"] = if total_episodes > 0 {
+        json!(wall / total_episodes as f64 * 1000.0)
+    } else {
+        json!(null)
+    };
+    std::fs::write(out.join("suite.json"), serde_json::to_vec_pretty(&report)?)?;
+    std::fs::write(out.join("suite.md"), markdown(&report))?;
+    if report.get("sweeps").is_some() {
+        plot_sweeps(&report, &out.join("sweeps.png"))?;
+    }
+    if report.get("push_recovery").is_some() {
+        plot_push(&report, &out.join("push_recovery.png"))?;
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::push::score_push;
+    use super::sweeps::derived;
+    use super::*;
+
+    #[test]
+    fn a_fall_is_a_failure_never_a_recovery() {
+        // The error drops below the threshold and stays there, then the robot falls.
+        let errors = [2.0, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1];
+        let rewards = [0.1; 9];
+        let fell = score_push(&errors, &rewards, true, 0.3, 2, 0.02);
+        assert!(fell.fell && fell.recovery_s.is_none());
+        let ok = score_push(&errors, &rewards[..8], false, 0.3, 2, 0.02);
+        assert!(!ok.fell);
+        assert_eq!(ok.recovery_s, Some(2.0 * 0.02));
+        assert_eq!(ok.peak_error, 2.0);
+    }
+
+    #[test]
+    fn recovery_needs_the_whole_hold_period() {
+        let errors = [0.1, 0.5, 0.1, 0.1, 0.5, 0.1, 0.1, 0.1];
+        let out = score_push(&errors, &[0.0; 8], false, 0.3, 3, 0.02);
+        assert_eq!(out.recovery_s, Some(5.0 * 0.02));
+        let never = score_push(&[0.1, 0.5, 0.1, 0.5], &[0.0; 4], false, 0.3, 2, 0.02);
+        assert_eq!(never.recovery_s, None);
+    }
+
+    #[test]
+    fn derived_metrics_of_a_sweep() {
+        let d = derived(&[10.0, 8.0, 6.0, 3.0, 1.0]);
+        assert_eq!(d["sensitivity"], 9.0);
+        assert_eq!(d["severe_mean"], 2.0);
+        assert_eq!(d["worst_case"], 1.0);
+        assert_eq!(d["degradation"], 8.0);
+        assert_eq!(d["retention"], 0.2);
+    }
+
+    #[test]
+    fn every_sweep_pins_its_factor_and_starts_from_the_reference() {
+        let sweeps = study_sweeps();
+        let names: Vec<&str> = sweeps.iter().map(|s| s.name).collect();
+        assert_eq!(
+            names,
+            [
+                "friction",
+                "push",
+                "action_delay",
+                "action_delay_unseen",
+                "motor_strength",
+                "combined_shift"
+            ]
+        );
+        for s in &sweeps {
+            assert!(s.levels.len() >= 5, "{}", s.name);
+        }
+        assert_eq!(sweeps[0].levels[4].pins.friction, Some(0.1));
+        assert_eq!(sweeps[3].levels[4].pins.delay_steps, Some(10));
+        assert_eq!(sweeps[4].levels[4].pins.motor_strength, Some(0.6));
+        assert_eq!(sweeps[1].levels[0].push, None);
+        assert_eq!(sweeps[5].levels[4].push, Some((5.0, 8.0)));
+    }
+}

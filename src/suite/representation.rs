@@ -1,0 +1,222 @@
+//! Representation analyses (probes, MI, disentanglement, geometry) and interventions on
+//! DynaMITE's factor subspaces.
+
+use std::collections::BTreeMap;
+
+use actor::CheckpointDriver;
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use sim::{SimConfig, VecEnv};
+
+/// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
+/// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
+/// true factor values and episode ids, and analyses it: per factor target a ridge probe (R²,
+/// 5 folds grouped by episode) and the KSG mutual information at the episode level (per
+/// dimension: its best dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
+/// episodes, scored on odd ones), and the geometry of the representation.
+pub fn run_representation(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<serde_json::Value> {
+    use evaluator::{disentangle, geometry, mi, probe};
+    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
+    driver.reset(envs);
+    let (mut z, mut v, mut groups) = (Vec::new(), Vec::new(), Vec::new());
+    let mut dim = 0;
+    let mut episode_of = vec![0u64; envs];
+    let mut obs = venv.observations();
+    for _ in 0..steps {
+        let targets = venv.factor_targets();
+        let acted = driver.act_full(&obs)?;
+        let Some((features, d)) = acted.features.clone() else {
+            return Ok(json!({ "skipped": "this model has no representation to analyse (MLP)" }));
+        };
+        dim = d;
+        z.extend(features.iter().map(|&x| f64::from(x)));
+        v.extend(targets.iter().map(|&x| f64::from(x)));
+        groups.extend((0..envs).map(|e| e as u64 * 1_000_000 + episode_of[e]));
+        let step = venv.step(&acted.actions);
+        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        for (e, done) in ended.iter().enumerate() {
+            episode_of[e] += u64::from(*done);
+        }
+        driver.after_step(&acted.actions, &ended);
+        obs = step.obs;
+    }
+    let n = groups.len();
+    let nt = sim::dynamics::N_TARGETS;
+    let column = |k: usize| -> Vec<f64> { (0..n).map(|i| v[i * nt + k]).collect() };
+    let varying: Vec<usize> = (0..nt)
+        .filter(|&k| {
+            let c = column(k);
+            c.iter().any(|x| (x - c[0]).abs() > 1e-9)
+        })
+        .collect();
+    // KSG needs independent samples with distinct values: consecutive samples of an episode are
+    // near-copies with the same factor value (ties make the estimate meaningless), so MI is
+    // estimated at the episode level — each episode's mean representation against its factor
+    // value, with a 1e-9-relative jitter that breaks ties of discrete factors (the delay).
+    let mut episodes: BTreeMap<u64, (Vec<f64>, usize, usize)> = BTreeMap::new();
+    for i in 0..n {
+        let e = episodes.entry(groups[i]).or_insert_with(|| (vec![0.0; dim], 0, i));
+        for (acc, x) in e.0.iter_mut().zip(&z[i * dim..(i + 1) * dim]) {
+            *acc += x;
+        }
+        e.1 += 1;
+    }
+    let z_ep: Vec<f64> = episodes
+        .values()
+        .flat_map(|(sum, count, _)| sum.iter().map(move |x| x / *count as f64))
+        .collect();
+    let first_row: Vec<usize> = episodes.values().map(|(_, _, first)| *first).collect();
+    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006b_7367);
+    let mut per_target = Vec::new();
+    for &k in &varying {
+        let y = column(k);
+        let (r2, alphas) = probe::ridge_probe(&z, dim, &y, &groups, 5, seed);
+        let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
+        let y_ep: Vec<f64> = first_row
+            .iter()
+            .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
+            .collect();
+        let per_dim = mi::per_dimension(&z_ep, dim, &y_ep, 5);
+        let best = per_dim.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+        per_target.push(json!({
+            "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas,
+            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_ep, dim, &y_ep, 1, 5),
+        }));
+    }
+    let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
+    let test: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 1).collect();
+    let m = varying.len();
+    let take = |rows: &[usize], src: &[f64], w: usize, cols: Option<&[usize]>| -> Vec<f64> {
+        rows.iter()
+            .flat_map(|&i| match cols {
+                Some(c) => c.iter().map(|&k| src[i * w + k]).collect::<Vec<_>>(),
+                None => src[i * w..(i + 1) * w].to_vec(),
+            })
+            .collect()
+    };
+    let (z_tr, z_te) = (take(&train, &z, dim, None), take(&test, &z, dim, None));
+    let (v_tr, v_te) = (
+        take(&train, &v, nt, Some(&varying)),
+        take(&test, &v, nt, Some(&varying)),
+    );
+    let v_all = take(&(0..n).collect::<Vec<_>>(), &v, nt, Some(&varying));
+    let disentanglement = if m > 0 && !train.is_empty() && !test.is_empty() {
+        let dci = disentangle::dci(&z_tr, &z_te, dim, &v_tr, &v_te, m, 1.0);
+        json!({
+            "mig": disentangle::mig(&z, dim, &v_all, m, 20),
+            "dci_disentanglement": dci.disentanglement, "dci_completeness": dci.completeness,
+            "dci_informativeness": dci.informativeness,
+            "sap": disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
+        })
+    } else {
+        json!(null)
+    };
+    let g = geometry::geometry(&z, dim);
+    Ok(json!({
+        "samples": n, "episodes": groups.iter().collect::<std::collections::BTreeSet<_>>().len(), "dim": dim,
+        "targets": per_target, "disentanglement": disentanglement,
+        "geometry": {
+            "effective_rank": g.effective_rank, "study_rank_ratio": g.study_rank_ratio,
+            "participation_ratio": g.participation_ratio, "condition_number": g.condition_number,
+        },
+    }))
+}
+
+/// Runs the policy `steps` control steps on `envs` envs with an optional latent clamp; returns
+/// (mean reward per step, falls per 1000 env steps, RMS change of the mean action against the
+/// unclamped model on the same inputs, mean latent).
+fn intervention_run(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    clamp: Option<&policy::LatentClamp>,
+    (envs, steps, seed, threads): (usize, usize, u64, usize),
+) -> anyhow::Result<(f64, f64, f64, Vec<f64>)> {
+    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
+    driver.reset(envs);
+    let (mut reward, mut falls, mut sq, mut count) = (0.0f64, 0usize, 0.0f64, 0usize);
+    let mut z_sum: Vec<f64> = Vec::new();
+    let mut obs = venv.observations();
+    for _ in 0..steps {
+        let (acted, free) = driver.act_intervened(&obs, clamp)?;
+        if let Some((z, d)) = &acted.features {
+            if z_sum.is_empty() {
+                z_sum = vec![0.0; *d];
+            }
+            for row in z.chunks_exact(*d) {
+                for (acc, x) in z_sum.iter_mut().zip(row) {
+                    *acc += f64::from(*x);
+                }
+            }
+        }
+        if let Some(free) = free {
+            sq += acted
+                .means
+                .iter()
+                .zip(&free)
+                .map(|(a, b)| f64::from(a - b).powi(2))
+                .sum::<f64>();
+            count += free.len();
+        }
+        let step = venv.step(&acted.actions);
+        reward += step.rewards.iter().map(|&r| f64::from(r)).sum::<f64>();
+        falls += step.terminated.iter().filter(|&&t| t).count();
+        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        driver.after_step(&acted.actions, &ended);
+        obs = step.obs;
+    }
+    let samples = (envs * steps) as f64;
+    let z_mean = z_sum.iter().map(|s| s / samples).collect();
+    Ok((
+        reward / samples,
+        falls as f64 / samples * 1000.0,
+        (sq / count.max(1) as f64).sqrt(),
+        z_mean,
+    ))
+}
+
+/// Interventions on DynaMITE's factor subspaces: each subspace in turn is clamped to its mean
+/// over an unclamped run (same envs, same seed), and the change in reward per step, in falls
+/// and in the mean action (RMS against the unclamped model on the same inputs) is reported.
+pub fn run_interventions(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<serde_json::Value> {
+    let pc = driver.config().clone();
+    if pc.kind != policy::ModelKind::Dynamite || pc.latent != policy::LatentKind::Factorized || !pc.heads_use_latent {
+        return Ok(json!({ "skipped": "interventions need DynaMITE heads conditioned on a factorized latent" }));
+    }
+    let run = (envs, steps, seed, threads);
+    let (base_reward, base_falls, _, z_mean) = intervention_run(driver, cfg, None, run)?;
+    let names = ["friction", "mass", "motor", "contact", "delay"];
+    let mut start = 0;
+    let mut rows = Vec::new();
+    for (name, &width) in names.iter().zip(&pc.factor_latent_dims) {
+        let clamp = policy::LatentClamp {
+            start,
+            values: z_mean[start..start + width].iter().map(|&x| x as f32).collect(),
+        };
+        let (reward, falls, action_rms, _) = intervention_run(driver, cfg, Some(&clamp), run)?;
+        rows.push(json!({
+            "factor": name, "dims": [start, start + width], "reward_per_step": reward,
+            "delta_reward_per_step": reward - base_reward, "falls_per_1000_steps": falls,
+            "delta_falls_per_1000_steps": falls - base_falls, "action_change_rms": action_rms,
+        }));
+        start += width;
+    }
+    Ok(json!({
+        "envs": envs, "steps": steps, "baseline_reward_per_step": base_reward,
+        "baseline_falls_per_1000_steps": base_falls, "clamped_to": "the subspace's mean over the unclamped run",
+        "factors": rows,
+    }))
+}
