@@ -377,3 +377,55 @@ fn garbage_on_the_bus_is_rejected_counted_and_never_trained_on() {
     );
     assert!(learner.alive() && a0.alive() && a1.alive(), "nothing crashed");
 }
+
+/// The README's first command, small: `dynamite up` starts router, learner, actors and
+/// evaluator, trains until its budget, and leaves a complete run directory.
+#[test]
+fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
+    let dir = std::env::temp_dir().join(format!("dynamite-dist-up-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    let mut args: Vec<String> = ["up", "--run", "smoke", "--minutes", "0.25", "--plain"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    args.extend(CONFIG.iter().map(|s| s.to_string()));
+    args.extend(["--set".into(), "dist.eval_episodes=2".into()]);
+    let out = Command::new(env!("CARGO_BIN_EXE_dynamite"))
+        .current_dir(&dir)
+        .args(&args)
+        .output()
+        .expect("up runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run = dir.join("runs").join("smoke");
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "eval/eval.jsonl",
+        "logs/learner.log",
+        "logs/actor0.log",
+        "logs/actor1.log",
+    ] {
+        assert!(run.join(f).exists(), "{f} missing; stdout:\n{stdout}");
+    }
+    let ckpt = learner::latest_checkpoint(&run.join("ckpt"))
+        .expect("read")
+        .expect("a final checkpoint");
+    let final_version: u64 = ckpt
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n[1..].parse().ok())
+        .expect("v<version>");
+    let evals = std::fs::read_to_string(run.join("eval/eval.jsonl")).expect("eval results");
+    let last: serde_json::Value = serde_json::from_str(evals.lines().last().expect("a line")).expect("json");
+    assert_eq!(
+        last["policy_version"], final_version,
+        "the evaluator evaluated the final checkpoint"
+    );
+    assert!(stdout.contains("run directory"), "{stdout}");
+}
