@@ -489,9 +489,6 @@ impl Learner {
             start.elapsed().as_secs_f64(),
             batch.iter().map(|c| c.diverged_total).sum(),
         );
-        let steps = assembled.storage.t * assembled.storage.n;
-        line["env_steps_per_s"] = json!(steps as f64 / t_iter.elapsed().as_secs_f64().max(1e-9));
-        line["batch_env_steps"] = json!(steps);
         line["time_waiting_s"] = json!(t_wait);
         let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
         line["ingest"] = json!({

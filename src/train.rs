@@ -170,17 +170,12 @@ pub fn metrics_line(
     let (t_sim, t_inf, t_iter) = timing;
     json!({
         "iteration": trainer.iteration(), "env_steps": trainer.env_steps(), "wall_s": wall_s,
-        "env_steps_per_s": report_steps(trainer) as f64 / t_iter.max(1e-9),
+        "env_steps_per_s": report.env_steps as f64 / t_iter.max(1e-9), "batch_env_steps": report.env_steps,
         "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": report.seconds,
         "episode": episodes.to_json(), "loss": report.stats, "aux_targets": sim::dynamics::TARGET_NAMES,
         "gradient_flow": report.gradient_flow, "action_std": report.action_std,
         "diverged_total": diverged_total,
     })
-}
-
-fn report_steps(trainer: &Trainer) -> u64 {
-    // Every iteration consumes the same number of env steps.
-    trainer.env_steps() / trainer.iteration().max(1)
 }
 
 /// A progress bar over iterations.

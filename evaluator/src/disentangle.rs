@@ -189,15 +189,25 @@ fn one_minus_entropy(w: &[f64], base: usize) -> Option<f64> {
     if base < 2 {
         return Some(1.0);
     }
-    let h: f64 = w
-        .iter()
-        .filter(|&&x| x > 0.0)
-        .map(|&x| {
-            let p = x / total;
-            -p * p.ln()
-        })
-        .sum();
-    Some(1.0 - h / (base as f64).ln())
+    Some(1.0 - entropy_of_weights(w)? / (base as f64).ln())
+}
+
+/// Entropy (nats) of non-negative weights normalized to a distribution; `None` if they sum to
+/// zero or NaN.
+pub fn entropy_of_weights(w: &[f64]) -> Option<f64> {
+    let total: f64 = w.iter().sum();
+    if total.is_nan() || total <= 0.0 {
+        return None;
+    }
+    Some(
+        w.iter()
+            .filter(|&&x| x > 0.0)
+            .map(|&x| {
+                let p = x / total;
+                -p * p.ln()
+            })
+            .sum(),
+    )
 }
 
 /// Population standard deviation.

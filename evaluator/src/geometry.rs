@@ -53,19 +53,9 @@ fn covariance_eigenvalues(z: &[f64], d: usize) -> Vec<f64> {
 
 /// exp of the Shannon entropy (nats) of the distribution p_i = s_i / Σs; NaN if Σs = 0.
 fn exp_entropy(s: &[f64]) -> f64 {
-    let total: f64 = s.iter().sum();
-    if total.is_nan() || total <= 0.0 {
-        return f64::NAN;
-    }
-    let h: f64 = s
-        .iter()
-        .filter(|&&x| x > 0.0)
-        .map(|&x| {
-            let p = x / total;
-            -p * p.ln()
-        })
-        .sum();
-    h.exp()
+    crate::disentangle::entropy_of_weights(s)
+        .map(f64::exp)
+        .unwrap_or(f64::NAN)
 }
 
 /// (Σs)² / Σs²; NaN if all s are 0.

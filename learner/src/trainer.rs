@@ -61,6 +61,8 @@ pub struct UpdateReport {
     pub seconds: f64,
     /// Mean action standard deviation after the update.
     pub action_std: f32,
+    /// Env steps (samples) the update trained on.
+    pub env_steps: u64,
 }
 
 /// The learner's state.
@@ -228,13 +230,15 @@ impl Trainer {
         self.learning_rate = stats.learning_rate;
         self.normalizer.update(&storage.obs);
         self.iteration = iteration;
-        self.env_steps += (storage.t * storage.n) as u64;
+        let env_steps = (storage.t * storage.n) as u64;
+        self.env_steps += env_steps;
         let std: Vec<f32> = self.model.log_std().exp()?.to_vec1()?;
         Ok(UpdateReport {
             stats,
             gradient_flow: flow,
             seconds: t0.elapsed().as_secs_f64(),
             action_std: std.iter().sum::<f32>() / std.len().max(1) as f32,
+            env_steps,
         })
     }
 

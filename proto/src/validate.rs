@@ -196,27 +196,27 @@ pub fn decode_spec(bytes: &[u8], run_id: &str, limits: &Limits) -> Result<RunSpe
     Ok(spec)
 }
 
-/// Decodes weights and checks their checksum.
-pub fn decode_weights(bytes: &[u8], expect: &Expect) -> Result<Weights, DecodeError> {
-    let w: Weights = decode_for_run(bytes, expect)?;
-    if crate::fnv1a64(&w.safetensors) != w.checksum {
+fn check_checksum(safetensors: &[u8], checksum: u64) -> Result<(), DecodeError> {
+    if crate::fnv1a64(safetensors) != checksum {
         return Err(DecodeError::Invalid {
             field: "safetensors",
             why: "checksum mismatch".into(),
         });
     }
+    Ok(())
+}
+
+/// Decodes weights and checks their checksum.
+pub fn decode_weights(bytes: &[u8], expect: &Expect) -> Result<Weights, DecodeError> {
+    let w: Weights = decode_for_run(bytes, expect)?;
+    check_checksum(&w.safetensors, w.checksum)?;
     Ok(w)
 }
 
 /// Decodes checkpoint bytes and checks their checksum.
 pub fn decode_checkpoint(bytes: &[u8], expect: &Expect) -> Result<CheckpointBytes, DecodeError> {
     let c: CheckpointBytes = decode_for_run(bytes, expect)?;
-    if crate::fnv1a64(&c.safetensors) != c.checksum {
-        return Err(DecodeError::Invalid {
-            field: "safetensors",
-            why: "checksum mismatch".into(),
-        });
-    }
+    check_checksum(&c.safetensors, c.checksum)?;
     Ok(c)
 }
 
