@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use learner::{Adam, AdamParams, PpoBatch, PpoConfig, ppo_loss};
+use learner::{Adam, AdamParams, PpoBatch, PpoConfig, sharded_gradients};
 use policy::{ActorCritic, ModelKind, PolicyConfig, PolicyInput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -20,6 +20,9 @@ pub struct BenchPolicyArgs {
     /// Models to time.
     #[arg(long, value_delimiter = ',', default_value = "mlp,lstm,transformer,dynamite")]
     models: Vec<String>,
+    /// Hidden sizes of the MLP (the study's by default; the PyTorch script's is `256,128`).
+    #[arg(long, value_delimiter = ',')]
+    mlp_hidden: Option<Vec<usize>>,
 }
 
 fn random(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor> {
@@ -73,10 +76,13 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     );
     for name in &args.models {
         let kind: ModelKind = serde_json::from_value(serde_json::json!(name))?;
-        let cfg = PolicyConfig {
+        let mut cfg = PolicyConfig {
             kind,
             ..Default::default()
         };
+        if let Some(hidden) = &args.mlp_hidden {
+            cfg.hidden = hidden.clone();
+        }
         let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
         let n_params: usize = model.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
         let infer_in = input(&cfg, 512, 1, &mut rng)?;
@@ -105,10 +111,11 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         };
         let ppo = PpoConfig::default();
         let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
+        let units = if cfg.is_recurrent() { s / 24 } else { s } as u32;
+        let (shards, weights) = learner::shard_minibatch(&batch, &(0..units).collect::<Vec<_>>(), ppo.grad_shards)?;
         let update = median_ms(
             || {
-                let terms = ppo_loss(&model, &batch, &ppo)?;
-                let grads = terms.total.backward()?;
+                let (_, grads) = sharded_gradients(&model, adam.vars(), &shards, &weights, &ppo)?;
                 let norm = adam.grad_norm(&grads)?;
                 adam.step(&grads, 1e-4, if norm > 1.0 { 1.0 / norm } else { 1.0 })?;
                 Ok(())

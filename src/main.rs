@@ -13,6 +13,7 @@ mod render;
 mod report;
 mod router;
 mod sim_cmd;
+mod study;
 mod suite;
 mod train;
 mod up;
@@ -31,9 +32,10 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Debug, Parser)]
 #[command(name = "dynamite", version)]
 struct Cli {
-    /// Threads for candle's element-wise kernels (the simulation has its own `--threads` /
-    /// `train.sim_threads`). One is fastest on 2 cores: candle's spinning barrier pool
-    /// otherwise burns the core the simulation needs.
+    /// Threads for each of candle's kernels, matrix products included (the simulation has its
+    /// own `--threads` / `train.sim_threads`; the learner computes `ppo.grad_shards` shards of
+    /// a minibatch on threads of their own). One is fastest: candle's spinning pools and the
+    /// matrix-multiply threads cost more in wake-ups than they gain at these sizes.
     #[arg(long, global = true, default_value_t = 1)]
     tensor_threads: usize,
     #[command(subcommand)]
@@ -45,7 +47,12 @@ struct Cli {
 fn set_tensor_threads(n: usize) {
     // SAFETY: called first thing in `main`, before this process starts any other thread, so no
     // concurrent reader of the environment exists.
-    unsafe { std::env::set_var("CANDLE_NUM_THREADS", n.max(1).to_string()) };
+    unsafe {
+        std::env::set_var("CANDLE_NUM_THREADS", n.max(1).to_string());
+        // candle's matrix products take their thread count from rayon's variable (the
+        // simulation's pool is built with an explicit size and does not read it).
+        std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string());
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -75,6 +82,8 @@ enum Command {
     BenchBus(bench_bus::BenchBusArgs),
     /// Aggregates suite results of models x seeds into tables and paired tests.
     Report(report::ReportArgs),
+    /// Train and evaluate a study grid (models x seeds x tasks), resumable, then write its report.
+    Study(study::StudyArgs),
 }
 
 fn main() -> ExitCode {
@@ -110,6 +119,7 @@ fn main() -> ExitCode {
         Command::Watch(args) => watch::run(&args),
         Command::BenchBus(args) => bench_bus::run(&args),
         Command::Report(args) => report::run(&args),
+        Command::Study(args) => study::run(&args),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

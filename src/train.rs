@@ -22,11 +22,20 @@ pub struct TrainArgs {
     /// Run name (directory `runs/<name>`).
     #[arg(long, default_value = "train")]
     run: String,
-    /// Continue the run from its latest checkpoint (weights, normalizer, optimizer moments, learning
-    /// rate, iteration, env steps and RNG stream). The envs restart from fresh resets. The resolved
-    /// configuration must equal the run's `config.toml`.
+    /// Continue the run from its latest checkpoint: weights, normalizer, optimizer moments,
+    /// learning rate, iteration, env steps, RNG streams and the envs' full state, so the next
+    /// iteration is bitwise the one an uninterrupted run computes. The resolved configuration
+    /// must equal the run's `config.toml`.
     #[arg(long)]
     resume: bool,
+}
+
+impl TrainArgs {
+    /// Arguments for training run `run` with `config` (resuming it from its newest checkpoint if
+    /// `resume`).
+    pub fn new(config: ConfigArgs, run: String, resume: bool) -> Self {
+        Self { config, run, resume }
+    }
 }
 
 /// The simulation identity stored in checkpoints.
@@ -126,6 +135,26 @@ pub fn check_resume_config(cfg: &RunConfig, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The file beside checkpoint `stem` that holds the collector's (envs') state for exact resume.
+pub fn collector_state_path(stem: &Path) -> PathBuf {
+    stem.with_extension("envs")
+}
+
+/// Removes the env states of checkpoints older than `newest` (~40 kB per env each; a resume
+/// always starts from the newest complete checkpoint).
+fn prune_collector_states(ckpt: &Path, newest: &Path) {
+    let keep = collector_state_path(newest);
+    let Ok(entries) = std::fs::read_dir(ckpt) else { return };
+    for path in entries.flatten().map(|e| e.path()) {
+        if path.extension().is_some_and(|e| e == "envs")
+            && path != keep
+            && let Err(e) = std::fs::remove_file(&path)
+        {
+            tracing::warn!("could not remove {}: {e}", path.display());
+        }
+    }
+}
+
 /// Runs training.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
@@ -146,7 +175,18 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
-        if let Some(rngs) = extra.get("action_rngs") {
+        let envs = collector_state_path(&stem);
+        if envs.exists() {
+            let bytes = std::fs::read(&envs).with_context(|| format!("reading {}", envs.display()))?;
+            collector
+                .restore_state(&bytes)
+                .with_context(|| format!("restoring {}", envs.display()))?;
+        } else if let Some(rngs) = extra.get("action_rngs") {
+            // A checkpoint from before env states were saved: same action streams, fresh envs.
+            tracing::warn!(
+                "{} has no env state: the envs restart from fresh episodes",
+                stem.display()
+            );
             collector.set_rngs(serde_json::from_value(rngs.clone()).context("the checkpoint's action streams")?)?;
         }
         trainer
@@ -247,7 +287,15 @@ fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Colle
         bar.set_message(progress_message(&line));
         let out_of_time = cfg.train.minutes > 0.0 && start.elapsed().as_secs_f64() > cfg.train.minutes * 60.0;
         if iteration % cfg.train.checkpoint_every == 0 || iteration == cfg.train.iterations || out_of_time {
-            trainer.save(&dir.join("ckpt"), json!({ "action_rngs": collector.rngs() }))?;
+            // The envs' state first: the model file, written last, marks the checkpoint complete.
+            let ckpt = dir.join("ckpt");
+            std::fs::create_dir_all(&ckpt)?;
+            learner::trainer::write_atomic(
+                &collector_state_path(&trainer.checkpoint_stem(&ckpt)),
+                &collector.state_bytes()?,
+            )?;
+            let stem = trainer.save(&ckpt, json!({ "action_rngs": collector.rngs() }))?;
+            prune_collector_states(&ckpt, &stem);
         }
         if out_of_time {
             break;

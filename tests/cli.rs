@@ -130,3 +130,69 @@ fn training_writes_metrics_and_checkpoints_and_resume_continues_the_run() {
     );
     assert!(!wrong_task.status.success(), "a checkpoint of another task is refused");
 }
+
+/// The metrics of a line that do not depend on timing.
+fn untimed(line: &serde_json::Value) -> serde_json::Value {
+    serde_json::json!({
+        "iteration": line["iteration"], "env_steps": line["env_steps"], "episode": line["episode"],
+        "loss": line["loss"], "gradient_flow": line["gradient_flow"], "action_std": line["action_std"],
+    })
+}
+
+#[test]
+fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupted_run() {
+    for model in ["mlp", "lstm", "dynamite"] {
+        let dir = scratch(&format!("exact-{model}"));
+        let common = [
+            "train",
+            "--task",
+            "randomized",
+            "--model",
+            model,
+            "--set",
+            "ppo.n_envs=8",
+            "--set",
+            "ppo.rollout_len=16",
+            "--set",
+            "ppo.minibatches=2",
+            "--set",
+            "ppo.epochs=2",
+            "--set",
+            "train.checkpoint_every=1",
+        ];
+        let run = |name: &str, extra: &[&str]| {
+            let args = [&common[..], &["--run", name], extra].concat();
+            let out = dynamite(&dir, &args);
+            assert!(
+                out.status.success(),
+                "{model}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        run("whole", &["--set", "train.iterations=3"]);
+        run("parts", &["--set", "train.iterations=2"]);
+        run("parts", &["--set", "train.iterations=3", "--resume"]);
+        let lines = |name: &str| -> Vec<serde_json::Value> {
+            std::fs::read_to_string(dir.join("runs").join(name).join("metrics.jsonl"))
+                .expect("metrics")
+                .lines()
+                .map(|l| untimed(&serde_json::from_str(l).expect("json line")))
+                .collect()
+        };
+        let (whole, parts) = (lines("whole"), lines("parts"));
+        assert_eq!(whole.len(), 3);
+        assert_eq!(whole, parts, "{model}: the resumed run's metrics differ");
+        let weights =
+            |name: &str| std::fs::read(dir.join("runs").join(name).join("ckpt/v000003.safetensors")).expect("weights");
+        assert!(
+            weights("whole") == weights("parts"),
+            "{model}: the resumed run's weights differ"
+        );
+        let ckpt = dir.join("runs/parts/ckpt");
+        assert!(
+            ckpt.join("v000003.envs").exists(),
+            "the envs' state is saved beside the checkpoint"
+        );
+        assert!(!ckpt.join("v000002.envs").exists(), "only the newest env state is kept");
+    }
+}

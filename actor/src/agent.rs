@@ -126,7 +126,7 @@ pub(crate) fn record_step(prev_act: &mut [f32], first: &mut [bool], actions: &[f
 }
 
 /// Per-env recurrent state for the LSTM: (h, c), the previous action and the episode-start flag.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct RecurrentTracker {
     /// Hidden size.
     pub hidden: usize,
@@ -318,7 +318,7 @@ impl CheckpointDriver {
 
 /// Per-env history bookkeeping for the history models: the previous action (zero at an
 /// episode start) and whether the next token starts an episode.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct HistoryTracker {
     /// Window length.
     pub l: usize,

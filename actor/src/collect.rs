@@ -7,6 +7,8 @@
 
 use std::time::Instant;
 
+use anyhow::Context;
+
 use learner::history::TokenStream;
 use learner::{HistoryStore, RecurrentStore, RolloutStorage};
 use policy::{ActorCritic, ModelKind, ObsNormalizer, PolicyConfig};
@@ -60,6 +62,19 @@ pub struct Collector {
     obs: Vec<f32>,
     rollout_len: usize,
     want_targets: bool,
+    tracker: Option<HistoryTracker>,
+    prefixes: Vec<TokenStream>,
+    recurrent: Option<RecurrentTracker>,
+    prev_act: Vec<f32>,
+    first: Vec<bool>,
+    rngs: Vec<ChaCha8Rng>,
+}
+
+/// What `Collector::state_bytes` saves.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct CollectorState {
+    envs: Vec<u8>,
+    obs: Vec<f32>,
     tracker: Option<HistoryTracker>,
     prefixes: Vec<TokenStream>,
     recurrent: Option<RecurrentTracker>,
@@ -128,6 +143,47 @@ impl Collector {
             anyhow::bail!("{} action streams for {} envs", rngs.len(), self.rngs.len());
         }
         self.rngs = rngs;
+        Ok(())
+    }
+
+    /// Everything the next rollout depends on (the envs' full state, the pending observations,
+    /// history prefixes, recurrent states and action streams) as bytes: restoring them gives
+    /// bitwise the rollouts the saved collector would have produced.
+    pub fn state_bytes(&self) -> anyhow::Result<Vec<u8>> {
+        let state = CollectorState {
+            envs: self.venv.state_bytes()?,
+            obs: self.obs.clone(),
+            tracker: self.tracker.clone(),
+            prefixes: self.prefixes.clone(),
+            recurrent: self.recurrent.clone(),
+            prev_act: self.prev_act.clone(),
+            first: self.first.clone(),
+            rngs: self.rngs.clone(),
+        };
+        Ok(postcard::to_stdvec(&state)?)
+    }
+
+    /// Restores a state written by `state_bytes` by a collector of the same layout.
+    pub fn restore_state(&mut self, bytes: &[u8]) -> anyhow::Result<()> {
+        let state: CollectorState = postcard::from_bytes(bytes).context("decoding the collector state")?;
+        let n = self.n_envs();
+        if state.first.len() != n
+            || state.rngs.len() != n
+            || state.obs.len() != self.obs.len()
+            || state.tracker.is_some() != self.tracker.is_some()
+            || state.recurrent.is_some() != self.recurrent.is_some()
+            || state.prefixes.len() != self.prefixes.len()
+        {
+            anyhow::bail!("the saved collector state is for another env layout or model");
+        }
+        self.venv.restore_state(&state.envs)?;
+        self.obs = state.obs;
+        self.tracker = state.tracker;
+        self.prefixes = state.prefixes;
+        self.recurrent = state.recurrent;
+        self.prev_act = state.prev_act;
+        self.first = state.first;
+        self.rngs = state.rngs;
         Ok(())
     }
 

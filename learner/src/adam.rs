@@ -24,26 +24,30 @@ impl Default for AdamParams {
     }
 }
 
-/// Adam state over a fixed list of named variables.
+/// Adam state over a fixed list of named variables. The moments live in plain vectors and one
+/// step is one fused pass per variable (candle ops would allocate a temporary per term).
 #[derive(Debug)]
 pub struct Adam {
     vars: Vec<(String, Var)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
     /// Steps taken.
     pub step: u64,
     params: AdamParams,
 }
 
+fn flat(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
 impl Adam {
     /// Fresh state (zero moments).
     pub fn new(vars: Vec<(String, Var)>, params: AdamParams) -> Result<Self> {
-        let m = vars.iter().map(|(_, v)| v.zeros_like()).collect::<Result<Vec<_>>>()?;
-        let v = vars.iter().map(|(_, v)| v.zeros_like()).collect::<Result<Vec<_>>>()?;
+        let m: Vec<Vec<f32>> = vars.iter().map(|(_, v)| vec![0.0; v.elem_count()]).collect();
         Ok(Self {
-            vars,
+            v: m.clone(),
             m,
-            v,
+            vars,
             step: 0,
             params,
         })
@@ -59,7 +63,7 @@ impl Adam {
         let mut sq = 0.0f64;
         for (_, var) in &self.vars {
             if let Some(g) = grads.get(var) {
-                sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+                sq += flat(g)?.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
             }
         }
         Ok(sq.sqrt())
@@ -71,27 +75,32 @@ impl Adam {
         let AdamParams { beta1, beta2, eps } = self.params;
         let bc1 = 1.0 - beta1.powi(self.step as i32);
         let bc2 = 1.0 - beta2.powi(self.step as i32);
+        let (b1, b2, eps, scale) = (beta1 as f32, beta2 as f32, eps as f32, grad_scale as f32);
+        let (inv_bc1, inv_bc2, lr) = ((1.0 / bc1) as f32, (1.0 / bc2) as f32, lr as f32);
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
-            let g = (g * grad_scale)?;
-            self.m[i] = ((&self.m[i] * beta1)? + (&g * (1.0 - beta1))?)?;
-            self.v[i] = ((&self.v[i] * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
-            let m_hat = (&self.m[i] / bc1)?;
-            let v_hat = (&self.v[i] / bc2)?;
-            let update = (m_hat / (v_hat.sqrt()? + eps)?)?;
-            var.set(&var.as_tensor().sub(&(update * lr)?)?)?;
+            let g = flat(g)?;
+            let mut w = flat(var.as_tensor())?;
+            for (((w, g), m), v) in w.iter_mut().zip(&g).zip(&mut self.m[i]).zip(&mut self.v[i]) {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *w -= lr * (*m * inv_bc1) / ((*v * inv_bc2).sqrt() + eps);
+            }
+            var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
         }
         Ok(())
     }
 
     /// Moments as named tensors (`m.<name>`, `v.<name>`) for checkpoints.
-    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+    pub fn state_tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let mut out = Vec::new();
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            out.push((format!("m.{name}"), self.m[i].clone()));
-            out.push((format!("v.{name}"), self.v[i].clone()));
+        for (i, (name, var)) in self.vars.iter().enumerate() {
+            let t = |data: &Vec<f32>| Tensor::from_vec(data.clone(), var.shape(), var.device());
+            out.push((format!("m.{name}"), t(&self.m[i])?));
+            out.push((format!("v.{name}"), t(&self.v[i])?));
         }
-        out
+        Ok(out)
     }
 
     /// Restores moments saved by `state_tensors`.
@@ -109,8 +118,8 @@ impl Adam {
                     "optimizer state for `{name}` has the wrong shape"
                 )));
             }
-            self.m[i] = m;
-            self.v[i] = v;
+            self.m[i] = flat(&m)?;
+            self.v[i] = flat(&v)?;
         }
         self.step = step;
         Ok(())
@@ -131,6 +140,24 @@ mod tests {
         adam.step(&loss.backward()?, 0.1, 1.0)?;
         let got = w.as_tensor().to_vec1::<f32>()?;
         assert!((got[0] - 0.9).abs() < 1e-6 && (got[1] + 1.9).abs() < 1e-6, "{got:?}");
+        Ok(())
+    }
+
+    #[test]
+    fn second_adam_step_matches_a_hand_computation() -> Result<()> {
+        // Step 2 at w = 0.9, g = 0.9: m = 0.18, v = 0.001809, m_hat = 0.18 / 0.19,
+        // v_hat = 0.001809 / 0.001999, w = 0.9 - 0.1 * m_hat / sqrt(v_hat) = 0.800412.
+        let w = Var::new(&[1.0f32], &Device::Cpu)?;
+        let mut adam = Adam::new(vec![("w".into(), w.clone())], AdamParams::default())?;
+        for _ in 0..2 {
+            let loss = (w.as_tensor().sqr()?.sum_all()? * 0.5)?;
+            adam.step(&loss.backward()?, 0.1, 1.0)?;
+        }
+        let want = 0.9 - 0.1 * (0.18f64 / 0.19) / (0.001809f64 / 0.001999).sqrt();
+        let got = w.as_tensor().to_vec1::<f32>()?[0] as f64;
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        let state = adam.state_tensors()?;
+        assert!((state[0].1.to_vec1::<f32>()?[0] - 0.18).abs() < 1e-7, "first moment");
         Ok(())
     }
 }

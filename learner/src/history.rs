@@ -6,7 +6,7 @@
 //! update-time input (from the stored chunk and its L-1-token prefix), so both are identical.
 
 /// One env's token stream: the L-1 tokens before the chunk, then the chunk's tokens.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct TokenStream {
     /// Raw observations, `len * obs_dim`.
     pub obs: Vec<f32>,

@@ -13,6 +13,9 @@ pub mod storage;
 pub mod trainer;
 
 pub use adam::{Adam, AdamParams};
-pub use ppo::{GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update};
+pub use ppo::{
+    GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update, shard_minibatch,
+    sharded_gradients,
+};
 pub use storage::{HistoryStore, RecurrentStore, RolloutStorage, history_input};
 pub use trainer::{Trainer, TrainerSetup, UpdateReport, latest_checkpoint};

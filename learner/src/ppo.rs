@@ -48,6 +48,10 @@ pub struct PpoConfig {
     pub aux_weight: f32,
     /// Gradient-flow diagnostics every this many iterations (0: never).
     pub grad_flow_every: u64,
+    /// Each minibatch is split into this many shards whose gradients are computed on their own
+    /// threads and averaged (weighted by shard size): the same loss as one pass, up to float
+    /// rounding, on several cores. Part of the configuration because the rounding differs.
+    pub grad_shards: usize,
 }
 
 impl Default for PpoConfig {
@@ -70,6 +74,7 @@ impl Default for PpoConfig {
             n_envs: 512,
             aux_weight: 0.1,
             grad_flow_every: 10,
+            grad_shards: 2,
         }
     }
 }
@@ -92,6 +97,9 @@ impl PpoConfig {
         }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.lambda) {
             return bad("gamma/lambda", "[0, 1]");
+        }
+        if self.grad_shards == 0 || self.grad_shards > 64 {
+            return bad("grad_shards", "1..=64");
         }
         if self.rollout_len == 0 || self.n_envs == 0 {
             return bad("rollout_len/n_envs", ">= 1");
@@ -251,7 +259,6 @@ pub fn ppo_update(
     let n = batch.old_log_prob.dim(0)?;
     let mut stats = UpdateStats::default();
     let mut count = 0.0f32;
-    let device = Device::Cpu;
     // Recurrent batches are split by env (whole sequences); the others by sample.
     let n_seq = match &batch.input {
         PolicyInput::Sequence { obs, .. } => Some(obs.dim(0)?),
@@ -263,13 +270,9 @@ pub fn ppo_update(
         perm.shuffle(rng);
         let unit_mb = units / cfg.minibatches;
         for chunk in perm.chunks_exact(unit_mb.max(1)) {
-            let mb = match n_seq {
-                Some(n_env) => select_sequences(batch, chunk, n / n_env, n_env)?,
-                None => select(batch, &Tensor::from_slice(chunk, chunk.len(), &device)?)?,
-            };
-            let terms = ppo_loss(model, &mb, cfg)?;
+            let (shards, weights) = shard_minibatch(batch, chunk, cfg.grad_shards)?;
+            let (terms, grads) = sharded_gradients(model, adam.vars(), &shards, &weights, cfg)?;
             lr = adapt_lr(lr, terms.kl as f64, cfg);
-            let grads = terms.total.backward()?;
             let norm = adam.grad_norm(&grads)?;
             let scale = if norm > cfg.max_grad_norm {
                 cfg.max_grad_norm / (norm + 1e-6)
@@ -303,6 +306,98 @@ pub fn ppo_update(
     stats.aux_per_target.iter_mut().for_each(|a| *a /= count.max(1.0));
     stats.learning_rate = lr;
     Ok(stats)
+}
+
+/// The units of a minibatch (sample rows, or whole env sequences of a recurrent batch) split into
+/// at most `shards` consecutive shards, with each shard's fraction of the minibatch.
+pub fn shard_minibatch(batch: &PpoBatch, units: &[u32], shards: usize) -> Result<(Vec<PpoBatch>, Vec<f64>)> {
+    let n = batch.old_log_prob.dim(0)?;
+    let n_seq = match &batch.input {
+        PolicyInput::Sequence { obs, .. } => Some(obs.dim(0)?),
+        _ => None,
+    };
+    let per_shard = units.len().div_ceil(shards.max(1)).max(1);
+    let mut parts = Vec::new();
+    let mut weights = Vec::new();
+    for part in units.chunks(per_shard) {
+        parts.push(match n_seq {
+            Some(n_env) => select_sequences(batch, part, n / n_env, n_env)?,
+            None => select(batch, &Tensor::from_slice(part, part.len(), &Device::Cpu)?)?,
+        });
+        weights.push(part.len() as f64 / units.len() as f64);
+    }
+    Ok((parts, weights))
+}
+
+/// The loss terms and gradients of a minibatch given as shards: each shard's loss and backward
+/// pass run on their own thread, then the terms and the gradients of `vars` are averaged with
+/// `weights` (the shards' fractions of the minibatch), which is the gradient of the whole
+/// minibatch's mean loss. The shards are combined in order, so the result is deterministic.
+pub fn sharded_gradients(
+    model: &ActorCritic,
+    vars: &[(String, Var)],
+    shards: &[PpoBatch],
+    weights: &[f64],
+    cfg: &PpoConfig,
+) -> Result<(LossTerms, candle_core::backprop::GradStore)> {
+    let one = |mb: &PpoBatch| -> Result<_> {
+        let terms = ppo_loss(model, mb, cfg)?;
+        let grads = terms.total.backward()?;
+        Ok((terms, grads))
+    };
+    let mut results: Vec<(LossTerms, candle_core::backprop::GradStore)> = if shards.len() == 1 {
+        vec![one(&shards[0])?]
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = shards.iter().map(|mb| scope.spawn(move || one(mb))).collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(candle_core::Error::Msg("a gradient shard panicked".into())))
+                })
+                .collect::<Result<Vec<_>>>()
+        })?
+    };
+    if results.len() == 1 {
+        return results.pop().ok_or_else(|| candle_core::Error::Msg("no shard".into()));
+    }
+    let mut combined = results[0].0.clone();
+    let avg = |f: &dyn Fn(&LossTerms) -> f32| -> f32 {
+        results
+            .iter()
+            .zip(weights)
+            .map(|((t, _), w)| f(t) as f64 * w)
+            .sum::<f64>() as f32
+    };
+    combined.surrogate = avg(&|t| t.surrogate);
+    combined.value = avg(&|t| t.value);
+    combined.entropy = avg(&|t| t.entropy);
+    combined.kl = avg(&|t| t.kl);
+    combined.clip_fraction = avg(&|t| t.clip_fraction);
+    if let Some(aux) = &mut combined.aux_per_target {
+        for (k, a) in aux.iter_mut().enumerate() {
+            *a = avg(&|t| t.aux_per_target.as_ref().map_or(0.0, |v| v[k]));
+        }
+    }
+    let mut grads = results.remove(0).1;
+    let first_weight = weights[0];
+    for (_, var) in vars {
+        let mut sum: Option<Tensor> = grads.get(var).map(|g| g * first_weight).transpose()?;
+        for ((_, store), &w) in results.iter().zip(&weights[1..]) {
+            if let Some(g) = store.get(var) {
+                let g = (g * w)?;
+                sum = Some(match sum {
+                    Some(s) => (s + g)?,
+                    None => g,
+                });
+            }
+        }
+        if let Some(s) = sum {
+            grads.insert(var, s);
+        }
+    }
+    Ok((combined, grads))
 }
 
 /// The sequences `envs` of a recurrent batch with `t_len` steps of `n_env` envs: inputs are

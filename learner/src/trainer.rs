@@ -84,7 +84,9 @@ fn train_state_paths(stem: &Path) -> (PathBuf, PathBuf) {
     )
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+/// Writes `bytes` to `path` through a temporary file and a rename, so a reader sees the old file
+/// or the new one, never a part.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes)?;
     std::fs::rename(&tmp, path)?;
@@ -242,15 +244,20 @@ impl Trainer {
         })
     }
 
+    /// The stem `save` writes the current version to.
+    pub fn checkpoint_stem(&self, ckpt_dir: &Path) -> PathBuf {
+        ckpt_dir.join(format!("v{:06}", self.iteration))
+    }
+
     /// Writes the model file and the training state of the current version to
     /// `ckpt_dir/v<iteration>`; returns the stem.
     pub fn save(&self, ckpt_dir: &Path, extra: serde_json::Value) -> anyhow::Result<PathBuf> {
         std::fs::create_dir_all(ckpt_dir)?;
-        let stem = ckpt_dir.join(format!("v{:06}", self.iteration));
+        let stem = self.checkpoint_stem(ckpt_dir);
         // Training state first: a model file only counts once its state is complete.
         let (tensors, json) = train_state_paths(&stem);
         let tmp = tensors.with_extension("tmp");
-        candle_core::safetensors::save(&self.adam.state_tensors().into_iter().collect(), &tmp)?;
+        candle_core::safetensors::save(&self.adam.state_tensors()?.into_iter().collect(), &tmp)?;
         std::fs::rename(&tmp, &tensors)?;
         let state = TrainState {
             iteration: self.iteration,

@@ -6,9 +6,11 @@
 
 pub mod checkpoint;
 pub mod gaussian;
+pub mod lstm;
 pub mod mlp;
 pub mod model;
 pub mod normalizer;
+pub mod ops;
 pub mod transformer;
 
 pub use model::{ActorCritic, LatentClamp, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};

@@ -35,9 +35,9 @@ impl Module for MlpStack {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h)?;
+            h = crate::ops::linear(layer, &h)?;
             if i + 1 < self.layers.len() {
-                h = h.elu(1.0)?;
+                h = crate::ops::elu(&h)?;
             }
         }
         Ok(h)

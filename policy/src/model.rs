@@ -198,7 +198,7 @@ enum Body {
     },
     Lstm {
         embed: candle_nn::Linear,
-        lstm: candle_nn::LSTM,
+        lstm: crate::lstm::Lstm,
         actor: MlpStack,
         critic: MlpStack,
     },
@@ -262,7 +262,7 @@ impl ActorCritic {
             ModelKind::Lstm => {
                 let h = cfg.d_model;
                 let embed = candle_nn::linear(cfg.obs_dim + cfg.act_dim, h, vb.pp("embed"))?;
-                let lstm = candle_nn::lstm(h, h, candle_nn::LSTMConfig::default(), vb.pp("lstm"))?;
+                let lstm = crate::lstm::Lstm::new(h, h, vb.pp("lstm"))?;
                 let actor = MlpStack::new(h, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
                 let critic = MlpStack::new(h, &[cfg.head_hidden], 1, vb.pp("critic"))?;
                 (
@@ -376,18 +376,18 @@ impl ActorCritic {
                     c0,
                 },
             ) => {
-                use candle_nn::RNN;
                 let (_, t_len, _) = obs.dims3()?;
-                let x = embed.forward(&Tensor::cat(&[obs, prev_act], D::Minus1)?)?.elu(1.0)?;
+                // Step by step from the raw inputs: slicing a tensor that carries gradients
+                // (one projection of all steps) would cost a full-size gradient per slice.
+                let inputs = Tensor::cat(&[obs, prev_act], D::Minus1)?;
                 let (mut h, mut c) = (h0.clone(), c0.clone());
                 let mut hs = Vec::with_capacity(t_len);
                 for t in 0..t_len {
+                    let x = crate::ops::elu(&crate::ops::linear(embed, &inputs.narrow(1, t, 1)?.squeeze(1)?)?)?;
                     // Zero the state where an episode starts at step t.
                     let keep = (1.0 - first.narrow(1, t, 1)?)?;
-                    let state = candle_nn::rnn::LSTMState::new(h.broadcast_mul(&keep)?, c.broadcast_mul(&keep)?);
-                    let next = lstm.step(&x.narrow(1, t, 1)?.squeeze(1)?, &state)?;
-                    h = next.h().clone();
-                    c = next.c().clone();
+                    let (h_in, c_in) = (h.broadcast_mul(&keep)?, c.broadcast_mul(&keep)?);
+                    (h, c) = lstm.step(&lstm.project_inputs(&x)?, &h_in, &c_in)?;
                     hs.push(h.clone());
                 }
                 let features = Tensor::cat(&hs, 0)?;

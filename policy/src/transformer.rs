@@ -10,6 +10,7 @@ use candle_core::{D, DType, Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
 use crate::mlp::MlpStack;
+use crate::ops::linear;
 
 /// Layer norm over the last dimension with learned gain and bias.
 #[derive(Debug, Clone)]
@@ -67,9 +68,7 @@ impl EncoderLayer {
     fn forward(&self, x: &Tensor, key_bias: &Tensor) -> Result<Tensor> {
         let (b, l, d) = x.dims3()?;
         let hd = d / self.n_heads;
-        let qkv = self
-            .qkv
-            .forward(x)?
+        let qkv = linear(&self.qkv, x)?
             .reshape((b, l, 3, self.n_heads, hd))?
             .permute((2, 0, 3, 1, 4))?;
         let (q, k, v) = (
@@ -80,8 +79,8 @@ impl EncoderLayer {
         let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?.broadcast_add(key_bias)?;
         let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
         let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, l, d))?;
-        let x = self.ln1.forward(&(x + self.out.forward(&ctx)?)?)?;
-        let ff = self.ff2.forward(&self.ff1.forward(&x)?.gelu()?)?;
+        let x = self.ln1.forward(&(x + linear(&self.out, &ctx)?)?)?;
+        let ff = linear(&self.ff2, &crate::ops::gelu(&linear(&self.ff1, &x)?)?)?;
         self.ln2.forward(&(x + ff)?)
     }
 }
@@ -149,7 +148,7 @@ impl HistoryEncoder {
             &[self.obs_embed.forward(obs)?, self.act_embed.forward(prev_act)?],
             D::Minus1,
         )?;
-        let mut x = self.proj.forward(&tokens)?.broadcast_add(&self.pe)?;
+        let mut x = linear(&self.proj, &tokens)?.broadcast_add(&self.pe)?;
         let (b, l) = mask.dims2()?;
         let key_bias = ((mask.to_dtype(DType::F32)? - 1.0)? * 1e9)?.reshape((b, 1, 1, l))?;
         for layer in &self.layers {

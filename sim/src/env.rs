@@ -18,9 +18,13 @@ use crate::robot::{N_JOINTS, RobotDescription};
 use crate::terrain::{Ground, HeightTile, TileKind};
 use crate::world::{G1World, PdGains};
 
-/// One env.
+/// One env. Serializable whole (physics included) for exact resume; the shared configuration
+/// and robot description are not part of the state and are re-attached on restore.
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct G1Env {
+    #[serde(skip)]
     cfg: Arc<SimConfig>,
+    #[serde(skip, default = "crate::robot::bundled_g1")]
     robot: Arc<RobotDescription>,
     rng: ChaCha8Rng,
     world: G1World,
@@ -49,7 +53,24 @@ pub struct G1Env {
     terrain_kind: TileKind,
     stats: EpisodeStats,
     n_diverged: u64,
+    #[serde(with = "obs_array")]
     obs: [f32; OBS_DIM],
+}
+
+/// serde for the observation array (serde derives arrays only up to 32 elements).
+mod obs_array {
+    use super::OBS_DIM;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(obs: &[f32; OBS_DIM], s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(obs.iter())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f32; OBS_DIM], D::Error> {
+        let v = Vec::<f32>::deserialize(d)?;
+        v.try_into()
+            .map_err(|v: Vec<f32>| serde::de::Error::invalid_length(v.len(), &"the observation size"))
+    }
 }
 
 /// A stream seed for env `env_idx` of a run seeded `seed` (SplitMix64 of both).
@@ -170,6 +191,18 @@ impl G1Env {
     /// Control steps into the current episode.
     pub fn step_in_episode(&self) -> u32 {
         self.step_in_episode
+    }
+
+    /// The robot description this env simulates.
+    pub fn robot(&self) -> &Arc<RobotDescription> {
+        &self.robot
+    }
+
+    /// Re-attaches the shared configuration and robot after deserialization (they are not part
+    /// of the saved state).
+    pub fn attach(&mut self, cfg: Arc<SimConfig>, robot: Arc<RobotDescription>) {
+        self.cfg = cfg;
+        self.robot = robot;
     }
 
     /// How many episodes ended because the physics diverged.

@@ -66,7 +66,7 @@ pub struct StepOutcome {
 }
 
 /// A scheduled push for evaluation: exact Δv (world frame) at a control step of the episode.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct PushEvent {
     /// Episode control step at which it is applied.
     pub step: u32,
@@ -75,7 +75,7 @@ pub struct PushEvent {
 }
 
 /// Per-episode accumulators.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
 pub(crate) struct EpisodeStats {
     pub(crate) total: f32,
     pub(crate) terms: Vec<f32>,

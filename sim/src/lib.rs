@@ -42,4 +42,7 @@ pub enum SimError {
     /// The thread pool could not be created.
     #[error("thread pool: {0}")]
     ThreadPool(String),
+    /// A saved env state that cannot be restored.
+    #[error("env state: {0}")]
+    State(String),
 }

@@ -161,6 +161,15 @@ pub struct RobotDescription {
     pub links: Vec<LinkDescription>,
 }
 
+/// The bundled G1 description, parsed once and shared.
+pub fn bundled_g1() -> std::sync::Arc<RobotDescription> {
+    static G1: std::sync::OnceLock<std::sync::Arc<RobotDescription>> = std::sync::OnceLock::new();
+    G1.get_or_init(|| {
+        std::sync::Arc::new(RobotDescription::g1().expect("the bundled G1 description parses (a test checks it)"))
+    })
+    .clone()
+}
+
 impl RobotDescription {
     /// The bundled G1 description.
     pub fn g1() -> Result<Self, SimError> {

@@ -43,7 +43,7 @@ impl TileKind {
 }
 
 /// The ground of one env.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub enum Ground {
     /// The plane z = 0.
     Flat,
@@ -52,7 +52,7 @@ pub enum Ground {
 }
 
 /// A square heightfield tile centred on the origin.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct HeightTile {
     /// Kind of tile.
     pub kind: TileKind,

@@ -157,4 +157,29 @@ impl VecEnv {
     pub fn n_diverged(&self) -> u64 {
         self.envs.iter().map(|e| e.n_diverged()).sum()
     }
+
+    /// The whole state of every env (physics, RNG streams, delay FIFOs, episode counters) as
+    /// bytes, for exact resume.
+    pub fn state_bytes(&self) -> Result<Vec<u8>, SimError> {
+        postcard::to_stdvec(&self.envs).map_err(|e| SimError::State(e.to_string()))
+    }
+
+    /// Restores a state written by `state_bytes` for the same number of envs; the envs then
+    /// continue bitwise as the saved ones would have.
+    pub fn restore_state(&mut self, bytes: &[u8]) -> Result<(), SimError> {
+        let mut envs: Vec<G1Env> = postcard::from_bytes(bytes).map_err(|e| SimError::State(e.to_string()))?;
+        if envs.len() != self.envs.len() {
+            return Err(SimError::State(format!(
+                "the saved state has {} envs, this batch {}",
+                envs.len(),
+                self.envs.len()
+            )));
+        }
+        let robot = self.envs.first().map(|e| e.robot().clone());
+        for env in &mut envs {
+            env.attach(self.cfg.clone(), robot.clone().unwrap_or_else(crate::robot::bundled_g1));
+        }
+        self.envs = envs;
+        Ok(())
+    }
 }

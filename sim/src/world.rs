@@ -17,7 +17,7 @@ use crate::terrain::Ground;
 pub const GRAVITY: f32 = 9.81;
 
 /// Which part of the robot a collider belongs to (index into the robot's part list).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Part {
     /// Part name, e.g. `left_foot` or `torso`.
     pub name: String,
@@ -32,7 +32,9 @@ const BASE_GROUP: Group = Group::GROUP_2;
 const LEFT_GROUP: Group = Group::GROUP_3;
 const RIGHT_GROUP: Group = Group::GROUP_4;
 
-/// The state of one simulated robot.
+/// The state of one simulated robot (serializable whole, rapier's sets included, for exact
+/// resume).
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct G1World {
     world: PhysicsWorld,
     base: RigidBodyHandle,
@@ -52,7 +54,7 @@ pub struct G1World {
 }
 
 /// Joint-level gains after the per-episode scales.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct PdGains {
     /// Proportional gain per joint.
     pub kp: [f32; N_JOINTS],

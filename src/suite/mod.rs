@@ -18,6 +18,7 @@
 //!
 //! Results go to `<out>/suite.json`, `<out>/suite.md` and `<out>/*.png`.
 
+pub mod figures;
 mod plot;
 mod push;
 mod representation;

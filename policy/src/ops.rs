@@ -1,0 +1,467 @@
+//! Fused element-wise activations with their own backward passes: ELU and (tanh-approximated)
+//! GELU.
+//!
+//! Why: candle's `elu` runs a scalar `expf` per element and its backward builds about ten
+//! full-size temporaries (masks, casts, products); `gelu`'s backward is similar. On a PPO
+//! minibatch of 3072 samples these dominated the MLP update. Here each forward and each
+//! backward is one pass over contiguous memory, with a branch-free `exp` that the compiler
+//! vectorizes. The results are deterministic (no threads, fixed evaluation order).
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+
+const LOG2_E: f32 = std::f32::consts::LOG2_E;
+/// ln 2 split in a high part exact in f32 and a low correction (Cody-Waite reduction).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// 1.5 * 2^23: adding it rounds an f32 of magnitude < 2^22 to the nearest integer.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+
+/// e^x to about 1 ulp for x in [-87, 88] (clamped outside), without branches so that a loop of
+/// it vectorizes: x = n ln 2 + r, |r| <= ln2 / 2, e^r by Cephes' degree-6 polynomial, 2^n from
+/// the exponent bits.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let shifted = x * LOG2_E + ROUND_MAGIC;
+    let n = shifted - ROUND_MAGIC;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let er = p * r * r + r + 1.0;
+    // The low mantissa bits of `shifted` hold n (two's complement); 127 + n is the exponent.
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
+    er * f32::from_bits(n_bits.wrapping_add(127) << 23)
+}
+
+fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: only f32 is supported");
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op}: the input must be contiguous");
+    };
+    Ok(&data[start..end])
+}
+
+fn map1(storage: &CpuStorage, layout: &Layout, op: &str, f: impl Fn(f32) -> f32) -> Result<(CpuStorage, Shape)> {
+    let x = contiguous(storage, layout, op)?;
+    Ok((
+        CpuStorage::F32(x.iter().map(|&v| f(v)).collect()),
+        layout.shape().clone(),
+    ))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn map2(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    op: &str,
+    f: impl Fn(f32, f32) -> f32,
+) -> Result<(CpuStorage, Shape)> {
+    let (a, b) = (contiguous(s1, l1, op)?, contiguous(s2, l2, op)?);
+    if l1.shape() != l2.shape() {
+        candle_core::bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
+    }
+    let out = a.iter().zip(b).map(|(&x, &y)| f(x, y)).collect();
+    Ok((CpuStorage::F32(out), l1.shape().clone()))
+}
+
+/// ELU with alpha 1: x for x > 0, e^x - 1 otherwise.
+struct Elu;
+
+/// The ELU backward from the forward's output y: dy/dx = 1 for y > 0, y + 1 otherwise.
+struct EluGrad;
+
+impl CustomOp1 for Elu {
+    fn name(&self) -> &'static str {
+        "fused-elu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        map1(storage, layout, self.name(), |x| if x > 0.0 { x } else { exp(x) - 1.0 })
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &EluGrad)?))
+    }
+}
+
+impl CustomOp2 for EluGrad {
+    fn name(&self) -> &'static str {
+        "fused-elu-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        map2(
+            s1,
+            l1,
+            s2,
+            l2,
+            self.name(),
+            |y, g| if y > 0.0 { g } else { g * (y + 1.0) },
+        )
+    }
+}
+
+/// sqrt(2 / pi).
+const GELU_K: f32 = 0.797_884_6;
+const GELU_C: f32 = 0.044_715;
+
+/// tanh(u) = 1 - 2 / (e^{2u} + 1), exact at both tails thanks to the clamp inside `exp`.
+#[inline(always)]
+fn tanh(u: f32) -> f32 {
+    1.0 - 2.0 / (exp(2.0 * u) + 1.0)
+}
+
+/// GELU, tanh approximation: 0.5 x (1 + tanh(k (x + c x^3))) (candle's `gelu`).
+struct Gelu;
+
+/// The GELU backward from the forward's input x.
+struct GeluGrad;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "fused-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        map1(storage, layout, self.name(), |x| {
+            0.5 * x * (1.0 + tanh(GELU_K * (x + GELU_C * x * x * x)))
+        })
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluGrad)?))
+    }
+}
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "fused-gelu-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        map2(s1, l1, s2, l2, self.name(), |x, g| {
+            let t = tanh(GELU_K * (x + GELU_C * x * x * x));
+            let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x * x);
+            g * (0.5 * (1.0 + t) + 0.5 * x * dt)
+        })
+    }
+}
+
+/// `y + b` for `y` `[N, D]` and a bias `b` `[D]`; the bias gradient is the column sum of the
+/// output gradient, accumulated row by row (candle's broadcast-add backward reduces over the
+/// batch dimension with a strided kernel).
+struct AddBias;
+
+/// Column sums of `[N, D]`: `[D]`.
+struct ColumnSum;
+
+fn rows(layout: &Layout, op: &str) -> Result<(usize, usize)> {
+    match layout.dims() {
+        [n, d] => Ok((*n, *d)),
+        dims => candle_core::bail!("{op}: expected a matrix, got {dims:?}"),
+    }
+}
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "fused-add-bias"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (y, b) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+        let (_, d) = rows(l1, self.name())?;
+        if b.len() != d {
+            candle_core::bail!("{}: bias of {} for rows of {d}", self.name(), b.len());
+        }
+        let mut out = y.to_vec();
+        for row in out.chunks_exact_mut(d) {
+            row.iter_mut().zip(b).for_each(|(o, &b)| *o += b);
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, _y: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let bias_grad = grad.apply_op1_no_bwd(&ColumnSum)?;
+        Ok((Some(grad), Some(bias_grad)))
+    }
+}
+
+impl CustomOp1 for ColumnSum {
+    fn name(&self) -> &'static str {
+        "column-sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(storage, layout, self.name())?;
+        let (_, d) = rows(layout, self.name())?;
+        let mut sum = vec![0.0f32; d];
+        for row in x.chunks_exact(d) {
+            sum.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+        }
+        Ok((CpuStorage::F32(sum), Shape::from(d)))
+    }
+}
+
+/// `x W^T + b` over the last dimension of `x` (any rank), as one matrix product on the flattened
+/// leading dimensions. Why: candle-nn's `Linear` broadcasts W over the batch of a rank-3 input,
+/// which runs one tiny product per sequence and reduces a `[B, out, in]` gradient.
+pub fn linear(layer: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let (&in_dim, lead) = dims
+        .split_last()
+        .ok_or_else(|| candle_core::Error::Msg("linear of a scalar".into()))?;
+    let flat = x.reshape((lead.iter().product::<usize>(), in_dim))?;
+    let mut y = flat.matmul(&layer.weight().t()?)?;
+    if let Some(b) = layer.bias() {
+        y = y.apply_op2(b, AddBias)?;
+    }
+    let out_dim = y.dim(1)?;
+    y.reshape([lead, &[out_dim]].concat())
+}
+
+/// One LSTM cell update from the gate pre-activations `[B, 4H]` (input, forget, cell, output,
+/// PyTorch's and candle-nn's order) and the previous cell state `[B, H]`; the output is
+/// `[B, 2H]`, the new hidden state then the new cell state. One pass forward and one backward
+/// (candle-nn's cell is a dozen ops, each with its own temporaries).
+struct LstmCell;
+
+/// The cell's backward: gradients of the gates and of the previous cell state, `[B, 5H]`.
+struct LstmCellGrad<'a> {
+    grad: &'a [f32],
+}
+
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// The four gate pre-activation blocks (i, f, g, o) of a row of width 4H.
+#[inline(always)]
+fn gate_blocks(row: &[f32], h: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
+    let (i, rest) = row.split_at(h);
+    let (f, rest) = rest.split_at(h);
+    let (g, o) = rest.split_at(h);
+    (i, f, g, o)
+}
+
+fn lstm_dims(l1: &Layout, l2: &Layout, op: &str) -> Result<(usize, usize)> {
+    let ((b, h4), (b2, h)) = (rows(l1, op)?, rows(l2, op)?);
+    if b != b2 || h4 != 4 * h {
+        candle_core::bail!("{op}: gates {:?} and cell {:?} do not match", l1.dims(), l2.dims());
+    }
+    Ok((b, h))
+}
+
+impl CustomOp2 for LstmCell {
+    fn name(&self) -> &'static str {
+        "fused-lstm-cell"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (pre, c_prev) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+        let (b, h) = lstm_dims(l1, l2, self.name())?;
+        let mut out = vec![0.0f32; b * 2 * h];
+        for ((row, c_row), o_row) in pre
+            .chunks_exact(4 * h)
+            .zip(c_prev.chunks_exact(h))
+            .zip(out.chunks_exact_mut(2 * h))
+        {
+            let (h_out, c_out) = o_row.split_at_mut(h);
+            let (pi, pf, pg, po) = gate_blocks(row, h);
+            let units = pi.iter().zip(pf).zip(pg).zip(po).zip(c_row).zip(h_out).zip(c_out);
+            for ((((((&pi, &pf), &pg), &po), &c_prev), h_out), c_out) in units {
+                let c = sigmoid(pf) * c_prev + sigmoid(pi) * tanh(pg);
+                *c_out = c;
+                *h_out = sigmoid(po) * tanh(c);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, 2 * h))))
+    }
+
+    fn bwd(
+        &self,
+        pre: &Tensor,
+        c_prev: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let both = pre.apply_op2_no_bwd(c_prev, &LstmCellGrad { grad: &grad })?;
+        let h = c_prev.dim(1)?;
+        Ok((Some(both.narrow(1, 0, 4 * h)?), Some(both.narrow(1, 4 * h, h)?)))
+    }
+}
+
+impl CustomOp2 for LstmCellGrad<'_> {
+    fn name(&self) -> &'static str {
+        "fused-lstm-cell-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (pre, c_prev) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+        let (b, h) = lstm_dims(l1, l2, self.name())?;
+        let mut out = vec![0.0f32; b * 5 * h];
+        let rows = pre
+            .chunks_exact(4 * h)
+            .zip(c_prev.chunks_exact(h))
+            .zip(self.grad.chunks_exact(2 * h));
+        for (((row, c_row), g_row), o_row) in rows.zip(out.chunks_exact_mut(5 * h)) {
+            let (d_pre, d_c_prev) = o_row.split_at_mut(4 * h);
+            let (d_i, rest) = d_pre.split_at_mut(h);
+            let (d_f, rest) = rest.split_at_mut(h);
+            let (d_g, d_o) = rest.split_at_mut(h);
+            let (pi, pf, pg, po) = gate_blocks(row, h);
+            let (dh, dc_out) = g_row.split_at(h);
+            let inputs = pi.iter().zip(pf).zip(pg).zip(po).zip(c_row).zip(dh).zip(dc_out);
+            let outputs = d_i
+                .iter_mut()
+                .zip(d_f.iter_mut())
+                .zip(d_g.iter_mut())
+                .zip(d_o.iter_mut())
+                .zip(d_c_prev.iter_mut());
+            for (((((((&pi, &pf), &pg), &po), &c_prev), &dh), &dc_out), ((((d_i, d_f), d_g), d_o), d_c_prev)) in
+                inputs.zip(outputs)
+            {
+                let (i, f, g, o) = (sigmoid(pi), sigmoid(pf), tanh(pg), sigmoid(po));
+                let c = f * c_prev + i * g;
+                let tc = tanh(c);
+                let dc = dc_out + dh * o * (1.0 - tc * tc);
+                *d_i = dc * g * i * (1.0 - i);
+                *d_f = dc * c_prev * f * (1.0 - f);
+                *d_g = dc * i * (1.0 - g * g);
+                *d_o = dh * tc * o * (1.0 - o);
+                *d_c_prev = dc * f;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, 5 * h))))
+    }
+}
+
+/// The LSTM cell: gate pre-activations `[B, 4H]` and cell state `[B, H]` -> (h, c), each
+/// `[B, H]`, differentiable in both inputs.
+pub fn lstm_cell(pre: &Tensor, c_prev: &Tensor) -> Result<(Tensor, Tensor)> {
+    let h = c_prev.dim(1)?;
+    let out = pre.contiguous()?.apply_op2(&c_prev.contiguous()?, LstmCell)?;
+    Ok((out.narrow(1, 0, h)?, out.narrow(1, h, h)?))
+}
+
+/// ELU (alpha 1), differentiable.
+pub fn elu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Elu)
+}
+
+/// GELU (tanh approximation), differentiable.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Gelu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn exp_is_within_two_ulp_of_std_over_the_range() {
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (got, want) = (exp(x), x.exp());
+            assert!(((got - want) / want).abs() < 2.5e-7, "exp({x}) = {got}, std {want}");
+            x += 0.0137;
+        }
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-1000.0) < 1e-37 && exp(1000.0).is_finite());
+    }
+
+    fn values() -> Vec<f32> {
+        (0..200).map(|i| (i as f32 - 100.0) * 0.061).collect()
+    }
+
+    /// Fused forward and backward equal candle's own ops to float rounding.
+    fn check(fused: fn(&Tensor) -> Result<Tensor>, reference: fn(&Tensor) -> Result<Tensor>) -> Result<()> {
+        let x = Var::new(values(), &Device::Cpu)?;
+        let weights = Tensor::new(values(), &Device::Cpu)?.cos()?;
+        let (y1, y2) = (fused(x.as_tensor())?, reference(x.as_tensor())?);
+        let diff = (&y1 - &y2)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6, "forward differs by {diff}");
+        let g1 = y1.mul(&weights)?.sum_all()?.backward()?;
+        let g2 = y2.mul(&weights)?.sum_all()?.backward()?;
+        let (g1, g2) = (g1.get(&x).expect("fused grad"), g2.get(&x).expect("reference grad"));
+        let diff = (g1 - g2)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "backward differs by {diff}");
+        Ok(())
+    }
+
+    #[test]
+    fn fused_elu_matches_candle() -> Result<()> {
+        check(elu, |x| x.elu(1.0))
+    }
+
+    #[test]
+    fn fused_gelu_matches_candle() -> Result<()> {
+        check(gelu, |x| x.gelu())
+    }
+
+    #[test]
+    fn fused_linear_matches_candle_nn_for_rank_2_and_3_inputs() -> Result<()> {
+        use candle_nn::Module;
+        let dev = Device::Cpu;
+        let w = Var::new(Tensor::new(values(), &dev)?.reshape((8, 25))?.cos()?, &dev)?;
+        let b = Var::new(Tensor::new(&values()[..8], &dev)?, &dev)?;
+        let layer = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
+        for shape in [vec![6, 25], vec![3, 2, 25]] {
+            let n: usize = shape.iter().product();
+            let x = Tensor::new((0..n).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(), &dev)?.reshape(shape)?;
+            let (y1, y2) = (linear(&layer, &x)?, layer.forward(&x)?);
+            assert_eq!(y1.dims(), y2.dims());
+            let diff = (&y1 - &y2)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(diff < 1e-5, "forward differs by {diff}");
+            let g1 = y1.sqr()?.sum_all()?.backward()?;
+            let g2 = y2.sqr()?.sum_all()?.backward()?;
+            for var in [&w, &b] {
+                let (a, c) = (g1.get(var).expect("fused grad"), g2.get(var).expect("reference grad"));
+                let diff = (a - c)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                assert!(diff < 1e-3, "gradient differs by {diff}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fused_lstm_cell_matches_the_textbook_cell() -> Result<()> {
+        let dev = Device::Cpu;
+        let (b, h) = (3, 5);
+        let pre = Var::new(
+            Tensor::new(&values()[..b * 4 * h], &dev)?.reshape((b, 4 * h))?.sin()?,
+            &dev,
+        )?;
+        let c0 = Var::new(
+            Tensor::new(&values()[100..100 + b * h], &dev)?.reshape((b, h))?.cos()?,
+            &dev,
+        )?;
+        let (h1, c1) = lstm_cell(pre.as_tensor(), c0.as_tensor())?;
+        let chunks = pre.as_tensor().chunk(4, 1)?;
+        let sig = |x: &Tensor| candle_nn::ops::sigmoid(x);
+        let c_ref = ((sig(&chunks[1])? * c0.as_tensor())? + (sig(&chunks[0])? * chunks[2].tanh()?)?)?;
+        let h_ref = (sig(&chunks[3])? * c_ref.tanh()?)?;
+        let loss = |h: &Tensor, c: &Tensor| -> Result<Tensor> { (h.sin()?.sum_all()? + (c * 0.7)?.sqr()?.sum_all()?) };
+        let (g1, g2) = (loss(&h1, &c1)?.backward()?, loss(&h_ref, &c_ref)?.backward()?);
+        for (a, r) in [(&h1, &h_ref), (&c1, &c_ref)] {
+            assert!((a - r)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
+        }
+        for var in [&pre, &c0] {
+            let (a, r) = (g1.get(var).expect("fused grad"), g2.get(var).expect("reference grad"));
+            let diff = (a - r)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(diff < 1e-5, "gradient differs by {diff}");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,582 @@
+//! `dynamite study --preset pilot|paper`: trains and evaluates a grid of runs (models x seeds x
+//! tasks), then writes the study report. Every stage is resumable and skips what is done: a run
+//! whose newest checkpoint has reached the budget is not trained again, a partly trained one is
+//! resumed exactly from its checkpoint, and an evaluation whose JSON exists is not rerun. So the
+//! same command continues an interrupted study, on this machine or on another that has the
+//! study directory.
+//!
+//! Layout: `runs/study-<preset>/<task>-<model>-s<seed>/` per run (the `train` layout, plus
+//! `eval/id.json`, `eval/all/` and `eval/representation/`), and `runs/study-<preset>/report/`
+//! with `study.json`, `report.md` and the figures (PNG and SVG).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use serde_json::json;
+
+use crate::config::ConfigArgs;
+use crate::report::Input;
+
+/// Arguments of `dynamite study`.
+#[derive(Debug, clap::Args)]
+pub struct StudyArgs {
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
+    /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
+    #[arg(long, value_parser = ["pilot", "paper"])]
+    preset: String,
+    /// Print the grid and its estimated cost; run nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Start even though the estimated cost exceeds a day of this machine (the `paper` preset).
+    #[arg(long)]
+    yes: bool,
+    /// Simulation threads for the evaluations.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+/// A study grid and its budgets.
+#[derive(Debug, Clone)]
+pub struct Preset {
+    /// Preset name (the study directory is `runs/study-<name>`).
+    pub name: &'static str,
+    /// Models with their training seeds.
+    pub groups: Vec<(&'static str, Vec<u64>)>,
+    /// Task presets.
+    pub tasks: Vec<&'static str>,
+    /// Envs per run.
+    pub n_envs: usize,
+    /// PPO iterations per run (24 steps per env each).
+    pub iterations: u64,
+    /// Episodes per sweep level and push magnitude.
+    pub episodes_per_level: usize,
+    /// Episodes of the in-distribution evaluation.
+    pub id_episodes: usize,
+    /// Evaluation seed (the same for every checkpoint).
+    pub eval_seed: u64,
+}
+
+/// One run of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    /// Task preset.
+    pub task: &'static str,
+    /// Model preset.
+    pub model: &'static str,
+    /// Training seed.
+    pub seed: u64,
+}
+
+impl Cell {
+    /// Run name under `runs/`.
+    pub fn run_name(&self, preset: &str) -> String {
+        format!("study-{preset}/{}-{}-s{}", self.task, self.model, self.seed)
+    }
+}
+
+const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
+const ABLATIONS: [&str; 8] = [
+    "no_aux",
+    "no_latent",
+    "single_latent",
+    "aux_only",
+    "depth_1",
+    "depth_4",
+    "seq_len_4",
+    "seq_len_16",
+];
+
+/// The named preset.
+pub fn preset(name: &str) -> anyhow::Result<Preset> {
+    match name {
+        "pilot" => Ok(Preset {
+            name: "pilot",
+            groups: ["mlp", "lstm", "dynamite"]
+                .iter()
+                .map(|&m| (m, vec![1, 2, 3]))
+                .collect(),
+            tasks: vec!["randomized"],
+            n_envs: 256,
+            iterations: 60,
+            episodes_per_level: 6,
+            id_episodes: 24,
+            eval_seed: 42,
+        }),
+        // The study's seeds (main comparison and OOD sweeps 42-51, ablations 42-46), its
+        // randomized task, and a budget a walking policy needs (the MLP walked on `flat` after
+        // 7.4 M steps; 50 M is ~5x the study's 10 M and ~1/6 of the stock Isaac Lab recipe).
+        "paper" => Ok(Preset {
+            name: "paper",
+            groups: MAIN_MODELS
+                .iter()
+                .map(|&m| (m, (42..=51).collect()))
+                .chain(ABLATIONS.iter().map(|&m| (m, (42..=46).collect())))
+                .collect(),
+            tasks: vec!["randomized"],
+            n_envs: 4096,
+            iterations: 509,
+            episodes_per_level: 50,
+            id_episodes: 100,
+            eval_seed: 42,
+        }),
+        other => anyhow::bail!("no study preset `{other}`: allowed pilot, paper"),
+    }
+}
+
+impl Preset {
+    /// Every run, in the order they are trained (seed-major, so a partial study has every model).
+    pub fn cells(&self) -> Vec<Cell> {
+        let max_seeds = self.groups.iter().map(|(_, s)| s.len()).max().unwrap_or(0);
+        let mut cells = Vec::new();
+        for &task in &self.tasks {
+            for i in 0..max_seeds {
+                for (model, seeds) in &self.groups {
+                    if let Some(&seed) = seeds.get(i) {
+                        cells.push(Cell { task, model, seed });
+                    }
+                }
+            }
+        }
+        cells
+    }
+
+    /// Env steps of one run.
+    pub fn env_steps_per_run(&self) -> u64 {
+        self.n_envs as u64 * 24 * self.iterations
+    }
+}
+
+/// Single-process training speed on a 2-core machine, env steps/s (BENCHMARKS.md): the cost
+/// estimate's basis.
+fn steps_per_second(model: &str) -> f64 {
+    match model {
+        "mlp" => 2_800.0,
+        "lstm" => 1_900.0,
+        "depth_1" => 900.0,
+        _ => 500.0,
+    }
+}
+
+/// Estimated hours of a 2-core machine for training the whole grid.
+pub fn estimated_hours(p: &Preset) -> f64 {
+    p.cells()
+        .iter()
+        .map(|c| p.env_steps_per_run() as f64 / steps_per_second(c.model))
+        .sum::<f64>()
+        / 3600.0
+}
+
+fn print_plan(p: &Preset) {
+    let cells = p.cells();
+    let hours = estimated_hours(p);
+    println!(
+        "study `{}`: {} runs ({} tasks), {} envs x 24 steps x {} iterations = {:.1} M env steps each",
+        p.name,
+        cells.len(),
+        p.tasks.len(),
+        p.n_envs,
+        p.iterations,
+        p.env_steps_per_run() as f64 / 1e6
+    );
+    for (model, seeds) in &p.groups {
+        println!("  {model:>14}: seeds {seeds:?}");
+    }
+    println!(
+        "estimated training cost: {hours:.1} h on one 2-core machine (about {:.1} h on 32 actor machines \
+         with the distributed learner); evaluation adds {} episodes per run",
+        hours / 32.0,
+        (31 + 7) * p.episodes_per_level + p.id_episodes
+    );
+}
+
+/// The newest checkpoint's iteration of run directory `dir`, if any.
+fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
+    let Some(stem) = learner::latest_checkpoint(&dir.join("ckpt"))? else {
+        return Ok(None);
+    };
+    let name = stem.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let it = name
+        .trim_start_matches('v')
+        .parse::<u64>()
+        .with_context(|| format!("checkpoint name {name}"))?;
+    Ok(Some((it, stem)))
+}
+
+fn config_args(p: &Preset, cell: &Cell) -> ConfigArgs {
+    ConfigArgs {
+        task: cell.task.into(),
+        gains: "train".into(),
+        rewards: "isaaclab".into(),
+        model: cell.model.into(),
+        config: None,
+        overrides: vec![
+            format!("ppo.n_envs={}", p.n_envs),
+            format!("train.seed={}", cell.seed),
+            format!("train.iterations={}", p.iterations),
+            "train.checkpoint_every=20".into(),
+            "train.minutes=0".into(),
+        ],
+    }
+}
+
+/// Trains one cell to the budget (fresh, resumed, or skipped when done); returns its final stem.
+fn train_cell(p: &Preset, cell: &Cell) -> anyhow::Result<PathBuf> {
+    let name = cell.run_name(p.name);
+    let dir = PathBuf::from("runs").join(&name);
+    let done = trained_iterations(&dir)?;
+    if let Some((it, stem)) = &done
+        && *it >= p.iterations
+    {
+        println!("{name}: trained ({it} iterations), skipped");
+        return Ok(stem.clone());
+    }
+    let resume = done.is_some();
+    println!("{name}: {}", if resume { "resuming" } else { "training" });
+    crate::train::run(&crate::train::TrainArgs::new(
+        config_args(p, cell),
+        name.clone(),
+        resume,
+    ))?;
+    trained_iterations(&dir)?
+        .map(|(_, stem)| stem)
+        .with_context(|| format!("{name}: no checkpoint after training"))
+}
+
+fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
+    serde_json::from_slice(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?)
+        .with_context(|| format!("parsing {}", path.display()))
+}
+
+/// The evaluations of one trained cell (each skipped when its result exists).
+fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow::Result<()> {
+    let cfg = config_args(p, cell);
+    let sim_id = crate::train::sim_identity(&cfg);
+    let eval_dir = stem
+        .parent()
+        .and_then(Path::parent)
+        .context("checkpoint outside a run directory")?
+        .join("eval");
+    std::fs::create_dir_all(&eval_dir)?;
+    let id_path = eval_dir.join("id.json");
+    if !id_path.exists() {
+        let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
+        let id = crate::eval::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
+        learner::trainer::write_atomic(&id_path, &serde_json::to_vec_pretty(&id)?)?;
+    }
+    for suite in ["all", "representation"] {
+        let out = eval_dir.join(suite);
+        if out.join("suite.json").exists() || (suite == "representation" && cell.model == "mlp") {
+            continue;
+        }
+        let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
+        let t0 = Instant::now();
+        crate::suite::run_suite(
+            &mut driver,
+            cfg.resolve()?,
+            suite,
+            p.episodes_per_level,
+            p.eval_seed,
+            threads,
+            &stem.display().to_string(),
+            &out,
+        )?;
+        println!(
+            "{}: suite {suite} in {:.0} s",
+            cell.run_name(p.name),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// Per model: one curve per seed of (env steps, mean episode return) from `metrics.jsonl`.
+pub type Curves = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
+
+fn learning_curves(p: &Preset, task: &str) -> Curves {
+    let mut curves = Curves::new();
+    for cell in p.cells().iter().filter(|c| c.task == task) {
+        let path = PathBuf::from("runs").join(cell.run_name(p.name)).join("metrics.jsonl");
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let pts: Vec<(f64, f64)> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter_map(|l| Some((l["env_steps"].as_f64()?, l["episode"]["return"].as_f64()?)))
+            .collect();
+        curves.entry(cell.model.to_string()).or_default().push(pts);
+    }
+    curves
+}
+
+/// Mean of a per-seed value over seeds with its 95 % t-interval (`None` below two seeds).
+fn mean_ci(x: &[f64]) -> serde_json::Value {
+    match evaluator::stats::summarize(x, 0.95) {
+        Ok(s) => json!({ "mean": s.mean, "ci95": [s.ci_low, s.ci_high], "n": x.len() }),
+        Err(_) => json!({ "mean": x.first(), "ci95": null, "n": x.len() }),
+    }
+}
+
+/// (model, in-distribution return, severe-OOD return) of one seed.
+pub type ParetoPoint = (String, f64, f64);
+
+/// The per-model summary of the in-distribution evaluations and the Pareto points (ID return
+/// against the severe-OOD mean return averaged over sweeps), one point per seed.
+fn id_and_pareto(p: &Preset, task: &str) -> anyhow::Result<(serde_json::Value, Vec<ParetoPoint>)> {
+    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
+    let mut pareto = Vec::new();
+    for cell in p.cells().iter().filter(|c| c.task == task) {
+        let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
+        let Ok(id) = read_json(&eval.join("id.json")) else {
+            continue;
+        };
+        if let Ok(all) = read_json(&eval.join("all/suite.json")) {
+            let severe: Vec<f64> = all["sweeps"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter_map(|s| s["derived"]["severe_mean"].as_f64())
+                .collect();
+            if let Some(r) = id["mean_return"].as_f64()
+                && !severe.is_empty()
+            {
+                pareto.push((
+                    cell.model.to_string(),
+                    r,
+                    severe.iter().sum::<f64>() / severe.len() as f64,
+                ));
+            }
+        }
+        by_model.entry(cell.model.to_string()).or_default().push(id);
+    }
+    let mut table = serde_json::Map::new();
+    for (model, ids) in &by_model {
+        let col = |k: &str| ids.iter().filter_map(|v| v[k].as_f64()).collect::<Vec<_>>();
+        table.insert(
+            model.clone(),
+            json!({
+                "mean_return": mean_ci(&col("mean_return")), "timeout_fraction": mean_ci(&col("timeout_fraction")),
+                "tracking_error_xy": mean_ci(&col("tracking_error_xy")), "mean_length": mean_ci(&col("mean_length")),
+                "walking": ids.iter().filter(|v| v["walking"].as_bool() == Some(true)).count(),
+            }),
+        );
+    }
+    Ok((serde_json::Value::Object(table), pareto))
+}
+
+/// Per model, the representation metrics averaged over seeds.
+fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
+    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
+    for cell in p.cells().iter().filter(|c| c.task == task) {
+        let path = PathBuf::from("runs")
+            .join(cell.run_name(p.name))
+            .join("eval/representation/suite.json");
+        if let Ok(s) = read_json(&path)
+            && s["representation"].get("targets").is_some()
+        {
+            by_model
+                .entry(cell.model.to_string())
+                .or_default()
+                .push(s["representation"].clone());
+        }
+    }
+    let mut out = serde_json::Map::new();
+    for (model, reps) in by_model {
+        let col = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| reps.iter().filter_map(f).collect::<Vec<_>>();
+        let mut targets = serde_json::Map::new();
+        let names: Vec<String> = reps[0]["targets"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|t| t["target"].as_str().map(String::from))
+            .collect();
+        for (k, name) in names.iter().enumerate() {
+            targets.insert(name.clone(), mean_ci(&col(&|r| r["targets"][k]["ridge_r2"].as_f64())));
+        }
+        out.insert(
+            model,
+            json!({
+                "ridge_r2": targets,
+                "mig": mean_ci(&col(&|r| r["disentanglement"]["mig"].as_f64())),
+                "dci_disentanglement": mean_ci(&col(&|r| r["disentanglement"]["dci_disentanglement"].as_f64())),
+                "sap": mean_ci(&col(&|r| r["disentanglement"]["sap"].as_f64())),
+                "effective_rank": mean_ci(&col(&|r| r["geometry"]["effective_rank"].as_f64())),
+            }),
+        );
+    }
+    serde_json::Value::Object(out)
+}
+
+fn fmt_ci(v: &serde_json::Value) -> String {
+    let f = |x: &serde_json::Value| x.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
+    match v["ci95"].as_array() {
+        Some(ci) => format!("{} [{}, {}]", f(&v["mean"]), f(&ci[0]), f(&ci[1])),
+        None => f(&v["mean"]),
+    }
+}
+
+/// The study's Markdown: in-distribution table, representation table, then the sweep report.
+fn study_markdown(task: &str, id: &serde_json::Value, rep: &serde_json::Value, sweeps: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "# Study report: task `{task}`\n\nMeans over seeds [95 % t-interval]. Figures: \
+         `learning_curves`, `pareto`, `sweeps` (PNG and SVG).\n"
+    );
+    let _ = writeln!(s, "## In-distribution evaluation (walking criterion)\n");
+    let _ = writeln!(
+        s,
+        "| model | mean return | time-out fraction | tracking error (m/s) | walking seeds |"
+    );
+    let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: |");
+    for (model, v) in id.as_object().into_iter().flatten() {
+        let _ = writeln!(
+            s,
+            "| {model} | {} | {} | {} | {} |",
+            fmt_ci(&v["mean_return"]),
+            fmt_ci(&v["timeout_fraction"]),
+            fmt_ci(&v["tracking_error_xy"]),
+            v["walking"]
+        );
+    }
+    if rep.as_object().is_some_and(|o| !o.is_empty()) {
+        let _ = writeln!(
+            s,
+            "\n## Representation (ridge probe R² grouped by episode; disentanglement)\n"
+        );
+        let _ = writeln!(s, "| model | target R² | MIG | DCI-D | SAP | effective rank |");
+        let _ = writeln!(s, "| --- | --- | ---: | ---: | ---: | ---: |");
+        for (model, v) in rep.as_object().into_iter().flatten() {
+            let r2: Vec<String> = v["ridge_r2"]
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(k, x)| format!("{k} {:.2}", x["mean"].as_f64().unwrap_or(f64::NAN)))
+                .collect();
+            let _ = writeln!(
+                s,
+                "| {model} | {} | {} | {} | {} | {} |",
+                r2.join(", "),
+                fmt_ci(&v["mig"]),
+                fmt_ci(&v["dci_disentanglement"]),
+                fmt_ci(&v["sap"]),
+                fmt_ci(&v["effective_rank"])
+            );
+        }
+    }
+    let _ = writeln!(s, "\n{sweeps}");
+    s
+}
+
+/// Writes the report of every task from what has been evaluated so far.
+pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
+    let root = PathBuf::from("runs").join(format!("study-{}", p.name)).join("report");
+    for &task in &p.tasks {
+        let out = root.join(task);
+        std::fs::create_dir_all(&out)?;
+        let mut inputs = Vec::new();
+        for cell in p.cells().iter().filter(|c| c.task == task) {
+            let path = PathBuf::from("runs")
+                .join(cell.run_name(p.name))
+                .join("eval/all/suite.json");
+            if let Ok(suite) = read_json(&path) {
+                inputs.push(Input {
+                    model: cell.model.to_string(),
+                    seed: cell.seed,
+                    suite,
+                });
+            }
+        }
+        // The report compares its first model with each other one: DynaMITE against the baselines.
+        inputs.sort_by_key(|i| i.model != "dynamite");
+        let (id, pareto) = id_and_pareto(p, task)?;
+        let rep = representation_summary(p, task);
+        // Paired tests need every model at every seed: a partial study reports without them.
+        let complete = inputs.len() == p.cells().iter().filter(|c| c.task == task).count();
+        let sweeps = if complete && !inputs.is_empty() {
+            Some(crate::report::aggregate(&inputs)?)
+        } else {
+            None
+        };
+        let sweeps_md = match &sweeps {
+            Some(r) => crate::report::markdown(r),
+            None => format!(
+                "Sweep tables and paired tests wait for every run ({} of {} evaluated).",
+                inputs.len(),
+                p.cells().iter().filter(|c| c.task == task).count()
+            ),
+        };
+        let curves = learning_curves(p, task);
+        crate::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
+        crate::suite::figures::pareto(&pareto, &out.join("pareto"))?;
+        if let Some(r) = &sweeps {
+            crate::suite::figures::sweep_curves(r, &out.join("sweeps"))?;
+        }
+        let study = json!({
+            "preset": p.name, "task": task, "runs": p.cells().iter().filter(|c| c.task == task).count(),
+            "env_steps_per_run": p.env_steps_per_run(), "in_distribution": id, "representation": rep,
+            "pareto": pareto.iter().map(|(m, x, y)| json!({"model": m, "id_return": x, "severe_ood_return": y})).collect::<Vec<_>>(),
+            "sweeps": sweeps,
+        });
+        std::fs::write(out.join("study.json"), serde_json::to_vec_pretty(&study)?)?;
+        std::fs::write(out.join("report.md"), study_markdown(task, &id, &rep, &sweeps_md))?;
+    }
+    Ok(root)
+}
+
+/// Runs `dynamite study`.
+pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
+    let p = preset(&args.preset)?;
+    print_plan(&p);
+    if args.dry_run {
+        return Ok(());
+    }
+    if estimated_hours(&p) > 24.0 && !args.yes {
+        anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
+    }
+    let t0 = Instant::now();
+    for cell in p.cells() {
+        let stem = train_cell(&p, &cell)?;
+        evaluate_cell(&p, &cell, &stem, args.threads)?;
+        // The report is rewritten after every run, so a partial study always has one.
+        write_report(&p)?;
+    }
+    let root = write_report(&p)?;
+    println!(
+        "study `{}` done in {:.1} h: {}",
+        p.name,
+        t0.elapsed().as_secs_f64() / 3600.0,
+        root.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pilot_grid_is_three_models_by_three_seeds_seed_major() {
+        let p = preset("pilot").expect("pilot");
+        let cells = p.cells();
+        assert_eq!(cells.len(), 9);
+        assert_eq!(
+            cells[..3].iter().map(|c| (c.model, c.seed)).collect::<Vec<_>>(),
+            [("mlp", 1), ("lstm", 1), ("dynamite", 1)]
+        );
+        assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
+        assert!(estimated_hours(&p) < 2.5, "{}", estimated_hours(&p));
+    }
+
+    #[test]
+    fn the_paper_grid_has_the_studys_seeds_and_every_ablation() {
+        let p = preset("paper").expect("paper");
+        assert_eq!(p.cells().len(), 4 * 10 + 8 * 5);
+        assert!(estimated_hours(&p) > 24.0, "the paper preset asks for --yes");
+        assert!(preset("huge").is_err());
+    }
+}

@@ -1,0 +1,283 @@
+//! The study report's figures, each written as PNG and SVG from one drawing function: learning
+//! curves, the Pareto plot (in-distribution against severe out-of-distribution return) and the
+//! sweep curves of every model with their confidence intervals over seeds.
+
+use std::path::Path;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::plot::register_font;
+
+/// A figure that can draw itself on any plotters backend.
+trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Writes `fig` to `<stem>.png` and `<stem>.svg`.
+fn save(fig: &impl Figure, stem: &Path, size: (u32, u32)) -> anyhow::Result<()> {
+    register_font();
+    let png = stem.with_extension("png");
+    let svg = stem.with_extension("svg");
+    {
+        let root = BitMapBackend::new(&png, size).into_drawing_area();
+        root.fill(&WHITE)?;
+        fig.draw(&root)?;
+        root.present()?;
+    }
+    let root = SVGBackend::new(&svg, size).into_drawing_area();
+    root.fill(&WHITE)?;
+    fig.draw(&root)?;
+    root.present()?;
+    Ok(())
+}
+
+fn color(i: usize) -> RGBColor {
+    const COLORS: [RGBColor; 6] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    COLORS[i % COLORS.len()]
+}
+
+/// The range of `values` with a 5 % margin (a unit range around a single value).
+fn padded(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::MAX, f64::MIN), |a, v| (a.0.min(v), a.1.max(v)));
+    if lo > hi {
+        return 0.0..1.0;
+    }
+    let pad = ((hi - lo) * 0.05).max(0.5 * f64::EPSILON.max((hi.abs() + 1.0) * 1e-3));
+    lo - pad..hi + pad
+}
+
+struct LearningCurves<'a>(&'a crate::study::Curves);
+
+impl Figure for LearningCurves<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let all = self.0.values().flatten().flatten();
+        let xs = padded(all.clone().map(|p| p.0 / 1e6));
+        let ys = padded(all.map(|p| p.1));
+        let mut chart = ChartBuilder::on(root)
+            .caption("Learning curves: mean episode return per iteration", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xs, ys)?;
+        chart
+            .configure_mesh()
+            .x_desc("env steps (M)")
+            .y_desc("mean episode return")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for (i, (model, seeds)) in self.0.iter().enumerate() {
+            let c = color(i);
+            for (k, seed) in seeds.iter().enumerate() {
+                let series = chart.draw_series(LineSeries::new(
+                    seed.iter().map(|p| (p.0 / 1e6, p.1)),
+                    c.stroke_width(2),
+                ))?;
+                if k == 0 {
+                    series
+                        .label(format!("{model} ({} seeds)", seeds.len()))
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+                }
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    }
+}
+
+/// Learning curves, one line per seed, one colour per model.
+pub fn learning_curves(curves: &crate::study::Curves, stem: &Path) -> anyhow::Result<()> {
+    save(&LearningCurves(curves), stem, (1000, 600))
+}
+
+struct Pareto<'a>(&'a [(String, f64, f64)]);
+
+impl Figure for Pareto<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let xs = padded(self.0.iter().map(|p| p.1));
+        let ys = padded(self.0.iter().map(|p| p.2));
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                "In-distribution vs severe out-of-distribution return",
+                ("sans-serif", 22),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xs, ys)?;
+        chart
+            .configure_mesh()
+            .x_desc("in-distribution mean return")
+            .y_desc("severe-OOD mean return (mean over sweeps)")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        let mut models: Vec<&str> = Vec::new();
+        for (m, _, _) in self.0 {
+            if !models.contains(&m.as_str()) {
+                models.push(m);
+            }
+        }
+        for (i, model) in models.iter().enumerate() {
+            let c = color(i);
+            chart
+                .draw_series(
+                    self.0
+                        .iter()
+                        .filter(|p| p.0 == *model)
+                        .map(|p| Circle::new((p.1, p.2), 6, c.filled())),
+                )?
+                .label(*model)
+                .legend(move |(x, y)| Circle::new((x + 9, y), 6, c.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    }
+}
+
+/// The Pareto plot: one point per (model, seed) at (ID return, severe-OOD return).
+pub fn pareto(points: &[(String, f64, f64)], stem: &Path) -> anyhow::Result<()> {
+    save(&Pareto(points), stem, (900, 650))
+}
+
+struct SweepCurves<'a>(&'a serde_json::Value);
+
+impl Figure for SweepCurves<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let models: Vec<String> = self.0["models"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|m| m.as_str().map(String::from))
+            .collect();
+        let rows = self.0["rows"].as_array().cloned().unwrap_or_default();
+        let mut sweeps: Vec<String> = Vec::new();
+        for r in &rows {
+            let s = r["sweep"].as_str().unwrap_or("?").to_string();
+            if !sweeps.contains(&s) {
+                sweeps.push(s);
+            }
+        }
+        let panels = root.split_evenly((2, sweeps.len().div_ceil(2).max(1)));
+        for (panel, sweep) in panels.iter().zip(&sweeps) {
+            let mine: Vec<&serde_json::Value> = rows.iter().filter(|r| r["sweep"].as_str() == Some(sweep)).collect();
+            // (level, mean, lo, hi) per model
+            let pts = |m: &str| -> Vec<(f64, f64, f64, f64)> {
+                mine.iter()
+                    .filter_map(|r| {
+                        let c = &r["models"][m];
+                        let mean = c["mean"].as_f64()?;
+                        let lo = c["ci95"][0].as_f64().unwrap_or(mean);
+                        let hi = c["ci95"][1].as_f64().unwrap_or(mean);
+                        Some((r["level"].as_f64()?, mean, lo, hi))
+                    })
+                    .collect()
+            };
+            let all: Vec<(f64, f64, f64, f64)> = models.iter().flat_map(|m| pts(m)).collect();
+            let xs = padded(all.iter().map(|p| p.0));
+            let ys = padded(all.iter().flat_map(|p| [p.2, p.3]));
+            let mut chart = ChartBuilder::on(panel)
+                .caption(sweep, ("sans-serif", 20))
+                .margin(8)
+                .x_label_area_size(35)
+                .y_label_area_size(55)
+                .build_cartesian_2d(xs, ys)?;
+            chart
+                .configure_mesh()
+                .x_desc("level")
+                .y_desc("mean return")
+                .label_style(("sans-serif", 13))
+                .draw()?;
+            for (i, m) in models.iter().enumerate() {
+                let c = color(i);
+                let p = pts(m);
+                chart
+                    .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
+                    .label(m.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+                chart.draw_series(
+                    p.iter()
+                        .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(2))),
+                )?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .label_font(("sans-serif", 12))
+                .draw()?;
+        }
+        Ok(())
+    }
+}
+
+/// Sweep curves of a `report::aggregate` result: per sweep, each model's mean return per level
+/// with its 95 % t-interval over seeds.
+pub fn sweep_curves(report: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
+    save(&SweepCurves(report), stem, (1500, 900))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn figures_are_written_as_png_and_svg() {
+        let dir = std::env::temp_dir().join(format!("dynamite-figures-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut curves = crate::study::Curves::new();
+        curves.insert(
+            "mlp".into(),
+            vec![vec![(0.0, -1.0), (1e5, 2.0)], vec![(0.0, -0.5), (1e5, 1.0)]],
+        );
+        learning_curves(&curves, &dir.join("lc")).expect("learning curves");
+        pareto(
+            &[("mlp".into(), 1.0, 0.5), ("dynamite".into(), 2.0, 1.5)],
+            &dir.join("pareto"),
+        )
+        .expect("pareto");
+        let report = serde_json::json!({ "models": ["a", "b"], "rows": [
+            { "sweep": "friction", "level": 0, "models": { "a": { "mean": 1.0, "ci95": [0.5, 1.5] }, "b": { "mean": 2.0 } } },
+            { "sweep": "friction", "level": 1, "models": { "a": { "mean": 0.5, "ci95": [0.0, 1.0] }, "b": { "mean": 1.0 } } },
+        ] });
+        sweep_curves(&report, &dir.join("sweeps")).expect("sweeps");
+        for name in ["lc", "pareto", "sweeps"] {
+            for ext in ["png", "svg"] {
+                let len = std::fs::metadata(dir.join(name).with_extension(ext))
+                    .map(|m| m.len())
+                    .unwrap_or(0);
+                assert!(len > 1000, "{name}.{ext} is {len} bytes");
+            }
+            let svg = std::fs::read_to_string(dir.join(name).with_extension("svg")).expect("svg");
+            assert!(svg.starts_with("<svg") && svg.contains("</svg>"));
+        }
+    }
+}
