@@ -387,7 +387,7 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
     let mut out = serde_json::Map::new();
     for (model, reps) in by_model {
         let col = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| reps.iter().filter_map(f).collect::<Vec<_>>();
-        let mut targets = serde_json::Map::new();
+        let (mut targets, mut mlp_targets) = (serde_json::Map::new(), serde_json::Map::new());
         let names: Vec<String> = reps[0]["targets"]
             .as_array()
             .into_iter()
@@ -396,11 +396,12 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
             .collect();
         for (k, name) in names.iter().enumerate() {
             targets.insert(name.clone(), mean_ci(&col(&|r| r["targets"][k]["ridge_r2"].as_f64())));
+            mlp_targets.insert(name.clone(), mean_ci(&col(&|r| r["targets"][k]["mlp_r2"].as_f64())));
         }
         out.insert(
             model,
             json!({
-                "ridge_r2": targets,
+                "ridge_r2": targets, "mlp_r2": mlp_targets,
                 "mig": mean_ci(&col(&|r| r["disentanglement"]["mig"].as_f64())),
                 "dci_disentanglement": mean_ci(&col(&|r| r["disentanglement"]["dci_disentanglement"].as_f64())),
                 "sap": mean_ci(&col(&|r| r["disentanglement"]["sap"].as_f64())),
@@ -448,19 +449,26 @@ fn study_markdown(task: &str, id: &serde_json::Value, rep: &serde_json::Value, s
             s,
             "\n## Representation (ridge probe R² grouped by episode; disentanglement)\n"
         );
-        let _ = writeln!(s, "| model | target R² | MIG | DCI-D | SAP | effective rank |");
-        let _ = writeln!(s, "| --- | --- | ---: | ---: | ---: | ---: |");
+        let _ = writeln!(
+            s,
+            "| model | ridge R² per target | MLP-probe R² per target | MIG | DCI-D | SAP | effective rank |"
+        );
+        let _ = writeln!(s, "| --- | --- | --- | ---: | ---: | ---: | ---: |");
         for (model, v) in rep.as_object().into_iter().flatten() {
-            let r2: Vec<String> = v["ridge_r2"]
-                .as_object()
-                .into_iter()
-                .flatten()
-                .map(|(k, x)| format!("{k} {:.2}", x["mean"].as_f64().unwrap_or(f64::NAN)))
-                .collect();
+            let per_target = |key: &str| -> String {
+                v[key]
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .map(|(k, x)| format!("{k} {:.2}", x["mean"].as_f64().unwrap_or(f64::NAN)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
             let _ = writeln!(
                 s,
-                "| {model} | {} | {} | {} | {} | {} |",
-                r2.join(", "),
+                "| {model} | {} | {} | {} | {} | {} | {} |",
+                per_target("ridge_r2"),
+                per_target("mlp_r2"),
                 fmt_ci(&v["mig"]),
                 fmt_ci(&v["dci_disentanglement"]),
                 fmt_ci(&v["sap"]),

@@ -8,5 +8,6 @@
 pub mod disentangle;
 pub mod geometry;
 pub mod mi;
+pub mod mlp_probe;
 pub mod probe;
 pub mod stats;

@@ -7,7 +7,7 @@
 //! backward is one pass over contiguous memory, with a branch-free `exp` that the compiler
 //! vectorizes. The results are deterministic (no threads, fixed evaluation order).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 const LOG2_E: f32 = std::f32::consts::LOG2_E;
 /// ln 2 split in a high part exact in f32 and a low correction (Cody-Waite reduction).
@@ -354,6 +354,200 @@ pub fn lstm_cell(pre: &Tensor, c_prev: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((out.narrow(1, 0, h)?, out.narrow(1, h, h)?))
 }
 
+/// Softmax over the last dimension of a matrix `[N, D]`; backward from the output:
+/// dx = y (dy - sum(dy y)).
+struct Softmax;
+
+/// The softmax backward from (y, dy).
+struct SoftmaxGrad;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "fused-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(storage, layout, self.name())?;
+        let (_, d) = rows(layout, self.name())?;
+        let mut out = vec![0.0f32; x.len()];
+        for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0f32;
+            for (o, &v) in o.iter_mut().zip(row) {
+                *o = exp(v - max);
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            o.iter_mut().for_each(|v| *v *= inv);
+        }
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxGrad)?))
+    }
+}
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "fused-softmax-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (y, dy) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+        let (_, d) = rows(l1, self.name())?;
+        let mut out = vec![0.0f32; y.len()];
+        for ((y, dy), o) in y.chunks_exact(d).zip(dy.chunks_exact(d)).zip(out.chunks_exact_mut(d)) {
+            let dot: f32 = y.iter().zip(dy).map(|(a, b)| a * b).sum();
+            for ((o, &y), &g) in o.iter_mut().zip(y).zip(dy) {
+                *o = y * (g - dot);
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Layer norm over the last dimension of `[N, D]` with gain and bias `[D]`.
+struct LayerNorm {
+    eps: f32,
+}
+
+/// The layer-norm backward from (x, gain, dy): `[N + 2, D]`, the rows of dx, then d gain, then
+/// d bias.
+struct LayerNormGrad {
+    eps: f32,
+}
+
+/// Mean and 1 / sqrt(var + eps) of a row.
+#[inline(always)]
+fn row_moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// Rows and width of a layer norm's input `l1`, checking that `l2` is `[D]` and `l3` is `l3_dims`
+/// (a `[D]` bias forward, a `[N, D]` output gradient backward).
+fn layer_norm_dims(l1: &Layout, l2: &Layout, l3: &Layout, l3_is_matrix: bool, op: &str) -> Result<(usize, usize)> {
+    let (n, d) = rows(l1, op)?;
+    let l3_ok = if l3_is_matrix {
+        l3.dims() == [n, d]
+    } else {
+        l3.dims() == [d]
+    };
+    if l2.dims() != [d] || !l3_ok {
+        candle_core::bail!("{op}: shapes {:?} {:?} {:?}", l1.dims(), l2.dims(), l3.dims());
+    }
+    Ok((n, d))
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, self.name())?;
+        let (g, b) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
+        let (_, d) = layer_norm_dims(l1, l2, l3, false, self.name())?;
+        let mut out = vec![0.0f32; x.len()];
+        for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+            let (mean, inv_std) = row_moments(row, self.eps);
+            for (((o, &v), &g), &b) in o.iter_mut().zip(row).zip(g).zip(b) {
+                *o = (v - mean) * inv_std * g + b;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gain: &Tensor,
+        _bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let n = x.dim(0)?;
+        let all = x.apply_op3_no_bwd(gain, &grad.contiguous()?, &LayerNormGrad { eps: self.eps })?;
+        Ok((Some(all.narrow(0, 0, n)?), Some(all.get(n)?), Some(all.get(n + 1)?)))
+    }
+}
+
+impl CustomOp3 for LayerNormGrad {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, self.name())?;
+        let (g, dy) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
+        let (n, d) = layer_norm_dims(l1, l2, l3, true, self.name())?;
+        let mut out = vec![0.0f32; (n + 2) * d];
+        let (dx, params) = out.split_at_mut(n * d);
+        let (dg, db) = params.split_at_mut(d);
+        let mut xhat = vec![0.0f32; d];
+        for ((row, dy), dx) in x.chunks_exact(d).zip(dy.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+            let (mean, inv_std) = row_moments(row, self.eps);
+            xhat.iter_mut().zip(row).for_each(|(h, &v)| *h = (v - mean) * inv_std);
+            // dxhat = dy * g; dx = inv_std (dxhat - mean(dxhat) - xhat mean(dxhat xhat))
+            let (mut s1, mut s2) = (0.0f32, 0.0f32);
+            for ((&h, &dy), &g) in xhat.iter().zip(dy).zip(g) {
+                s1 += dy * g;
+                s2 += dy * g * h;
+            }
+            let (m1, m2) = (s1 / d as f32, s2 / d as f32);
+            for (((dx, &h), &dy), &g) in dx.iter_mut().zip(&xhat).zip(dy).zip(g) {
+                *dx = inv_std * (dy * g - m1 - h * m2);
+            }
+            for (((dg, db), &h), &dy) in dg.iter_mut().zip(db.iter_mut()).zip(&xhat).zip(dy) {
+                *dg += dy * h;
+                *db += dy;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n + 2, d))))
+    }
+}
+
+/// Softmax over the last dimension (any rank), differentiable.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let d = *dims
+        .last()
+        .ok_or_else(|| candle_core::Error::Msg("softmax of a scalar".into()))?;
+    x.contiguous()?.reshape(((), d))?.apply_op1(Softmax)?.reshape(dims)
+}
+
+/// Layer norm over the last dimension (any rank) with `gain` and `bias` `[D]`, differentiable in
+/// all three.
+pub fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let d = *dims
+        .last()
+        .ok_or_else(|| candle_core::Error::Msg("layer norm of a scalar".into()))?;
+    x.contiguous()?
+        .reshape(((), d))?
+        .apply_op3(gain, bias, LayerNorm { eps })?
+        .reshape(dims)
+}
+
 /// ELU (alpha 1), differentiable.
 pub fn elu(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Elu)
@@ -414,8 +608,8 @@ mod tests {
     fn fused_linear_matches_candle_nn_for_rank_2_and_3_inputs() -> Result<()> {
         use candle_nn::Module;
         let dev = Device::Cpu;
-        let w = Var::new(Tensor::new(values(), &dev)?.reshape((8, 25))?.cos()?, &dev)?;
-        let b = Var::new(Tensor::new(&values()[..8], &dev)?, &dev)?;
+        let w = Var::from_tensor(&Tensor::new(values(), &dev)?.reshape((8, 25))?.cos()?)?;
+        let b = Var::from_tensor(&Tensor::new(&values()[..8], &dev)?)?;
         let layer = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
         for shape in [vec![6, 25], vec![3, 2, 25]] {
             let n: usize = shape.iter().product();
@@ -439,14 +633,8 @@ mod tests {
     fn fused_lstm_cell_matches_the_textbook_cell() -> Result<()> {
         let dev = Device::Cpu;
         let (b, h) = (3, 5);
-        let pre = Var::new(
-            Tensor::new(&values()[..b * 4 * h], &dev)?.reshape((b, 4 * h))?.sin()?,
-            &dev,
-        )?;
-        let c0 = Var::new(
-            Tensor::new(&values()[100..100 + b * h], &dev)?.reshape((b, h))?.cos()?,
-            &dev,
-        )?;
+        let pre = Var::from_tensor(&Tensor::new(&values()[..b * 4 * h], &dev)?.reshape((b, 4 * h))?.sin()?)?;
+        let c0 = Var::from_tensor(&Tensor::new(&values()[100..100 + b * h], &dev)?.reshape((b, h))?.cos()?)?;
         let (h1, c1) = lstm_cell(pre.as_tensor(), c0.as_tensor())?;
         let chunks = pre.as_tensor().chunk(4, 1)?;
         let sig = |x: &Tensor| candle_nn::ops::sigmoid(x);
@@ -461,6 +649,49 @@ mod tests {
             let (a, r) = (g1.get(var).expect("fused grad"), g2.get(var).expect("reference grad"));
             let diff = (a - r)?.abs()?.max_all()?.to_scalar::<f32>()?;
             assert!(diff < 1e-5, "gradient differs by {diff}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fused_softmax_and_layer_norm_match_their_compositions() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::new(values(), &dev)?.reshape((2, 5, 20))?.sin()?)?;
+        let gain = Var::from_tensor(&Tensor::new(&values()[..20], &dev)?.cos()?)?;
+        let bias = Var::from_tensor(&Tensor::new(&values()[20..40], &dev)?.sin()?)?;
+        let w = Tensor::new(values(), &dev)?.reshape((2, 5, 20))?.cos()?;
+        let reference_ln = |x: &Tensor| -> Result<Tensor> {
+            let mean = x.mean_keepdim(candle_core::D::Minus1)?;
+            let c = x.broadcast_sub(&mean)?;
+            let var = c.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+            c.broadcast_div(&(var + 1e-5)?.sqrt()?)?
+                .broadcast_mul(gain.as_tensor())?
+                .broadcast_add(bias.as_tensor())
+        };
+        let pairs = [
+            (
+                softmax_last_dim(x.as_tensor())?,
+                candle_nn::ops::softmax(x.as_tensor(), candle_core::D::Minus1)?,
+            ),
+            (
+                layer_norm(x.as_tensor(), gain.as_tensor(), bias.as_tensor(), 1e-5)?,
+                reference_ln(x.as_tensor())?,
+            ),
+        ];
+        for (fused, reference) in pairs {
+            assert!((&fused - &reference)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
+            let g1 = fused.mul(&w)?.sum_all()?.backward()?;
+            let g2 = reference.mul(&w)?.sum_all()?.backward()?;
+            for var in [&x, &gain, &bias] {
+                match (g1.get(var), g2.get(var)) {
+                    (Some(a), Some(b)) => {
+                        let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                        assert!(diff < 1e-4, "gradient differs by {diff}");
+                    }
+                    (None, None) => {}
+                    _ => panic!("a gradient is missing on one side"),
+                }
+            }
         }
         Ok(())
     }

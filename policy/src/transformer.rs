@@ -3,8 +3,8 @@
 //! mask, and a masked mean pool.
 //!
 //! Token t is (o_t, a_{t-1}), so the newest token always carries the current observation.
-//! Layer norm and softmax are written from differentiable primitives: candle-nn's fused
-//! versions have no backward pass and would silently stop the gradients.
+//! Layer norm and softmax are the fused ops of `crate::ops`, which have backward passes:
+//! candle-nn's fused versions have none and would silently stop the gradients.
 
 use candle_core::{D, DType, Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
@@ -31,11 +31,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centered = x.broadcast_sub(&mean)?;
-        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centered.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        normed.broadcast_mul(&self.gain)?.broadcast_add(&self.bias)
+        crate::ops::layer_norm(x, &self.gain, &self.bias, 1e-5)
     }
 }
 
@@ -77,7 +73,7 @@ impl EncoderLayer {
             qkv.get(2)?.contiguous()?,
         );
         let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?.broadcast_add(key_bias)?;
-        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let attn = crate::ops::softmax_last_dim(&scores)?;
         let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, l, d))?;
         let x = self.ln1.forward(&(x + linear(&self.out, &ctx)?)?)?;
         let ff = linear(&self.ff2, &crate::ops::gelu(&linear(&self.ff1, &x)?)?)?;

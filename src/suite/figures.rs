@@ -245,6 +245,110 @@ pub fn sweep_curves(report: &serde_json::Value, stem: &Path) -> anyhow::Result<(
     save(&SweepCurves(report), stem, (1500, 900))
 }
 
+struct Heatmap<'a> {
+    targets: Vec<String>,
+    matrix: &'a [Vec<f64>],
+}
+
+impl Figure for Heatmap<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let rows = self.targets.len();
+        let dims = self.matrix.first().map_or(0, Vec::len);
+        let (main, scale_area) = root.split_horizontally(root.dim_in_pixel().0.saturating_sub(90));
+        let mut chart = ChartBuilder::on(&main)
+            .caption(
+                "Correlation of each latent dimension with each factor",
+                ("sans-serif", 20),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(150)
+            .build_cartesian_2d(
+                (0..dims.saturating_sub(1)).into_segmented(),
+                (0..rows.saturating_sub(1)).into_segmented(),
+            )?; // a segmented a..b has b - a + 1 cells
+        let names = self.targets.clone();
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("latent dimension")
+            .x_labels(dims.min(24))
+            .y_labels(rows.max(1))
+            .x_label_formatter(&|j| match j {
+                SegmentValue::CenterOf(j) => j.to_string(),
+                _ => String::new(),
+            })
+            .y_label_formatter(&|r| match r {
+                SegmentValue::CenterOf(r) => names.get(*r).cloned().unwrap_or_default(),
+                _ => String::new(),
+            })
+            .label_style(("sans-serif", 13))
+            .draw()?;
+        let cell = |c: f64| -> RGBColor {
+            // Blue for -1, white for 0, red for +1.
+            let t = c.clamp(-1.0, 1.0);
+            let fade = |v: f64| (255.0 * (1.0 - v.abs())) as u8;
+            if t >= 0.0 {
+                RGBColor(255, fade(t), fade(t))
+            } else {
+                RGBColor(fade(t), fade(t), 255)
+            }
+        };
+        chart.draw_series(self.matrix.iter().enumerate().flat_map(|(r, row)| {
+            row.iter().enumerate().map(move |(j, &c)| {
+                let corner = |j: usize, r: usize| (SegmentValue::Exact(j), SegmentValue::Exact(r));
+                Rectangle::new([corner(j, r), corner(j + 1, r + 1)], cell(c).filled())
+            })
+        }))?;
+        // Colour scale.
+        let mut scale = ChartBuilder::on(&scale_area)
+            .margin_top(40)
+            .margin_bottom(35)
+            .margin_right(10)
+            .y_label_area_size(40)
+            .build_cartesian_2d(0..1, -1.0..1.0)?;
+        scale
+            .configure_mesh()
+            .disable_mesh()
+            .disable_x_axis()
+            .label_style(("sans-serif", 12))
+            .draw()?;
+        scale.draw_series((0..40).map(|i| {
+            let lo = -1.0 + i as f64 * 0.05;
+            Rectangle::new([(0, lo), (1, lo + 0.05)], cell(lo + 0.025).filled())
+        }))?;
+        Ok(())
+    }
+}
+
+/// The latent-factor correlation heatmap of a representation result's
+/// `latent_target_correlation` (rows: factor targets, columns: latent dimensions).
+pub fn latent_heatmap(corr: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
+    let targets: Vec<String> = corr["targets"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|t| t.as_str().map(String::from))
+        .collect();
+    let matrix: Vec<Vec<f64>> = corr["matrix"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|r| r.as_array().into_iter().flatten().filter_map(|v| v.as_f64()).collect())
+        .collect();
+    save(
+        &Heatmap {
+            targets,
+            matrix: &matrix,
+        },
+        stem,
+        (1100, 520),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -269,7 +373,10 @@ mod tests {
             { "sweep": "friction", "level": 1, "models": { "a": { "mean": 0.5, "ci95": [0.0, 1.0] }, "b": { "mean": 1.0 } } },
         ] });
         sweep_curves(&report, &dir.join("sweeps")).expect("sweeps");
-        for name in ["lc", "pareto", "sweeps"] {
+        let corr =
+            serde_json::json!({ "targets": ["friction", "mass"], "matrix": [[0.9, -0.2, 0.0], [0.1, -0.8, 0.4]] });
+        latent_heatmap(&corr, &dir.join("heat")).expect("heatmap");
+        for name in ["lc", "pareto", "sweeps", "heat"] {
             for ext in ["png", "svg"] {
                 let len = std::fs::metadata(dir.join(name).with_extension(ext))
                     .map(|m| m.len())

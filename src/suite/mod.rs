@@ -252,6 +252,9 @@ pub fn run_suite(
     if report.get("push_recovery").is_some() {
         plot_push(&report, &out.join("push_recovery.png"))?;
     }
+    if let Some(corr) = report["representation"].get("latent_target_correlation") {
+        figures::latent_heatmap(corr, &out.join("latent_correlation"))?;
+    }
     Ok(report)
 }
 

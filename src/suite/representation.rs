@@ -8,10 +8,27 @@ use rand::{Rng, SeedableRng};
 use serde_json::json;
 use sim::{SimConfig, VecEnv};
 
+/// Pearson correlation of latent dimension `j` of `z` (`n × dim`) with `y`.
+fn pearson(z: &[f64], dim: usize, j: usize, y: &[f64]) -> f64 {
+    let n = y.len() as f64;
+    let x: Vec<f64> = (0..y.len()).map(|i| z[i * dim + j]).collect();
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let cov: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let (vx, vy): (f64, f64) = (
+        x.iter().map(|a| (a - mx).powi(2)).sum(),
+        y.iter().map(|b| (b - my).powi(2)).sum(),
+    );
+    if vx > 0.0 && vy > 0.0 {
+        cov / (vx * vy).sqrt()
+    } else {
+        0.0
+    }
+}
+
 /// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
 /// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
-/// true factor values and episode ids, and analyses it: per factor target a ridge probe (R²,
-/// 5 folds grouped by episode) and the KSG mutual information at the episode level (per
+/// true factor values and episode ids, and analyses it: per factor target a ridge probe and an MLP probe (R²,
+/// 5 folds grouped by episode), its correlation with each dimension and the KSG mutual information at the episode level (per
 /// dimension: its best dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
 /// episodes, scored on odd ones), and the geometry of the representation.
 pub fn run_representation(
@@ -74,8 +91,28 @@ pub fn run_representation(
         .collect();
     let first_row: Vec<usize> = episodes.values().map(|(_, _, first)| *first).collect();
     let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006b_7367);
+    // The nonlinear probe: one MLP for all varying targets, same grouped folds.
+    let v_varying: Vec<f64> = (0..n)
+        .flat_map(|i| varying.iter().map(|&k| v[i * nt + k]).collect::<Vec<_>>())
+        .collect();
+    let mlp_cfg = evaluator::mlp_probe::MlpProbeConfig {
+        epochs: 30,
+        ..Default::default()
+    };
+    let samples = evaluator::mlp_probe::Samples {
+        x: &z,
+        d: dim,
+        y: &v_varying,
+        t: varying.len(),
+        groups: &groups,
+    };
+    let mlp_r2 = evaluator::mlp_probe::mlp_probe(&samples, 5, &mlp_cfg, seed);
+    let correlation: Vec<Vec<f64>> = varying
+        .iter()
+        .map(|&k| (0..dim).map(|j| pearson(&z, dim, j, &column(k))).collect())
+        .collect();
     let mut per_target = Vec::new();
-    for &k in &varying {
+    for (vi, &k) in varying.iter().enumerate() {
         let y = column(k);
         let (r2, alphas) = probe::ridge_probe(&z, dim, &y, &groups, 5, seed);
         let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
@@ -86,7 +123,7 @@ pub fn run_representation(
         let per_dim = mi::per_dimension(&z_ep, dim, &y_ep, 5);
         let best = per_dim.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
         per_target.push(json!({
-            "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas,
+            "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas, "mlp_r2": mlp_r2[vi],
             "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_ep, dim, &y_ep, 1, 5),
         }));
     }
@@ -122,6 +159,10 @@ pub fn run_representation(
     Ok(json!({
         "samples": n, "episodes": groups.iter().collect::<std::collections::BTreeSet<_>>().len(), "dim": dim,
         "targets": per_target, "disentanglement": disentanglement,
+        "latent_target_correlation": {
+            "targets": varying.iter().map(|&k| sim::dynamics::TARGET_NAMES[k]).collect::<Vec<_>>(),
+            "matrix": correlation,
+        },
         "geometry": {
             "effective_rank": g.effective_rank, "study_rank_ratio": g.study_rank_ratio,
             "participation_ratio": g.participation_ratio, "condition_number": g.condition_number,
