@@ -34,6 +34,17 @@ pub struct EvaluatorArgs {
     /// Evaluation seed.
     #[arg(long, default_value_t = 12345)]
     seed: u64,
+    /// A suite to run beyond the in-distribution evaluation (`id`: none): `sweeps`, `push`,
+    /// `all` or `representation`, on the final checkpoint and every `--suite-every` versions;
+    /// results in `<runs-dir>/<run>/eval/v<version>.suite/`.
+    #[arg(long, default_value = "id", value_parser = ["id", "sweeps", "push", "all", "representation"])]
+    suite: String,
+    /// Run `--suite` on every version divisible by this (0: the final checkpoint only).
+    #[arg(long, default_value_t = 0)]
+    suite_every: u64,
+    /// Episodes per sweep level / push magnitude of `--suite`.
+    #[arg(long, default_value_t = 10)]
+    suite_episodes: usize,
     /// Seconds to wait for the learner's configuration.
     #[arg(long, default_value_t = 300.0)]
     wait_s: f64,
@@ -114,6 +125,13 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
         };
         counters.add("checkpoints_skipped", (waiting.len() - 1) as u64);
         waiting.clear();
+        let wants_suite = args.suite != "id"
+            && (final_version == Some(version) || (args.suite_every > 0 && version % args.suite_every == 0));
+        let suite = wants_suite.then(|| SuiteRequest {
+            suite: args.suite.as_str(),
+            episodes: args.suite_episodes,
+            out: out_dir.join(format!("v{version:06}.suite")),
+        });
         match evaluate_version(
             &bus,
             &keys,
@@ -123,6 +141,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
             version,
             episodes,
             args.seed,
+            suite,
         ) {
             Ok(mut line) => {
                 line["counters"] = json!(counters.0);
@@ -154,7 +173,14 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Fetches checkpoint `version` over the bus and evaluates it.
+/// A suite to run on a checkpoint after its in-distribution evaluation.
+struct SuiteRequest<'a> {
+    suite: &'a str,
+    episodes: usize,
+    out: PathBuf,
+}
+
+/// Fetches checkpoint `version` over the bus and evaluates it (and runs `suite` on it).
 #[allow(clippy::too_many_arguments)]
 fn evaluate_version(
     bus: &bus::Bus,
@@ -165,6 +191,7 @@ fn evaluate_version(
     version: u64,
     episodes: usize,
     seed: u64,
+    suite: Option<SuiteRequest>,
 ) -> anyhow::Result<serde_json::Value> {
     let bytes = get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30))?
         .with_context(|| format!("checkpoint v{version} not served"))?;
@@ -173,17 +200,20 @@ fn evaluate_version(
     if meta.policy_version != version {
         anyhow::bail!("asked for v{version}, got v{}", meta.policy_version);
     }
-    let model = model_from_bytes(
-        &ckpt.safetensors,
-        &meta,
-        &actor::obs_layout(),
-        Some(sim_preset),
-        &Device::Cpu,
-    )?;
-    let mut driver = CheckpointDriver::new(model, meta.normalizer, version, 1);
+    let driver = || -> anyhow::Result<CheckpointDriver> {
+        let model = model_from_bytes(
+            &ckpt.safetensors,
+            &meta,
+            &actor::obs_layout(),
+            Some(sim_preset),
+            &Device::Cpu,
+        )?;
+        Ok(CheckpointDriver::new(model, meta.normalizer.clone(), version, 1))
+    };
+    let mut id_driver = driver()?;
     let t0 = std::time::Instant::now();
     let mut line = crate::eval::evaluate(
-        &mut driver,
+        &mut id_driver,
         cfg.sim.clone(),
         episodes,
         episodes,
@@ -191,5 +221,20 @@ fn evaluate_version(
         cfg.dist.eval_threads,
     )?;
     line["eval_seconds"] = json!(t0.elapsed().as_secs_f64());
+    if let Some(req) = suite {
+        let mut driver = driver()?;
+        let t1 = std::time::Instant::now();
+        crate::suite::run_suite(
+            &mut driver,
+            cfg.sim.clone(),
+            req.suite,
+            req.episodes,
+            seed,
+            cfg.dist.eval_threads,
+            &format!("v{version:06}"),
+            &req.out,
+        )?;
+        line["suite"] = json!({ "name": req.suite, "dir": req.out, "seconds": t1.elapsed().as_secs_f64() });
+    }
     Ok(line)
 }

@@ -31,6 +31,13 @@ pub struct UpArgs {
     /// Do not start the evaluator.
     #[arg(long)]
     no_evaluator: bool,
+    /// A suite the evaluator runs on the final checkpoint besides the in-distribution
+    /// evaluation of every checkpoint (`id`: none).
+    #[arg(long, default_value = "id", value_parser = ["id", "sweeps", "push", "all", "representation"])]
+    eval_suite: String,
+    /// Episodes per level of `--eval-suite`.
+    #[arg(long, default_value_t = 10)]
+    eval_suite_episodes: usize,
     /// Router port on 127.0.0.1 (0: any free port).
     #[arg(long, default_value_t = 0)]
     port: u16,
@@ -208,6 +215,12 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
         if !args.no_evaluator {
             let mut e = common("evaluator");
             e.extend(["--runs-dir".into(), runs_dir.clone()]);
+            e.extend([
+                "--suite".into(),
+                args.eval_suite.clone(),
+                "--suite-episodes".into(),
+                args.eval_suite_episodes.to_string(),
+            ]);
             let (s, rx) = spawn("evaluator", &e, &logs)?;
             services.push(s);
             let k = services.len() - 1;

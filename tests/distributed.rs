@@ -385,10 +385,21 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
     let dir = std::env::temp_dir().join(format!("dynamite-dist-up-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("scratch dir");
-    let mut args: Vec<String> = ["up", "--run", "smoke", "--minutes", "0.25", "--plain"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let mut args: Vec<String> = [
+        "up",
+        "--run",
+        "smoke",
+        "--minutes",
+        "0.25",
+        "--plain",
+        "--eval-suite",
+        "push",
+        "--eval-suite-episodes",
+        "1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     args.extend(CONFIG.iter().map(|s| s.to_string()));
     args.extend(["--set".into(), "dist.eval_episodes=2".into()]);
     let out = Command::new(env!("CARGO_BIN_EXE_dynamite"))
@@ -428,4 +439,12 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
         "the evaluator evaluated the final checkpoint"
     );
     assert!(stdout.contains("run directory"), "{stdout}");
+    let suite = run.join(format!("eval/v{final_version:06}.suite/suite.json"));
+    let suite: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&suite).expect("the final checkpoint's suite")).expect("json");
+    assert_eq!(
+        suite["push_recovery"]["magnitudes"].as_array().map(Vec::len),
+        Some(7),
+        "push recovery at every magnitude: {suite}"
+    );
 }

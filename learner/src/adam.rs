@@ -75,7 +75,9 @@ impl Adam {
         let AdamParams { beta1, beta2, eps } = self.params;
         let bc1 = 1.0 - beta1.powi(self.step as i32);
         let bc2 = 1.0 - beta2.powi(self.step as i32);
+        // 1 - beta in f64 first: 0.999 is not exact in f32, and 1 - 0.999f32 is off by 1e-5.
         let (b1, b2, eps, scale) = (beta1 as f32, beta2 as f32, eps as f32, grad_scale as f32);
+        let (one_m_b1, one_m_b2) = ((1.0 - beta1) as f32, (1.0 - beta2) as f32);
         let (inv_bc1, inv_bc2, lr) = ((1.0 / bc1) as f32, (1.0 / bc2) as f32, lr as f32);
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
@@ -83,8 +85,8 @@ impl Adam {
             let mut w = flat(var.as_tensor())?;
             for (((w, g), m), v) in w.iter_mut().zip(&g).zip(&mut self.m[i]).zip(&mut self.v[i]) {
                 let g = g * scale;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
+                *m = b1 * *m + one_m_b1 * g;
+                *v = b2 * *v + one_m_b2 * g * g;
                 *w -= lr * (*m * inv_bc1) / ((*v * inv_bc2).sqrt() + eps);
             }
             var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
