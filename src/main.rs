@@ -86,7 +86,20 @@ enum Command {
     Study(study::StudyArgs),
 }
 
+/// Keeps mimalloc from returning freed pages to the OS: a candle update frees and re-allocates
+/// the same large buffers every minibatch, and re-faulting them (the kernel zeroes each page) cost
+/// a fifth of an LSTM update. mimalloc reads the option lazily, on the first large free, so setting
+/// it first thing in `main` takes effect; an explicit `MIMALLOC_PURGE_DELAY` is kept.
+#[allow(unsafe_code)]
+fn keep_freed_pages() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: first thing in `main`, before this process starts any other thread.
+        unsafe { std::env::set_var("MIMALLOC_PURGE_DELAY", "-1") };
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_pages();
     let cli = Cli::parse();
     set_tensor_threads(cli.tensor_threads);
     tracing_subscriber::fmt()

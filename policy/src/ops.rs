@@ -277,11 +277,13 @@ impl CustomOp2 for LstmCell {
         {
             let (h_out, c_out) = o_row.split_at_mut(h);
             let (pi, pf, pg, po) = gate_blocks(row, h);
-            let units = pi.iter().zip(pf).zip(pg).zip(po).zip(c_row).zip(h_out).zip(c_out);
-            for ((((((&pi, &pf), &pg), &po), &c_prev), h_out), c_out) in units {
-                let c = sigmoid(pf) * c_prev + sigmoid(pi) * tanh(pg);
-                *c_out = c;
-                *h_out = sigmoid(po) * tanh(c);
+            // Indexing over slices of one known length (not a long zip chain) lets the
+            // compiler drop the bounds checks and vectorize the loop.
+            let (c_row, h_out, c_out) = (&c_row[..h], &mut h_out[..h], &mut c_out[..h]);
+            for j in 0..h {
+                let c = sigmoid(pf[j]) * c_row[j] + sigmoid(pi[j]) * tanh(pg[j]);
+                c_out[j] = c;
+                h_out[j] = sigmoid(po[j]) * tanh(c);
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((b, 2 * h))))
@@ -321,25 +323,25 @@ impl CustomOp2 for LstmCellGrad<'_> {
             let (d_g, d_o) = rest.split_at_mut(h);
             let (pi, pf, pg, po) = gate_blocks(row, h);
             let (dh, dc_out) = g_row.split_at(h);
-            let inputs = pi.iter().zip(pf).zip(pg).zip(po).zip(c_row).zip(dh).zip(dc_out);
-            let outputs = d_i
-                .iter_mut()
-                .zip(d_f.iter_mut())
-                .zip(d_g.iter_mut())
-                .zip(d_o.iter_mut())
-                .zip(d_c_prev.iter_mut());
-            for (((((((&pi, &pf), &pg), &po), &c_prev), &dh), &dc_out), ((((d_i, d_f), d_g), d_o), d_c_prev)) in
-                inputs.zip(outputs)
-            {
-                let (i, f, g, o) = (sigmoid(pi), sigmoid(pf), tanh(pg), sigmoid(po));
-                let c = f * c_prev + i * g;
-                let tc = tanh(c);
-                let dc = dc_out + dh * o * (1.0 - tc * tc);
-                *d_i = dc * g * i * (1.0 - i);
-                *d_f = dc * c_prev * f * (1.0 - f);
-                *d_g = dc * i * (1.0 - g * g);
-                *d_o = dh * tc * o * (1.0 - o);
-                *d_c_prev = dc * f;
+            let (d_i, d_f, d_g, d_o) = (&mut d_i[..h], &mut d_f[..h], &mut d_g[..h], &mut d_o[..h]);
+            let (pi, pf, pg, po) = (&pi[..h], &pf[..h], &pg[..h], &po[..h]);
+            let (d_c_prev, c_row, dh, dc_out) = (&mut d_c_prev[..h], &c_row[..h], &dh[..h], &dc_out[..h]);
+            // Activations first (a loop of exps alone vectorizes), then the products.
+            for j in 0..h {
+                d_i[j] = sigmoid(pi[j]);
+                d_f[j] = sigmoid(pf[j]);
+                d_g[j] = tanh(pg[j]);
+                d_o[j] = sigmoid(po[j]);
+                d_c_prev[j] = tanh(d_f[j] * c_row[j] + d_i[j] * d_g[j]);
+            }
+            for j in 0..h {
+                let (i, f, g, o, tc) = (d_i[j], d_f[j], d_g[j], d_o[j], d_c_prev[j]);
+                let dc = dc_out[j] + dh[j] * o * (1.0 - tc * tc);
+                d_i[j] = dc * g * i * (1.0 - i);
+                d_f[j] = dc * c_row[j] * f * (1.0 - f);
+                d_g[j] = dc * i * (1.0 - g * g);
+                d_o[j] = dh[j] * tc * o * (1.0 - o);
+                d_c_prev[j] = dc * f;
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((b, 5 * h))))
