@@ -31,6 +31,9 @@ pub struct StudyArgs {
     /// Print the grid and its estimated cost; run nothing.
     #[arg(long)]
     dry_run: bool,
+    /// Only write the report from what has been trained and evaluated so far.
+    #[arg(long)]
+    report_only: bool,
     /// Start even though the estimated cost exceeds a day of this machine (the `paper` preset).
     #[arg(long)]
     yes: bool,
@@ -460,7 +463,10 @@ fn study_markdown(task: &str, id: &serde_json::Value, rep: &serde_json::Value, s
                     .as_object()
                     .into_iter()
                     .flatten()
-                    .map(|(k, x)| format!("{k} {:.2}", x["mean"].as_f64().unwrap_or(f64::NAN)))
+                    .map(|(k, x)| match x["mean"].as_f64() {
+                        Some(m) => format!("{k} {m:.2}"),
+                        None => format!("{k} -"),
+                    })
                     .collect::<Vec<_>>()
                     .join(", ")
             };
@@ -503,20 +509,32 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         inputs.sort_by_key(|i| i.model != "dynamite");
         let (id, pareto) = id_and_pareto(p, task)?;
         let rep = representation_summary(p, task);
-        // Paired tests need every model at every seed: a partial study reports without them.
-        let complete = inputs.len() == p.cells().iter().filter(|c| c.task == task).count();
-        let sweeps = if complete && !inputs.is_empty() {
+        // Paired tests need every model at each seed: a partial study reports the seeds every
+        // model has finished (never a re-pairing of what happens to exist).
+        let total = p.cells().iter().filter(|c| c.task == task).count();
+        let evaluated = inputs.len();
+        let n_models = p.groups.len();
+        let seeds_done: Vec<u64> = {
+            let mut seeds: Vec<u64> = inputs.iter().map(|i| i.seed).collect();
+            seeds.sort_unstable();
+            seeds.dedup();
+            seeds
+                .into_iter()
+                .filter(|s| inputs.iter().filter(|i| i.seed == *s).count() == n_models)
+                .collect()
+        };
+        inputs.retain(|i| seeds_done.contains(&i.seed));
+        let sweeps = if seeds_done.len() >= 2 {
             Some(crate::report::aggregate(&inputs)?)
         } else {
             None
         };
+        let progress = format!(
+            "{evaluated} of {total} runs evaluated; seeds with every model: {seeds_done:?}"
+        );
         let sweeps_md = match &sweeps {
-            Some(r) => crate::report::markdown(r),
-            None => format!(
-                "Sweep tables and paired tests wait for every run ({} of {} evaluated).",
-                inputs.len(),
-                p.cells().iter().filter(|c| c.task == task).count()
-            ),
+            Some(r) => format!("{progress}\n\n{}", crate::report::markdown(r)),
+            None => format!("{progress}. Sweep tables and paired tests need two such seeds."),
         };
         let curves = learning_curves(p, task);
         crate::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
@@ -541,6 +559,10 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
     let p = preset(&args.preset)?;
     print_plan(&p);
     if args.dry_run {
+        return Ok(());
+    }
+    if args.report_only {
+        println!("wrote {}", write_report(&p)?.display());
         return Ok(());
     }
     if estimated_hours(&p) > 24.0 && !args.yes {
