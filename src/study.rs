@@ -529,9 +529,7 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         } else {
             None
         };
-        let progress = format!(
-            "{evaluated} of {total} runs evaluated; seeds with every model: {seeds_done:?}"
-        );
+        let progress = format!("{evaluated} of {total} runs evaluated; seeds with every model: {seeds_done:?}");
         let sweeps_md = match &sweeps {
             Some(r) => format!("{progress}\n\n{}", crate::report::markdown(r)),
             None => format!("{progress}. Sweep tables and paired tests need two such seeds."),
