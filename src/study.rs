@@ -371,6 +371,86 @@ fn id_and_pareto(p: &Preset, task: &str) -> anyhow::Result<(serde_json::Value, V
     Ok((serde_json::Value::Object(table), pareto))
 }
 
+/// Per cell with results: (model, seed, in-distribution return, severe-OOD return).
+fn per_seed_returns(p: &Preset, task: &str) -> Vec<(String, u64, f64, Option<f64>)> {
+    let mut out = Vec::new();
+    for cell in p.cells().iter().filter(|c| c.task == task) {
+        let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
+        let Some(id) = read_json(&eval.join("id.json"))
+            .ok()
+            .and_then(|v| v["mean_return"].as_f64())
+        else {
+            continue;
+        };
+        let severe = read_json(&eval.join("all/suite.json")).ok().and_then(|all| {
+            let v: Vec<f64> = all["sweeps"]
+                .as_array()?
+                .iter()
+                .filter_map(|s| s["derived"]["severe_mean"].as_f64())
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        });
+        out.push((cell.model.to_string(), cell.seed, id, severe));
+    }
+    out
+}
+
+/// The study's 2x2 factorial (DynaMITE = bottleneck + aux, `no_aux` = bottleneck, `aux_only` =
+/// aux, `no_latent` = neither), paired by seed, on the in-distribution and the severe-OOD return;
+/// `None` unless the grid has all four arms.
+fn factorial(p: &Preset, task: &str) -> Option<serde_json::Value> {
+    const ARMS: [&str; 4] = ["dynamite", "no_aux", "aux_only", "no_latent"];
+    if !ARMS.iter().all(|a| p.groups.iter().any(|(m, _)| m == a)) {
+        return None;
+    }
+    let rows = per_seed_returns(p, task);
+    let arm = |name: &str, severe: bool| -> Vec<(u64, f64)> {
+        rows.iter()
+            .filter(|r| r.0 == name)
+            .filter_map(|r| Some((r.1, if severe { r.3? } else { r.2 })))
+            .collect()
+    };
+    let test =
+        |t: &evaluator::stats::TTest| json!({ "effect": t.mean_diff, "t": t.t, "df": t.df, "p": t.p, "d_z": t.effect });
+    let mut out = serde_json::Map::new();
+    for (name, severe) in [("in_distribution_return", false), ("severe_ood_return", true)] {
+        let [a, b, c, d] = ARMS.map(|m| arm(m, severe));
+        out.insert(
+            name.into(),
+            match evaluator::stats::factorial_2x2(&a, &b, &c, &d) {
+                Ok(f) => json!({ "bottleneck": test(&f.bottleneck), "aux": test(&f.aux), "interaction": test(&f.interaction) }),
+                Err(e) => json!({ "unavailable": e.to_string() }),
+            },
+        );
+    }
+    Some(serde_json::Value::Object(out))
+}
+
+fn factorial_markdown(f: &serde_json::Value) -> String {
+    let mut s = String::from(
+        "## 2x2 factorial (bottleneck x aux loss, paired by seed)\n\n| outcome | effect | estimate | t | p | d_z |\n| --- | --- | ---: | ---: | ---: | ---: |\n",
+    );
+    let num = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
+    for (outcome, v) in f.as_object().into_iter().flatten() {
+        if let Some(why) = v["unavailable"].as_str() {
+            let _ = writeln!(s, "| {outcome} | unavailable: {why} | | | | |");
+            continue;
+        }
+        for effect in ["bottleneck", "aux", "interaction"] {
+            let e = &v[effect];
+            let _ = writeln!(
+                s,
+                "| {outcome} | {effect} | {} | {} | {} | {} |",
+                num(&e["effect"]),
+                num(&e["t"]),
+                num(&e["p"]),
+                num(&e["d_z"])
+            );
+        }
+    }
+    s
+}
+
 /// Per model, the representation metrics averaged over seeds.
 fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
     let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
@@ -534,6 +614,11 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             Some(r) => format!("{progress}\n\n{}", crate::report::markdown(r)),
             None => format!("{progress}. Sweep tables and paired tests need two such seeds."),
         };
+        let fact = factorial(p, task);
+        let sweeps_md = match &fact {
+            Some(f) => format!("{sweeps_md}\n{}", factorial_markdown(f)),
+            None => sweeps_md,
+        };
         let curves = learning_curves(p, task);
         crate::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
         crate::suite::figures::pareto(&pareto, &out.join("pareto"))?;
@@ -544,7 +629,7 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             "preset": p.name, "task": task, "runs": p.cells().iter().filter(|c| c.task == task).count(),
             "env_steps_per_run": p.env_steps_per_run(), "in_distribution": id, "representation": rep,
             "pareto": pareto.iter().map(|(m, x, y)| json!({"model": m, "id_return": x, "severe_ood_return": y})).collect::<Vec<_>>(),
-            "sweeps": sweeps,
+            "sweeps": sweeps, "factorial_2x2": fact,
         });
         std::fs::write(out.join("study.json"), serde_json::to_vec_pretty(&study)?)?;
         std::fs::write(out.join("report.md"), study_markdown(task, &id, &rep, &sweeps_md))?;
