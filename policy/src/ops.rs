@@ -642,7 +642,7 @@ mod tests {
         let sig = |x: &Tensor| candle_nn::ops::sigmoid(x);
         let c_ref = ((sig(&chunks[1])? * c0.as_tensor())? + (sig(&chunks[0])? * chunks[2].tanh()?)?)?;
         let h_ref = (sig(&chunks[3])? * c_ref.tanh()?)?;
-        let loss = |h: &Tensor, c: &Tensor| -> Result<Tensor> { (h.sin()?.sum_all()? + (c * 0.7)?.sqr()?.sum_all()?) };
+        let loss = |h: &Tensor, c: &Tensor| -> Result<Tensor> { h.sin()?.sum_all()? + (c * 0.7)?.sqr()?.sum_all()? };
         let (g1, g2) = (loss(&h1, &c1)?.backward()?, loss(&h_ref, &c_ref)?.backward()?);
         for (a, r) in [(&h1, &h_ref), (&c1, &c_ref)] {
             assert!((a - r)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);

@@ -8,13 +8,14 @@ use sim::{ACT_DIM, VecEnv};
 /// The study's `randomized` task: every dynamics factor drawn per episode, random pushes.
 fn randomized() -> SimConfig {
     let overlay = include_str!("../../presets/tasks/randomized.toml");
-    let mut cfg = SimConfig::default();
-    cfg.task = toml::from_str::<toml::Table>(overlay)
-        .ok()
-        .and_then(|t| t.get("task").cloned())
-        .and_then(|t| t.try_into().ok())
-        .expect("the randomized preset parses as a task");
-    cfg
+    SimConfig {
+        task: toml::from_str::<toml::Table>(overlay)
+            .ok()
+            .and_then(|t| t.get("task").cloned())
+            .and_then(|t| t.try_into().ok())
+            .expect("the randomized preset parses as a task"),
+        ..SimConfig::default()
+    }
 }
 
 fn actions(rng: &mut rand_chacha::ChaCha8Rng, n_envs: usize) -> Vec<f32> {
