@@ -34,15 +34,37 @@ fn save(fig: &impl Figure, stem: &Path, size: (u32, u32)) -> anyhow::Result<()> 
     Ok(())
 }
 
-fn color(i: usize) -> RGBColor {
-    const COLORS: [RGBColor; 6] = [
+/// One colour per model name, the same in every figure.
+fn color(model: &str) -> RGBColor {
+    const MODELS: [&str; 12] = [
+        "dynamite",
+        "mlp",
+        "lstm",
+        "transformer",
+        "no_aux",
+        "no_latent",
+        "single_latent",
+        "aux_only",
+        "depth_1",
+        "depth_4",
+        "seq_len_4",
+        "seq_len_16",
+    ];
+    const COLORS: [RGBColor; 12] = [
         RGBColor(31, 119, 180),
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
         RGBColor(214, 39, 40),
         RGBColor(148, 103, 189),
         RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+        RGBColor(0, 0, 128),
+        RGBColor(128, 0, 0),
     ];
+    let i = MODELS.iter().position(|m| *m == model).unwrap_or(model.len());
     COLORS[i % COLORS.len()]
 }
 
@@ -80,8 +102,8 @@ impl Figure for LearningCurves<'_> {
             .y_desc("mean episode return")
             .label_style(("sans-serif", 14))
             .draw()?;
-        for (i, (model, seeds)) in self.0.iter().enumerate() {
-            let c = color(i);
+        for (model, seeds) in self.0 {
+            let c = color(model);
             for (k, seed) in seeds.iter().enumerate() {
                 let series = chart.draw_series(LineSeries::new(
                     seed.iter().map(|p| (p.0 / 1e6, p.1)),
@@ -96,6 +118,7 @@ impl Figure for LearningCurves<'_> {
         }
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
@@ -139,8 +162,8 @@ impl Figure for Pareto<'_> {
                 models.push(m);
             }
         }
-        for (i, model) in models.iter().enumerate() {
-            let c = color(i);
+        for model in &models {
+            let c = color(model);
             chart
                 .draw_series(
                     self.0
@@ -153,6 +176,7 @@ impl Figure for Pareto<'_> {
         }
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
@@ -217,8 +241,8 @@ impl Figure for SweepCurves<'_> {
                 .y_desc("mean return")
                 .label_style(("sans-serif", 13))
                 .draw()?;
-            for (i, m) in models.iter().enumerate() {
-                let c = color(i);
+            for m in &models {
+                let c = color(m);
                 let p = pts(m);
                 chart
                     .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
@@ -231,6 +255,7 @@ impl Figure for SweepCurves<'_> {
             }
             chart
                 .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .background_style(WHITE.mix(0.8))
                 .label_font(("sans-serif", 12))
                 .draw()?;
