@@ -73,6 +73,8 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
     let mut counters = Counters::default();
     let mut waiting: BTreeSet<u64> = BTreeSet::new();
     let mut final_version: Option<u64> = None;
+    let mut suites_done: BTreeSet<u64> = BTreeSet::new();
+    let mut last_fetched: Option<(u64, Vec<u8>)> = None;
     let mut done_up_to = 0u64;
     let publish = |bus: &bus::Bus, version: u64, env_steps: u64, line: &serde_json::Value| -> anyhow::Result<()> {
         let mut scalars = std::collections::BTreeMap::new();
@@ -116,6 +118,22 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
         }
         if let Some(f) = final_version {
             if done_up_to >= f {
+                // The final checkpoint may have been evaluated before the learner said it was
+                // the final one: its suite is still owed.
+                // The learner may be gone by now: the suite runs on the bytes already fetched.
+                if let Some((v, bytes)) = last_fetched.as_ref().filter(|(v, _)| *v == f && args.suite != "id")
+                    && !suites_done.contains(&f)
+                {
+                    let req = SuiteRequest {
+                        suite: args.suite.as_str(),
+                        episodes: args.suite_episodes,
+                        out: out_dir.join(format!("v{v:06}.suite")),
+                    };
+                    match evaluate_version(bytes, &expect, &spec.sim_preset, &cfg, *v, 1, args.seed, Some(req)) {
+                        Ok(line) => tracing::info!("v{f}: suite {}", line["suite"]),
+                        Err(e) => tracing::warn!("checkpoint v{f}: suite failed: {e:#}"),
+                    }
+                }
                 break;
             }
             waiting.insert(f);
@@ -132,17 +150,24 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
             episodes: args.suite_episodes,
             out: out_dir.join(format!("v{version:06}.suite")),
         });
-        match evaluate_version(
-            &bus,
-            &keys,
-            &expect,
-            &spec.sim_preset,
-            &cfg,
-            version,
-            episodes,
-            args.seed,
-            suite,
-        ) {
+        if wants_suite {
+            suites_done.insert(version);
+        }
+        let result = fetch_checkpoint(&bus, &keys, version).and_then(|bytes| {
+            let line = evaluate_version(
+                &bytes,
+                &expect,
+                &spec.sim_preset,
+                &cfg,
+                version,
+                episodes,
+                args.seed,
+                suite,
+            );
+            last_fetched = Some((version, bytes));
+            line
+        });
+        match result {
             Ok(mut line) => {
                 line["counters"] = json!(counters.0);
                 let path = out_dir.join(format!("v{version:06}.json"));
@@ -180,11 +205,16 @@ struct SuiteRequest<'a> {
     out: PathBuf,
 }
 
-/// Fetches checkpoint `version` over the bus and evaluates it (and runs `suite` on it).
+/// Fetches checkpoint `version`'s bytes over the bus.
+fn fetch_checkpoint(bus: &bus::Bus, keys: &proto::keys::Keys, version: u64) -> anyhow::Result<Vec<u8>> {
+    get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30))?
+        .with_context(|| format!("checkpoint v{version} not served"))
+}
+
+/// Evaluates checkpoint `version` from its fetched bytes (and runs `suite` on it).
 #[allow(clippy::too_many_arguments)]
 fn evaluate_version(
-    bus: &bus::Bus,
-    keys: &proto::keys::Keys,
+    bytes: &[u8],
     expect: &Expect,
     sim_preset: &str,
     cfg: &RunConfig,
@@ -193,9 +223,7 @@ fn evaluate_version(
     seed: u64,
     suite: Option<SuiteRequest>,
 ) -> anyhow::Result<serde_json::Value> {
-    let bytes = get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30))?
-        .with_context(|| format!("checkpoint v{version} not served"))?;
-    let ckpt = decode_checkpoint(&bytes, expect)?;
+    let ckpt = decode_checkpoint(bytes, expect)?;
     let meta: ModelMeta = serde_json::from_str(&ckpt.meta_json).context("checkpoint metadata")?;
     if meta.policy_version != version {
         anyhow::bail!("asked for v{version}, got v{}", meta.policy_version);
