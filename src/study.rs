@@ -81,8 +81,10 @@ impl Cell {
     }
 }
 
-const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
-const ABLATIONS: [&str; 8] = [
+/// The study's four encoders.
+pub const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
+/// The study's ablations.
+pub const ABLATIONS: [&str; 8] = [
     "no_aux",
     "no_latent",
     "single_latent",
@@ -327,33 +329,14 @@ fn mean_ci(x: &[f64]) -> serde_json::Value {
 /// (model, in-distribution return, severe-OOD return) of one seed.
 pub type ParetoPoint = (String, f64, f64);
 
-/// The per-model summary of the in-distribution evaluations and the Pareto points (ID return
-/// against the severe-OOD mean return averaged over sweeps), one point per seed.
-fn id_and_pareto(p: &Preset, task: &str) -> anyhow::Result<(serde_json::Value, Vec<ParetoPoint>)> {
+/// The per-model summary of the in-distribution evaluations.
+fn id_summary(p: &Preset, task: &str) -> serde_json::Value {
     let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
-    let mut pareto = Vec::new();
     for cell in p.cells().iter().filter(|c| c.task == task) {
         let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
         let Ok(id) = read_json(&eval.join("id.json")) else {
             continue;
         };
-        if let Ok(all) = read_json(&eval.join("all/suite.json")) {
-            let severe: Vec<f64> = all["sweeps"]
-                .as_array()
-                .into_iter()
-                .flatten()
-                .filter_map(|s| s["derived"]["severe_mean"].as_f64())
-                .collect();
-            if let Some(r) = id["mean_return"].as_f64()
-                && !severe.is_empty()
-            {
-                pareto.push((
-                    cell.model.to_string(),
-                    r,
-                    severe.iter().sum::<f64>() / severe.len() as f64,
-                ));
-            }
-        }
         by_model.entry(cell.model.to_string()).or_default().push(id);
     }
     let mut table = serde_json::Map::new();
@@ -368,11 +351,14 @@ fn id_and_pareto(p: &Preset, task: &str) -> anyhow::Result<(serde_json::Value, V
             }),
         );
     }
-    Ok((serde_json::Value::Object(table), pareto))
+    serde_json::Value::Object(table)
 }
 
-/// Per cell with results: (model, seed, in-distribution return, severe-OOD return).
-fn per_seed_returns(p: &Preset, task: &str) -> Vec<(String, u64, f64, Option<f64>)> {
+/// (model, seed, in-distribution return, severe-OOD return averaged over sweeps) of one run.
+type SeedReturns = (String, u64, f64, Option<f64>);
+
+/// Per run with results, its `SeedReturns`.
+fn per_seed_returns(p: &Preset, task: &str) -> Vec<SeedReturns> {
     let mut out = Vec::new();
     for cell in p.cells().iter().filter(|c| c.task == task) {
         let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
@@ -396,14 +382,13 @@ fn per_seed_returns(p: &Preset, task: &str) -> Vec<(String, u64, f64, Option<f64
 }
 
 /// The study's 2x2 factorial (DynaMITE = bottleneck + aux, `no_aux` = bottleneck, `aux_only` =
-/// aux, `no_latent` = neither), paired by seed, on the in-distribution and the severe-OOD return;
-/// `None` unless the grid has all four arms.
-fn factorial(p: &Preset, task: &str) -> Option<serde_json::Value> {
+/// aux, `no_latent` = neither), paired by seed, on the in-distribution and the severe-OOD return
+/// of `rows` (from `per_seed_returns`); `None` unless the grid has all four arms.
+fn factorial(p: &Preset, rows: &[SeedReturns]) -> Option<serde_json::Value> {
     const ARMS: [&str; 4] = ["dynamite", "no_aux", "aux_only", "no_latent"];
     if !ARMS.iter().all(|a| p.groups.iter().any(|(m, _)| m == a)) {
         return None;
     }
-    let rows = per_seed_returns(p, task);
     let arm = |name: &str, severe: bool| -> Vec<(u64, f64)> {
         rows.iter()
             .filter(|r| r.0 == name)
@@ -587,7 +572,12 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         }
         // The report compares its first model with each other one: DynaMITE against the baselines.
         inputs.sort_by_key(|i| i.model != "dynamite");
-        let (id, pareto) = id_and_pareto(p, task)?;
+        let id = id_summary(p, task);
+        let returns = per_seed_returns(p, task);
+        let pareto: Vec<ParetoPoint> = returns
+            .iter()
+            .filter_map(|(m, _, id_return, severe)| Some((m.clone(), *id_return, (*severe)?)))
+            .collect();
         let rep = representation_summary(p, task);
         // Paired tests need every model at each seed: a partial study reports the seeds every
         // model has finished (never a re-pairing of what happens to exist).
@@ -614,7 +604,7 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             Some(r) => format!("{progress}\n\n{}", crate::report::markdown(r)),
             None => format!("{progress}. Sweep tables and paired tests need two such seeds."),
         };
-        let fact = factorial(p, task);
+        let fact = factorial(p, &returns);
         let sweeps_md = match &fact {
             Some(f) => format!("{sweeps_md}\n{}", factorial_markdown(f)),
             None => sweeps_md,

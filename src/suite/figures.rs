@@ -34,22 +34,8 @@ fn save(fig: &impl Figure, stem: &Path, size: (u32, u32)) -> anyhow::Result<()> 
     Ok(())
 }
 
-/// One colour per model name, the same in every figure.
+/// One colour per model name (its place in the study's model list), the same in every figure.
 fn color(model: &str) -> RGBColor {
-    const MODELS: [&str; 12] = [
-        "dynamite",
-        "mlp",
-        "lstm",
-        "transformer",
-        "no_aux",
-        "no_latent",
-        "single_latent",
-        "aux_only",
-        "depth_1",
-        "depth_4",
-        "seq_len_4",
-        "seq_len_16",
-    ];
     const COLORS: [RGBColor; 12] = [
         RGBColor(31, 119, 180),
         RGBColor(255, 127, 14),
@@ -64,7 +50,9 @@ fn color(model: &str) -> RGBColor {
         RGBColor(0, 0, 128),
         RGBColor(128, 0, 0),
     ];
-    let i = MODELS.iter().position(|m| *m == model).unwrap_or(model.len());
+    let i = (crate::study::MAIN_MODELS.iter().chain(&crate::study::ABLATIONS))
+        .position(|m| *m == model)
+        .unwrap_or(model.len());
     COLORS[i % COLORS.len()]
 }
 
