@@ -1,5 +1,6 @@
 //! `dynamite bench-policy`: policy inference at batch 512 and one PPO minibatch update on 3072
-//! samples per model, the shapes of the PyTorch reference benchmark (obs 48, act 12).
+//! samples per model, the shapes of the PyTorch reference benchmark (obs 48, act 12), timed the
+//! way it times them (warm-up, then the median of blocks of about a second of calls).
 
 use std::time::Instant;
 
@@ -14,7 +15,7 @@ use actor::act;
 /// Arguments of `dynamite bench-policy`.
 #[derive(Debug, clap::Args)]
 pub struct BenchPolicyArgs {
-    /// Repetitions (the median is reported).
+    /// Timed blocks of about a second each (the median per call is reported).
     #[arg(long, default_value_t = 5)]
     reps: usize,
     /// Models to time.
@@ -55,13 +56,24 @@ fn input(cfg: &PolicyConfig, rows: usize, seq_len: usize, rng: &mut ChaCha8Rng) 
     })
 }
 
-fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
-    f()?; // warm-up
+/// Median per-call milliseconds over `reps` blocks, timed as the PyTorch reference script does:
+/// `warmup` calls first, then each block runs about a second of calls (at most `calls`, at
+/// least one), so that short calls are timed warm and over many repetitions.
+fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize, calls: usize, warmup: usize) -> anyhow::Result<f64> {
+    for _ in 0..warmup {
+        f()?;
+    }
+    let t0 = Instant::now();
+    f()?;
+    let one = t0.elapsed().as_secs_f64();
+    let per_block = ((1.0 / one.max(1e-6)) as usize).clamp(1, calls.max(1));
     let mut times = Vec::with_capacity(reps);
     for _ in 0..reps {
         let t0 = Instant::now();
-        f()?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        for _ in 0..per_block {
+            f()?;
+        }
+        times.push(t0.elapsed().as_secs_f64() * 1e3 / per_block as f64);
     }
     times.sort_by(f64::total_cmp);
     Ok(times[times.len() / 2])
@@ -71,7 +83,7 @@ fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::
 pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!(
-        "bench-policy: obs 48, act 12; inference batch 512, PPO minibatch 3072; median of {}",
+        "bench-policy: obs 48, act 12; inference batch 512, PPO minibatch 3072; median per call over {} blocks",
         args.reps
     );
     for name in &args.models {
@@ -89,6 +101,8 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         let infer = median_ms(
             || act(&model, &infer_in, actor::agent::Sampling::Shared(&mut rng.clone())).map(|_| ()),
             args.reps,
+            200,
+            20,
         )?;
         let s = 3072;
         let batch = PpoBatch {
@@ -121,6 +135,8 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                 Ok(())
             },
             args.reps,
+            20,
+            3,
         )?;
         println!(
             "{name:>12}: {n_params:>7} params | infer(512) {infer:>8.2} ms | update(3072) {update:>8.1} ms = {:>7.0} samples/s",

@@ -318,11 +318,22 @@ fn learning_curves(p: &Preset, task: &str) -> Curves {
     curves
 }
 
-/// Mean of a per-seed value over seeds with its 95 % t-interval (`None` below two seeds).
+/// Bootstrap resamples of a per-seed mean, and the seed of their draws (fixed: the report is a
+/// function of the runs).
+const BOOTSTRAP_RESAMPLES: usize = 10_000;
+const BOOTSTRAP_SEED: u64 = 0;
+
+/// Mean of a per-seed value over seeds with its 95 % t-interval and its 95 % percentile
+/// bootstrap interval (both `null` below two seeds). With few seeds the bootstrap interval is
+/// narrower than the t-interval: it cannot see beyond the observed seeds, which is why both are
+/// reported.
 fn mean_ci(x: &[f64]) -> serde_json::Value {
+    let boot = evaluator::stats::bootstrap_mean_ci(x, 0.95, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED)
+        .ok()
+        .map(|(lo, hi)| [lo, hi]);
     match evaluator::stats::summarize(x, 0.95) {
-        Ok(s) => json!({ "mean": s.mean, "ci95": [s.ci_low, s.ci_high], "n": x.len() }),
-        Err(_) => json!({ "mean": x.first(), "ci95": null, "n": x.len() }),
+        Ok(s) => json!({ "mean": s.mean, "ci95": [s.ci_low, s.ci_high], "bootstrap95": boot, "n": x.len() }),
+        Err(_) => json!({ "mean": x.first(), "ci95": null, "bootstrap95": null, "n": x.len() }),
     }
 }
 
@@ -415,7 +426,6 @@ fn factorial_markdown(f: &serde_json::Value) -> String {
     let mut s = String::from(
         "## 2x2 factorial (bottleneck x aux loss, paired by seed)\n\n| outcome | effect | estimate | t | p | d_z |\n| --- | --- | ---: | ---: | ---: | ---: |\n",
     );
-    let num = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     for (outcome, v) in f.as_object().into_iter().flatten() {
         if let Some(why) = v["unavailable"].as_str() {
             let _ = writeln!(s, "| {outcome} | unavailable: {why} | | | | |");
@@ -426,10 +436,87 @@ fn factorial_markdown(f: &serde_json::Value) -> String {
             let _ = writeln!(
                 s,
                 "| {outcome} | {effect} | {} | {} | {} | {} |",
-                num(&e["effect"]),
-                num(&e["t"]),
-                num(&e["p"]),
-                num(&e["d_z"])
+                fmt_num(&e["effect"]),
+                fmt_num(&e["t"]),
+                fmt_num(&e["p"]),
+                fmt_num(&e["d_z"])
+            );
+        }
+    }
+    s
+}
+
+/// Per model, per push magnitude: the push-recovery outcomes of its seeds' `all` suites, each a
+/// `mean_ci` over seeds.
+fn push_summary(p: &Preset, task: &str) -> serde_json::Value {
+    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
+    for cell in p.cells().iter().filter(|c| c.task == task) {
+        let path = PathBuf::from("runs")
+            .join(cell.run_name(p.name))
+            .join("eval/all/suite.json");
+        if let Some(rows) = read_json(&path)
+            .ok()
+            .and_then(|s| s["push_recovery"]["magnitudes"].as_array().cloned())
+        {
+            by_model
+                .entry(cell.model.to_string())
+                .or_default()
+                .push(serde_json::Value::Array(rows));
+        }
+    }
+    let mut out = serde_json::Map::new();
+    for (model, seeds) in by_model {
+        let mut magnitudes: Vec<f64> = seeds
+            .iter()
+            .flat_map(|rows| {
+                rows.as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|r| r["magnitude"].as_f64())
+            })
+            .collect();
+        magnitudes.sort_by(f64::total_cmp);
+        magnitudes.dedup();
+        let rows: Vec<serde_json::Value> = magnitudes
+            .iter()
+            .map(|&m| {
+                let at = |key: &str| -> Vec<f64> {
+                    seeds
+                        .iter()
+                        .filter_map(|rows| {
+                            let row = rows.as_array()?.iter().find(|r| r["magnitude"].as_f64() == Some(m))?;
+                            row[key].as_f64()
+                        })
+                        .collect()
+                };
+                json!({
+                    "magnitude": m, "recovery_rate": mean_ci(&at("recovery_rate")), "fall_rate": mean_ci(&at("fall_rate")),
+                    "mean_recovery_s": mean_ci(&at("mean_recovery_s")), "mean_peak_error": mean_ci(&at("mean_peak_error")),
+                })
+            })
+            .collect();
+        out.insert(model, serde_json::Value::Array(rows));
+    }
+    serde_json::Value::Object(out)
+}
+
+/// The push-recovery table: one row per (model, magnitude).
+fn push_markdown(push: &serde_json::Value) -> String {
+    let mut s = String::from(
+        "## Push recovery (means over seeds [95 % t-interval]; a fall is a failure, never a recovery)\n\n\
+         | model | push (m/s) | recovery rate | fall rate | recovery time of the recovered (s) | peak error (m/s) |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: |\n",
+    );
+    for (model, rows) in push.as_object().into_iter().flatten() {
+        for r in rows.as_array().into_iter().flatten() {
+            let _ = writeln!(
+                s,
+                "| {model} | {} | {} | {} | {} | {} |",
+                fmt_num(&r["magnitude"]),
+                fmt_ci(&r["recovery_rate"]),
+                fmt_ci(&r["fall_rate"]),
+                fmt_ci(&r["mean_recovery_s"]),
+                fmt_ci(&r["mean_peak_error"])
             );
         }
     }
@@ -480,11 +567,23 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
     serde_json::Value::Object(out)
 }
 
+fn fmt_num(x: &serde_json::Value) -> String {
+    x.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into())
+}
+
+/// `mean [t-interval]` of a `mean_ci` value.
 fn fmt_ci(v: &serde_json::Value) -> String {
-    let f = |x: &serde_json::Value| x.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     match v["ci95"].as_array() {
-        Some(ci) => format!("{} [{}, {}]", f(&v["mean"]), f(&ci[0]), f(&ci[1])),
-        None => f(&v["mean"]),
+        Some(ci) => format!("{} [{}, {}]", fmt_num(&v["mean"]), fmt_num(&ci[0]), fmt_num(&ci[1])),
+        None => fmt_num(&v["mean"]),
+    }
+}
+
+/// The bootstrap interval of a `mean_ci` value, `[lo, hi]`.
+fn fmt_bootstrap(v: &serde_json::Value) -> String {
+    match v["bootstrap95"].as_array() {
+        Some(ci) => format!("[{}, {}]", fmt_num(&ci[0]), fmt_num(&ci[1])),
+        None => "-".into(),
     }
 }
 
@@ -493,20 +592,22 @@ fn study_markdown(task: &str, id: &serde_json::Value, rep: &serde_json::Value, s
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "# Study report: task `{task}`\n\nMeans over seeds [95 % t-interval]. Figures: \
-         `learning_curves`, `pareto`, `sweeps` (PNG and SVG).\n"
+        "# Study report: task `{task}`\n\nMeans over seeds [95 % t-interval]; the return also \
+         with its 95 % percentile bootstrap interval over seeds ({BOOTSTRAP_RESAMPLES} resamples). \
+         Figures: `learning_curves`, `pareto`, `sweeps`, `push_recovery` (PNG and SVG).\n"
     );
     let _ = writeln!(s, "## In-distribution evaluation (walking criterion)\n");
     let _ = writeln!(
         s,
-        "| model | mean return | time-out fraction | tracking error (m/s) | walking seeds |"
+        "| model | mean return | return, bootstrap | time-out fraction | tracking error (m/s) | walking seeds |"
     );
-    let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: |");
+    let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: |");
     for (model, v) in id.as_object().into_iter().flatten() {
         let _ = writeln!(
             s,
-            "| {model} | {} | {} | {} | {} |",
+            "| {model} | {} | {} | {} | {} | {} |",
             fmt_ci(&v["mean_return"]),
+            fmt_bootstrap(&v["mean_return"]),
             fmt_ci(&v["timeout_fraction"]),
             fmt_ci(&v["tracking_error_xy"]),
             v["walking"]
@@ -609,6 +710,13 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             Some(f) => format!("{sweeps_md}\n{}", factorial_markdown(f)),
             None => sweeps_md,
         };
+        let push = push_summary(p, task);
+        let sweeps_md = if push.as_object().is_some_and(|o| !o.is_empty()) {
+            crate::suite::figures::push_curves(&push, &out.join("push_recovery"))?;
+            format!("{sweeps_md}\n{}", push_markdown(&push))
+        } else {
+            sweeps_md
+        };
         let curves = learning_curves(p, task);
         crate::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
         crate::suite::figures::pareto(&pareto, &out.join("pareto"))?;
@@ -619,7 +727,7 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             "preset": p.name, "task": task, "runs": p.cells().iter().filter(|c| c.task == task).count(),
             "env_steps_per_run": p.env_steps_per_run(), "in_distribution": id, "representation": rep,
             "pareto": pareto.iter().map(|(m, x, y)| json!({"model": m, "id_return": x, "severe_ood_return": y})).collect::<Vec<_>>(),
-            "sweeps": sweeps, "factorial_2x2": fact,
+            "sweeps": sweeps, "factorial_2x2": fact, "push_recovery": push,
         });
         std::fs::write(out.join("study.json"), serde_json::to_vec_pretty(&study)?)?;
         std::fs::write(out.join("report.md"), study_markdown(task, &id, &rep, &sweeps_md))?;

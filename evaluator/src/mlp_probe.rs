@@ -3,6 +3,11 @@
 //! out-of-fold R² with K folds **grouped by episode**. One network predicts every target at
 //! once (one fit per fold instead of one per target and fold); R² is reported per target.
 //!
+//! Training stops early, as sklearn's `early_stopping=True`: a share of the training side's
+//! *episodes* (never single samples of an episode that also trains) is held out, and training
+//! stops when their loss has not improved for `patience` epochs; the best epoch's weights are
+//! kept. Without it the probe overfits the few hundred episodes of a suite and scores below zero.
+//!
 //! Pure Rust on `f32` slices, deterministic for a seed (initialization and minibatch order).
 
 use rand::seq::SliceRandom;
@@ -16,8 +21,13 @@ use crate::probe::{grouped_folds, r2};
 pub struct MlpProbeConfig {
     /// Hidden widths.
     pub hidden: [usize; 2],
-    /// Passes over the training samples.
-    pub epochs: usize,
+    /// Most passes over the training samples.
+    pub max_epochs: usize,
+    /// Stop after this many epochs without a lower validation loss (0: no early stopping, train
+    /// for `max_epochs` on the whole training side).
+    pub patience: usize,
+    /// One in this many of the training side's episodes is held out for the validation loss.
+    pub validation_every: usize,
     /// Minibatch size.
     pub batch: usize,
     /// Adam learning rate.
@@ -30,7 +40,9 @@ impl Default for MlpProbeConfig {
     fn default() -> Self {
         Self {
             hidden: [64, 32],
-            epochs: 60,
+            max_epochs: 200,
+            patience: 10,
+            validation_every: 10,
             batch: 128,
             lr: 1e-3,
             l2: 1e-4,
@@ -39,6 +51,7 @@ impl Default for MlpProbeConfig {
 }
 
 /// A dense layer with its Adam moments.
+#[derive(Clone)]
 struct Dense {
     w: Vec<f32>,
     b: Vec<f32>,
@@ -134,6 +147,7 @@ fn standardize(x: &[f64], d: usize, (mean, sd): &(Vec<f64>, Vec<f64>)) -> Vec<f3
 }
 
 /// A fitted MLP from `d` inputs to `t` outputs.
+#[derive(Clone)]
 struct Mlp {
     layers: [Dense; 3],
 }
@@ -146,8 +160,65 @@ impl Mlp {
         self.layers[2].forward(&h2, rows)
     }
 
-    /// Trains on standardized `x` (`n × d`) and `y` (`n × t`) with mean squared error.
-    fn fit(x: &[f32], d: usize, y: &[f32], t: usize, cfg: &MlpProbeConfig, seed: u64) -> Self {
+    /// Mean over rows of half the squared error summed over outputs.
+    fn loss(&self, x: &[f32], y: &[f32], t: usize) -> f64 {
+        let rows = y.len() / t;
+        let out = self.predict(x, rows);
+        out.iter()
+            .zip(y)
+            .map(|(o, y)| 0.5 * f64::from(o - y).powi(2))
+            .sum::<f64>()
+            / rows.max(1) as f64
+    }
+
+    /// One Adam step on the minibatch `idx` of `x` (`n × d`) and `y` (`n × t`).
+    fn train_step(
+        &mut self,
+        (x, y): (&[f32], &[f32]),
+        (d, t): (usize, usize),
+        idx: &[usize],
+        cfg: &MlpProbeConfig,
+        step: i32,
+    ) {
+        let rows = idx.len();
+        let xb: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
+            .collect();
+        let a1 = self.layers[0].forward(&xb, rows);
+        let z1: Vec<f32> = a1.iter().map(|v| v.max(0.0)).collect();
+        let a2 = self.layers[1].forward(&z1, rows);
+        let z2: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
+        let out = self.layers[2].forward(&z2, rows);
+        // d(mean over batch of 0.5 * squared error summed over outputs)
+        let g3: Vec<f32> = out
+            .iter()
+            .enumerate()
+            .map(|(k, &o)| (o - y[idx[k / t] * t + k % t]) / rows as f32)
+            .collect();
+        let relu_grad = |g: Vec<f32>, a: &[f32]| -> Vec<f32> {
+            g.iter().zip(a).map(|(g, a)| if *a > 0.0 { *g } else { 0.0 }).collect()
+        };
+        let (dz2, p3) = self.layers[2].backward(&z2, &g3, rows);
+        let (dz1, p2) = self.layers[1].backward(&z1, &relu_grad(dz2, &a2), rows);
+        let (_, p1) = self.layers[0].backward(&xb, &relu_grad(dz1, &a1), rows);
+        for (layer, grad) in self.layers.iter_mut().zip([p1, p2, p3]) {
+            layer.adam(&grad, cfg, step);
+        }
+    }
+
+    /// Trains on standardized `train = (x, y)` (`n × d`, `n × t`) with mean squared error; with
+    /// validation rows, keeps the weights of the epoch with the lowest validation loss and stops
+    /// `cfg.patience` epochs after it.
+    fn fit(
+        train: (&[f32], &[f32]),
+        val: Option<(&[f32], &[f32])>,
+        d: usize,
+        t: usize,
+        cfg: &MlpProbeConfig,
+        seed: u64,
+    ) -> Self {
+        let (x, y) = train;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let [h1, h2] = cfg.hidden;
         let mut mlp = Mlp {
@@ -160,45 +231,27 @@ impl Mlp {
         let n = y.len() / t;
         let mut order: Vec<usize> = (0..n).collect();
         let mut step = 0;
-        for _ in 0..cfg.epochs {
+        let mut best: Option<(f64, Mlp)> = None;
+        let mut since_best = 0;
+        for _ in 0..cfg.max_epochs {
             order.shuffle(&mut rng);
             for idx in order.chunks(cfg.batch.max(1)) {
-                let rows = idx.len();
-                let xb: Vec<f32> = idx
-                    .iter()
-                    .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
-                    .collect();
-                let a1 = mlp.layers[0].forward(&xb, rows);
-                let z1: Vec<f32> = a1.iter().map(|v| v.max(0.0)).collect();
-                let a2 = mlp.layers[1].forward(&z1, rows);
-                let z2: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
-                let out = mlp.layers[2].forward(&z2, rows);
-                // d(mean over batch of 0.5 * squared error summed over outputs)
-                let g3: Vec<f32> = out
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &o)| (o - y[idx[k / t] * t + k % t]) / rows as f32)
-                    .collect();
-                let (dz2, p3) = mlp.layers[2].backward(&z2, &g3, rows);
-                let g2: Vec<f32> = dz2
-                    .iter()
-                    .zip(&a2)
-                    .map(|(g, a)| if *a > 0.0 { *g } else { 0.0 })
-                    .collect();
-                let (dz1, p2) = mlp.layers[1].backward(&z1, &g2, rows);
-                let g1: Vec<f32> = dz1
-                    .iter()
-                    .zip(&a1)
-                    .map(|(g, a)| if *a > 0.0 { *g } else { 0.0 })
-                    .collect();
-                let (_, p1) = mlp.layers[0].backward(&xb, &g1, rows);
                 step += 1;
-                for (layer, grad) in mlp.layers.iter_mut().zip([p1, p2, p3]) {
-                    layer.adam(&grad, cfg, step);
+                mlp.train_step((x, y), (d, t), idx, cfg, step);
+            }
+            let Some((xv, yv)) = val else { continue };
+            let loss = mlp.loss(xv, yv, t);
+            if best.as_ref().is_none_or(|(b, _)| loss < *b) {
+                best = Some((loss, mlp.clone()));
+                since_best = 0;
+            } else {
+                since_best += 1;
+                if since_best >= cfg.patience {
+                    break;
                 }
             }
         }
-        mlp
+        best.map_or(mlp, |(_, m)| m)
     }
 }
 
@@ -216,6 +269,47 @@ pub struct Samples<'a> {
     pub t: usize,
     /// Episode id per sample.
     pub groups: &'a [u64],
+}
+
+/// Fits on standardized training rows `(x, y)` whose episodes are `groups`: with early stopping,
+/// one in `cfg.validation_every` of those episodes (whole) is held out for the validation loss.
+fn fit_with_validation(
+    (x, y): (&[f32], &[f32]),
+    groups: &[u64],
+    (d, t): (usize, usize),
+    cfg: &MlpProbeConfig,
+    seed: u64,
+) -> Mlp {
+    let episodes = {
+        let mut g = groups.to_vec();
+        g.sort_unstable();
+        g.dedup();
+        g.len()
+    };
+    if cfg.patience == 0 || episodes < 2 * cfg.validation_every.max(2) {
+        return Mlp::fit((x, y), None, d, t, cfg, seed);
+    }
+    let split = grouped_folds(groups, cfg.validation_every, seed ^ 0x7661_6c69);
+    let rows = |val: bool| -> (Vec<f32>, Vec<f32>) {
+        let keep: Vec<usize> = (0..groups.len()).filter(|&i| (split[i] == 0) == val).collect();
+        (
+            keep.iter()
+                .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
+                .collect(),
+            keep.iter()
+                .flat_map(|&i| y[i * t..(i + 1) * t].iter().copied())
+                .collect(),
+        )
+    };
+    let (fit_rows, val_rows) = (rows(false), rows(true));
+    Mlp::fit(
+        (&fit_rows.0, &fit_rows.1),
+        Some((&val_rows.0, &val_rows.1)),
+        d,
+        t,
+        cfg,
+        seed,
+    )
 }
 
 /// Pooled out-of-fold R² per target of an MLP probe, with `k` folds grouped by episode.
@@ -238,11 +332,10 @@ pub fn mlp_probe(samples: &Samples, k: usize, cfg: &MlpProbeConfig, seed: u64) -
         };
         let (xt, yt) = (pick(x, d, &train), pick(y, t, &train));
         let (sx, sy) = (standardizer(&xt, d), standardizer(&yt, t));
-        let model = Mlp::fit(
-            &standardize(&xt, d, &sx),
-            d,
-            &standardize(&yt, t, &sy),
-            t,
+        let model = fit_with_validation(
+            (&standardize(&xt, d, &sx), &standardize(&yt, t, &sy)),
+            &train.iter().map(|&i| groups[i]).collect::<Vec<_>>(),
+            (d, t),
             cfg,
             seed ^ (f as u64 + 1),
         );
@@ -296,5 +389,37 @@ mod tests {
         assert!(ridge.abs() < 0.03, "ridge R² on x0^2: {ridge}");
         // Deterministic for a seed.
         assert_eq!(scores, mlp_probe(&samples, 5, &MlpProbeConfig::default(), 3));
+    }
+
+    #[test]
+    fn early_stopping_on_held_out_episodes_keeps_the_probe_from_fitting_noise() {
+        // Targets constant within an episode (like a factor) and independent of x: the true R²
+        // is 0. Trained to the end, the probe memorizes the training episodes and scores well
+        // below 0 out of fold; stopped on held-out episodes it stays near 0.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (episodes, per, d) = (60, 5, 8);
+        let n = episodes * per;
+        let x: Vec<f64> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let per_episode: Vec<f64> = (0..episodes).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let y: Vec<f64> = (0..n).map(|i| per_episode[i / per]).collect();
+        let groups: Vec<u64> = (0..n).map(|i| (i / per) as u64).collect();
+        let samples = Samples {
+            x: &x,
+            d,
+            y: &y,
+            t: 1,
+            groups: &groups,
+        };
+        let stopped = mlp_probe(&samples, 5, &MlpProbeConfig::default(), 1)[0];
+        let unstopped = MlpProbeConfig {
+            patience: 0,
+            ..Default::default()
+        };
+        let to_the_end = mlp_probe(&samples, 5, &unstopped, 1)[0];
+        assert!(stopped > -0.15, "early-stopped R² on noise: {stopped}");
+        assert!(
+            to_the_end < stopped - 0.2,
+            "R² trained to the end {to_the_end} vs stopped {stopped}"
+        );
     }
 }

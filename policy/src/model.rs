@@ -376,21 +376,23 @@ impl ActorCritic {
                     c0,
                 },
             ) => {
-                let (_, t_len, _) = obs.dims3()?;
-                // Step by step from the raw inputs: slicing a tensor that carries gradients
-                // (one projection of all steps) would cost a full-size gradient per slice.
-                let inputs = Tensor::cat(&[obs, prev_act], D::Minus1)?;
-                let (mut h, mut c) = (h0.clone(), c0.clone());
-                let mut hs = Vec::with_capacity(t_len);
-                for t in 0..t_len {
-                    let x = crate::ops::elu(&crate::ops::linear(embed, &inputs.narrow(1, t, 1)?.squeeze(1)?)?)?;
-                    // Zero the state where an episode starts at step t.
-                    let keep = (1.0 - first.narrow(1, t, 1)?)?;
-                    let (h_in, c_in) = (h.broadcast_mul(&keep)?, c.broadcast_mul(&keep)?);
-                    (h, c) = lstm.step(&lstm.project_inputs(&x)?, &h_in, &c_in)?;
-                    hs.push(h.clone());
-                }
-                let features = Tensor::cat(&hs, 0)?;
+                // Time-major, so that each step's rows are contiguous and the hidden states
+                // come out in the t * B + b order of the flattened chunk.
+                let inputs = Tensor::cat(&[obs, prev_act], D::Minus1)?
+                    .transpose(0, 1)?
+                    .contiguous()?;
+                let x = crate::ops::elu(&crate::ops::linear(embed, &inputs)?)?;
+                // Zero the state where an episode starts at step t.
+                let keep: Vec<f32> = first
+                    .t()?
+                    .contiguous()?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+                    .iter()
+                    .map(|f| 1.0 - f)
+                    .collect();
+                let out = lstm.sequence(&x, h0, c0, keep)?;
+                let (features, h, c) = (out.hidden, out.h, out.c);
                 Ok(PolicyOutput {
                     mean: actor.forward(&features)?,
                     value: critic.forward(&features)?.squeeze(1)?,

@@ -115,7 +115,7 @@ const GELU_C: f32 = 0.044_715;
 
 /// tanh(u) = 1 - 2 / (e^{2u} + 1), exact at both tails thanks to the clamp inside `exp`.
 #[inline(always)]
-fn tanh(u: f32) -> f32 {
+pub(crate) fn tanh(u: f32) -> f32 {
     1.0 - 2.0 / (exp(2.0 * u) + 1.0)
 }
 
@@ -228,132 +228,10 @@ pub fn linear(layer: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
     y.reshape([lead, &[out_dim]].concat())
 }
 
-/// One LSTM cell update from the gate pre-activations `[B, 4H]` (input, forget, cell, output,
-/// PyTorch's and candle-nn's order) and the previous cell state `[B, H]`; the output is
-/// `[B, 2H]`, the new hidden state then the new cell state. One pass forward and one backward
-/// (candle-nn's cell is a dozen ops, each with its own temporaries).
-struct LstmCell;
-
-/// The cell's backward: gradients of the gates and of the previous cell state, `[B, 5H]`.
-struct LstmCellGrad<'a> {
-    grad: &'a [f32],
-}
-
+/// The logistic function, vectorizable (see `exp`).
 #[inline(always)]
-fn sigmoid(x: f32) -> f32 {
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
-}
-
-/// The four gate pre-activation blocks (i, f, g, o) of a row of width 4H.
-#[inline(always)]
-fn gate_blocks(row: &[f32], h: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
-    let (i, rest) = row.split_at(h);
-    let (f, rest) = rest.split_at(h);
-    let (g, o) = rest.split_at(h);
-    (i, f, g, o)
-}
-
-fn lstm_dims(l1: &Layout, l2: &Layout, op: &str) -> Result<(usize, usize)> {
-    let ((b, h4), (b2, h)) = (rows(l1, op)?, rows(l2, op)?);
-    if b != b2 || h4 != 4 * h {
-        candle_core::bail!("{op}: gates {:?} and cell {:?} do not match", l1.dims(), l2.dims());
-    }
-    Ok((b, h))
-}
-
-impl CustomOp2 for LstmCell {
-    fn name(&self) -> &'static str {
-        "fused-lstm-cell"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (pre, c_prev) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
-        let (b, h) = lstm_dims(l1, l2, self.name())?;
-        let mut out = vec![0.0f32; b * 2 * h];
-        for ((row, c_row), o_row) in pre
-            .chunks_exact(4 * h)
-            .zip(c_prev.chunks_exact(h))
-            .zip(out.chunks_exact_mut(2 * h))
-        {
-            let (h_out, c_out) = o_row.split_at_mut(h);
-            let (pi, pf, pg, po) = gate_blocks(row, h);
-            // Indexing over slices of one known length (not a long zip chain) lets the
-            // compiler drop the bounds checks and vectorize the loop.
-            let (c_row, h_out, c_out) = (&c_row[..h], &mut h_out[..h], &mut c_out[..h]);
-            for j in 0..h {
-                let c = sigmoid(pf[j]) * c_row[j] + sigmoid(pi[j]) * tanh(pg[j]);
-                c_out[j] = c;
-                h_out[j] = sigmoid(po[j]) * tanh(c);
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from((b, 2 * h))))
-    }
-
-    fn bwd(
-        &self,
-        pre: &Tensor,
-        c_prev: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let both = pre.apply_op2_no_bwd(c_prev, &LstmCellGrad { grad: &grad })?;
-        let h = c_prev.dim(1)?;
-        Ok((Some(both.narrow(1, 0, 4 * h)?), Some(both.narrow(1, 4 * h, h)?)))
-    }
-}
-
-impl CustomOp2 for LstmCellGrad<'_> {
-    fn name(&self) -> &'static str {
-        "fused-lstm-cell-grad"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (pre, c_prev) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
-        let (b, h) = lstm_dims(l1, l2, self.name())?;
-        let mut out = vec![0.0f32; b * 5 * h];
-        let rows = pre
-            .chunks_exact(4 * h)
-            .zip(c_prev.chunks_exact(h))
-            .zip(self.grad.chunks_exact(2 * h));
-        for (((row, c_row), g_row), o_row) in rows.zip(out.chunks_exact_mut(5 * h)) {
-            let (d_pre, d_c_prev) = o_row.split_at_mut(4 * h);
-            let (d_i, rest) = d_pre.split_at_mut(h);
-            let (d_f, rest) = rest.split_at_mut(h);
-            let (d_g, d_o) = rest.split_at_mut(h);
-            let (pi, pf, pg, po) = gate_blocks(row, h);
-            let (dh, dc_out) = g_row.split_at(h);
-            let (d_i, d_f, d_g, d_o) = (&mut d_i[..h], &mut d_f[..h], &mut d_g[..h], &mut d_o[..h]);
-            let (pi, pf, pg, po) = (&pi[..h], &pf[..h], &pg[..h], &po[..h]);
-            let (d_c_prev, c_row, dh, dc_out) = (&mut d_c_prev[..h], &c_row[..h], &dh[..h], &dc_out[..h]);
-            // Activations first (a loop of exps alone vectorizes), then the products.
-            for j in 0..h {
-                d_i[j] = sigmoid(pi[j]);
-                d_f[j] = sigmoid(pf[j]);
-                d_g[j] = tanh(pg[j]);
-                d_o[j] = sigmoid(po[j]);
-                d_c_prev[j] = tanh(d_f[j] * c_row[j] + d_i[j] * d_g[j]);
-            }
-            for j in 0..h {
-                let (i, f, g, o, tc) = (d_i[j], d_f[j], d_g[j], d_o[j], d_c_prev[j]);
-                let dc = dc_out[j] + dh[j] * o * (1.0 - tc * tc);
-                d_i[j] = dc * g * i * (1.0 - i);
-                d_f[j] = dc * c_row[j] * f * (1.0 - f);
-                d_g[j] = dc * i * (1.0 - g * g);
-                d_o[j] = dh[j] * tc * o * (1.0 - o);
-                d_c_prev[j] = dc * f;
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from((b, 5 * h))))
-    }
-}
-
-/// The LSTM cell: gate pre-activations `[B, 4H]` and cell state `[B, H]` -> (h, c), each
-/// `[B, H]`, differentiable in both inputs.
-pub fn lstm_cell(pre: &Tensor, c_prev: &Tensor) -> Result<(Tensor, Tensor)> {
-    let h = c_prev.dim(1)?;
-    let out = pre.contiguous()?.apply_op2(&c_prev.contiguous()?, LstmCell)?;
-    Ok((out.narrow(1, 0, h)?, out.narrow(1, h, h)?))
 }
 
 /// Softmax over the last dimension of a matrix `[N, D]`; backward from the output:
@@ -627,30 +505,6 @@ mod tests {
                 let diff = (a - c)?.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(diff < 1e-3, "gradient differs by {diff}");
             }
-        }
-        Ok(())
-    }
-
-    #[test]
-    fn fused_lstm_cell_matches_the_textbook_cell() -> Result<()> {
-        let dev = Device::Cpu;
-        let (b, h) = (3, 5);
-        let pre = Var::from_tensor(&Tensor::new(&values()[..b * 4 * h], &dev)?.reshape((b, 4 * h))?.sin()?)?;
-        let c0 = Var::from_tensor(&Tensor::new(&values()[100..100 + b * h], &dev)?.reshape((b, h))?.cos()?)?;
-        let (h1, c1) = lstm_cell(pre.as_tensor(), c0.as_tensor())?;
-        let chunks = pre.as_tensor().chunk(4, 1)?;
-        let sig = |x: &Tensor| candle_nn::ops::sigmoid(x);
-        let c_ref = ((sig(&chunks[1])? * c0.as_tensor())? + (sig(&chunks[0])? * chunks[2].tanh()?)?)?;
-        let h_ref = (sig(&chunks[3])? * c_ref.tanh()?)?;
-        let loss = |h: &Tensor, c: &Tensor| -> Result<Tensor> { h.sin()?.sum_all()? + (c * 0.7)?.sqr()?.sum_all()? };
-        let (g1, g2) = (loss(&h1, &c1)?.backward()?, loss(&h_ref, &c_ref)?.backward()?);
-        for (a, r) in [(&h1, &h_ref), (&c1, &c_ref)] {
-            assert!((a - r)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
-        }
-        for var in [&pre, &c0] {
-            let (a, r) = (g1.get(var).expect("fused grad"), g2.get(var).expect("reference grad"));
-            let diff = (a - r)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert!(diff < 1e-5, "gradient differs by {diff}");
         }
         Ok(())
     }

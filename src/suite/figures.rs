@@ -1,23 +1,34 @@
-//! The study report's figures, each written as PNG and SVG from one drawing function: learning
-//! curves, the Pareto plot (in-distribution against severe out-of-distribution return) and the
-//! sweep curves of every model with their confidence intervals over seeds.
+//! Figures as PNG and SVG from one drawing function (`Figure` + `save`, with an embedded font so
+//! no system fonts are needed), and the study report's figures: learning curves, the Pareto plot
+//! (in-distribution against severe out-of-distribution return), the sweep and push-recovery
+//! curves of every model with their confidence intervals over seeds, and the latent-factor
+//! heatmap.
 
 use std::path::Path;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::plot::register_font;
+/// Registers the embedded font with the plotting backend (once).
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_err() {
+            tracing::warn!("the embedded font could not be loaded: plots will have no text");
+        }
+    });
+}
 
 /// A figure that can draw itself on any plotters backend.
-trait Figure {
+pub(super) trait Figure {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
     where
         DB::ErrorType: 'static;
 }
 
 /// Writes `fig` to `<stem>.png` and `<stem>.svg`.
-fn save(fig: &impl Figure, stem: &Path, size: (u32, u32)) -> anyhow::Result<()> {
+pub(super) fn save(fig: &impl Figure, stem: &Path, size: (u32, u32)) -> anyhow::Result<()> {
     register_font();
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
@@ -258,6 +269,80 @@ pub fn sweep_curves(report: &serde_json::Value, stem: &Path) -> anyhow::Result<(
     save(&SweepCurves(report), stem, (1500, 900))
 }
 
+struct PushCurves<'a>(&'a serde_json::Value);
+
+/// (magnitude, mean, CI low, CI high) of `key` over seeds, per magnitude of one model's rows.
+fn push_points(rows: &serde_json::Value, key: &str) -> Vec<(f64, f64, f64, f64)> {
+    rows.as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|r| {
+            let v = &r[key];
+            let mean = v["mean"].as_f64()?;
+            let lo = v["ci95"][0].as_f64().unwrap_or(mean);
+            let hi = v["ci95"][1].as_f64().unwrap_or(mean);
+            Some((r["magnitude"].as_f64()?, mean, lo, hi))
+        })
+        .collect()
+}
+
+impl Figure for PushCurves<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let models: Vec<(&String, &serde_json::Value)> = self.0.as_object().into_iter().flatten().collect();
+        let panels = root.split_evenly((1, 2));
+        let outcomes = [
+            ("recovery_rate", "recovered (fraction of pushed episodes)"),
+            ("mean_recovery_s", "recovery time of the recovered (s)"),
+        ];
+        for (panel, (key, label)) in panels.iter().zip(outcomes) {
+            let all: Vec<(f64, f64, f64, f64)> = models.iter().flat_map(|(_, rows)| push_points(rows, key)).collect();
+            let xs = padded(all.iter().map(|p| p.0));
+            let ys = padded(all.iter().flat_map(|p| [p.2, p.3]));
+            let mut chart = ChartBuilder::on(panel)
+                .caption(label, ("sans-serif", 18))
+                .margin(10)
+                .x_label_area_size(40)
+                .y_label_area_size(55)
+                .build_cartesian_2d(xs, ys)?;
+            chart
+                .configure_mesh()
+                .x_desc("push magnitude (m/s)")
+                .label_style(("sans-serif", 13))
+                .draw()?;
+            for (model, rows) in &models {
+                let c = color(model);
+                let p = push_points(rows, key);
+                chart
+                    .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
+                    .label(model.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+                chart.draw_series(
+                    p.iter()
+                        .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(2))),
+                )?;
+                chart.draw_series(p.iter().map(|q| Circle::new((q.0, q.1), 3, c.filled())))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.8))
+                .label_font(("sans-serif", 12))
+                .draw()?;
+        }
+        Ok(())
+    }
+}
+
+/// Push-recovery curves of a study's push summary (per model, rows of `magnitude` with
+/// `recovery_rate` and `mean_recovery_s` as mean + 95 % t-interval over seeds): the recovered
+/// fraction and the recovery time against push magnitude, one colour per model.
+pub fn push_curves(summary: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
+    save(&PushCurves(summary), stem, (1400, 560))
+}
+
 struct Heatmap<'a> {
     targets: Vec<String>,
     matrix: &'a [Vec<f64>],
@@ -386,10 +471,15 @@ mod tests {
             { "sweep": "friction", "level": 1, "models": { "a": { "mean": 0.5, "ci95": [0.0, 1.0] }, "b": { "mean": 1.0 } } },
         ] });
         sweep_curves(&report, &dir.join("sweeps")).expect("sweeps");
+        let push = serde_json::json!({ "mlp": [
+            { "magnitude": 0.5, "recovery_rate": { "mean": 0.9, "ci95": [0.8, 1.0] }, "mean_recovery_s": { "mean": 0.4 } },
+            { "magnitude": 1.5, "recovery_rate": { "mean": 0.3, "ci95": [0.1, 0.5] }, "mean_recovery_s": { "mean": 1.2 } },
+        ] });
+        push_curves(&push, &dir.join("push")).expect("push");
         let corr =
             serde_json::json!({ "targets": ["friction", "mass"], "matrix": [[0.9, -0.2, 0.0], [0.1, -0.8, 0.4]] });
         latent_heatmap(&corr, &dir.join("heat")).expect("heatmap");
-        for name in ["lc", "pareto", "sweeps", "heat"] {
+        for name in ["lc", "pareto", "sweeps", "push", "heat"] {
             for ext in ["png", "svg"] {
                 let len = std::fs::metadata(dir.join(name).with_extension(ext))
                     .map(|m| m.len())

@@ -16,7 +16,7 @@
 //!   (probes, mutual information, disentanglement, geometry), and interventions that clamp each
 //!   DynaMITE factor subspace to its mean.
 //!
-//! Results go to `<out>/suite.json`, `<out>/suite.md` and `<out>/*.png`.
+//! Results go to `<out>/suite.json`, `<out>/suite.md` and figures as `<out>/*.png` and `*.svg`.
 
 pub mod figures;
 mod plot;
@@ -247,10 +247,10 @@ pub fn run_suite(
     std::fs::write(out.join("suite.json"), serde_json::to_vec_pretty(&report)?)?;
     std::fs::write(out.join("suite.md"), markdown(&report))?;
     if report.get("sweeps").is_some() {
-        plot_sweeps(&report, &out.join("sweeps.png"))?;
+        plot_sweeps(&report, &out.join("sweeps"))?;
     }
     if report.get("push_recovery").is_some() {
-        plot_push(&report, &out.join("push_recovery.png"))?;
+        plot_push(&report, &out.join("push_recovery"))?;
     }
     if let Some(corr) = report["representation"].get("latent_target_correlation") {
         figures::latent_heatmap(corr, &out.join("latent_correlation"))?;

@@ -95,10 +95,7 @@ pub fn run_representation(
     let v_varying: Vec<f64> = (0..n)
         .flat_map(|i| varying.iter().map(|&k| v[i * nt + k]).collect::<Vec<_>>())
         .collect();
-    let mlp_cfg = evaluator::mlp_probe::MlpProbeConfig {
-        epochs: 30,
-        ..Default::default()
-    };
+    let mlp_cfg = evaluator::mlp_probe::MlpProbeConfig::default();
     let samples = evaluator::mlp_probe::Samples {
         x: &z,
         d: dim,
