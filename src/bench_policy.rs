@@ -59,7 +59,12 @@ fn input(cfg: &PolicyConfig, rows: usize, seq_len: usize, rng: &mut ChaCha8Rng) 
 /// Median per-call milliseconds over `reps` blocks, timed as the PyTorch reference script does:
 /// `warmup` calls first, then each block runs about a second of calls (at most `calls`, at
 /// least one), so that short calls are timed warm and over many repetitions.
-fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize, calls: usize, warmup: usize) -> anyhow::Result<f64> {
+fn median_ms(
+    mut f: impl FnMut() -> anyhow::Result<()>,
+    reps: usize,
+    calls: usize,
+    warmup: usize,
+) -> anyhow::Result<f64> {
     for _ in 0..warmup {
         f()?;
     }

@@ -17,7 +17,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use gemm::Parallelism;
 
-use crate::ops::{sigmoid, tanh};
+use crate::ops::{sigmoid, tanh, with_wide_simd};
 
 /// LSTM weights.
 #[derive(Debug, Clone)]
@@ -158,6 +158,7 @@ fn matmul((m, n, k): (usize, usize, usize), dst: (&mut [f32], usize, usize), acc
 }
 
 /// The forward recurrence: the output `[(T + 1) * B, H]` and the activations.
+#[inline(always)]
 fn forward(projected: &[f32], w_hh: &[f32], state0: &[f32], keep: &[f32], d: Dims) -> (Vec<f32>, Activations) {
     let Dims { t, b, h } = d;
     let h4 = 4 * h;
@@ -245,6 +246,7 @@ struct Grads {
 }
 
 /// Backpropagation through time from the output gradient `grad` `[(T + 1) * B, H]`.
+#[inline(always)]
 fn backward(act: &Activations, w_hh: &[f32], keep: &[f32], grad: &[f32], d: Dims) -> Grads {
     let Dims { t, b, h } = d;
     let h4 = 4 * h;
@@ -343,6 +345,19 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
     Ok(&data[start..end])
 }
 
+/// Runs `f` on the f32 elements of contiguous CPU tensors, borrowed in place (no copies).
+fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Result<R> {
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(tensors.len());
+    for (storage, layout) in &guards {
+        let candle_core::Storage::Cpu(cpu) = &**storage else {
+            candle_core::bail!("lstm-sequence: only the CPU is supported");
+        };
+        slices.push(slice(cpu, layout)?);
+    }
+    Ok(f(&slices))
+}
+
 impl LstmSequence {
     fn dims(&self, projected: &[usize], w_hh: &[usize], state0: &[usize]) -> Result<Dims> {
         let (&[t, b, h4], &[h4w, h], &[bs, h2]) = (projected, w_hh, state0) else {
@@ -370,7 +385,11 @@ impl CustomOp3 for LstmSequence {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let d = self.dims(l1.dims(), l2.dims(), l3.dims())?;
-        let (out, act) = forward(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, &self.keep, d);
+        let (p, w, s0) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+        let (out, act) = with_wide_simd(
+            #[inline(always)]
+            || forward(p, w, s0, &self.keep, d),
+        );
         *self.cache.lock().unwrap_or_else(|e| e.into_inner()) = Some(act);
         Ok((CpuStorage::F32(out), Shape::from(((d.t + 1) * d.b, d.h))))
     }
@@ -384,18 +403,26 @@ impl CustomOp3 for LstmSequence {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = self.dims(projected.dims(), w_hh.dims(), state0.dims())?;
-        let w = w_hh.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let cached = self.cache.lock().unwrap_or_else(|e| e.into_inner()).take();
-        let act = match cached {
-            Some(act) => act,
-            None => {
-                let p = projected.flatten_all()?.to_vec1::<f32>()?;
-                let s0 = state0.flatten_all()?.to_vec1::<f32>()?;
-                forward(&p, &w, &s0, &self.keep, d).1
-            }
-        };
-        let grad = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let g = backward(&act, &w, &self.keep, &grad, d);
+        let inputs = [w_hh, grad, projected, state0].map(|t| t.contiguous());
+        let [w_hh_c, grad, projected_c, state0_c] = inputs;
+        let g = with_slices(&[&w_hh_c?, &grad?, &projected_c?, &state0_c?], |s| {
+            let (w, grad) = (s[0], s[1]);
+            let act = match cached {
+                Some(act) => act,
+                None => {
+                    with_wide_simd(
+                        #[inline(always)]
+                        || forward(s[2], w, s[3], &self.keep, d),
+                    )
+                    .1
+                }
+            };
+            with_wide_simd(
+                #[inline(always)]
+                || backward(&act, w, &self.keep, grad, d),
+            )
+        })?;
         let dev = projected.device();
         Ok((
             Some(Tensor::from_vec(g.projected, projected.shape(), dev)?),

@@ -37,6 +37,37 @@ pub fn exp(x: f32) -> f32 {
     er * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
 
+/// Runs `f` compiled for the widest vector instructions the CPU has (AVX-512, else AVX2 + FMA,
+/// else the build's baseline), chosen at run time. Why: the build targets baseline x86-64, so
+/// the element-wise loops here would otherwise use 4-wide SSE; inlined into these wrappers the
+/// same code runs 8 or 16 lanes wide. Results do not depend on the choice: the loops are
+/// element-wise or keep their summation order, and nothing is contracted into FMAs.
+#[inline(always)]
+pub(crate) fn with_wide_simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+        fn avx512<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+            // SAFETY: the CPU has the features `avx512` is compiled for.
+            #[allow(unsafe_code)]
+            return unsafe { avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features `avx2` is compiled for.
+            #[allow(unsafe_code)]
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
 fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op}: only f32 is supported");
@@ -47,6 +78,7 @@ fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<
     Ok(&data[start..end])
 }
 
+#[inline(always)]
 fn map1(storage: &CpuStorage, layout: &Layout, op: &str, f: impl Fn(f32) -> f32) -> Result<(CpuStorage, Shape)> {
     let x = contiguous(storage, layout, op)?;
     Ok((
@@ -56,6 +88,7 @@ fn map1(storage: &CpuStorage, layout: &Layout, op: &str, f: impl Fn(f32) -> f32)
 }
 
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn map2(
     s1: &CpuStorage,
     l1: &Layout,
@@ -84,7 +117,10 @@ impl CustomOp1 for Elu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        map1(storage, layout, self.name(), |x| if x > 0.0 { x } else { exp(x) - 1.0 })
+        with_wide_simd(
+            #[inline(always)]
+            || map1(storage, layout, self.name(), |x| if x > 0.0 { x } else { exp(x) - 1.0 }),
+        )
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
@@ -98,13 +134,18 @@ impl CustomOp2 for EluGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        map2(
-            s1,
-            l1,
-            s2,
-            l2,
-            self.name(),
-            |y, g| if y > 0.0 { g } else { g * (y + 1.0) },
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                map2(
+                    s1,
+                    l1,
+                    s2,
+                    l2,
+                    self.name(),
+                    |y, g| if y > 0.0 { g } else { g * (y + 1.0) },
+                )
+            },
         )
     }
 }
@@ -131,9 +172,14 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        map1(storage, layout, self.name(), |x| {
-            0.5 * x * (1.0 + tanh(GELU_K * (x + GELU_C * x * x * x)))
-        })
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                map1(storage, layout, self.name(), |x| {
+                    0.5 * x * (1.0 + tanh(GELU_K * (x + GELU_C * x * x * x)))
+                })
+            },
+        )
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
@@ -147,11 +193,16 @@ impl CustomOp2 for GeluGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        map2(s1, l1, s2, l2, self.name(), |x, g| {
-            let t = tanh(GELU_K * (x + GELU_C * x * x * x));
-            let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x * x);
-            g * (0.5 * (1.0 + t) + 0.5 * x * dt)
-        })
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                map2(s1, l1, s2, l2, self.name(), |x, g| {
+                    let t = tanh(GELU_K * (x + GELU_C * x * x * x));
+                    let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x * x);
+                    g * (0.5 * (1.0 + t) + 0.5 * x * dt)
+                })
+            },
+        )
     }
 }
 
@@ -176,16 +227,21 @@ impl CustomOp2 for AddBias {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (y, b) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
-        let (_, d) = rows(l1, self.name())?;
-        if b.len() != d {
-            candle_core::bail!("{}: bias of {} for rows of {d}", self.name(), b.len());
-        }
-        let mut out = y.to_vec();
-        for row in out.chunks_exact_mut(d) {
-            row.iter_mut().zip(b).for_each(|(o, &b)| *o += b);
-        }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let (y, b) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+                let (_, d) = rows(l1, self.name())?;
+                if b.len() != d {
+                    candle_core::bail!("{}: bias of {} for rows of {d}", self.name(), b.len());
+                }
+                let mut out = y.to_vec();
+                for row in out.chunks_exact_mut(d) {
+                    row.iter_mut().zip(b).for_each(|(o, &b)| *o += b);
+                }
+                Ok((CpuStorage::F32(out), l1.shape().clone()))
+            },
+        )
     }
 
     fn bwd(&self, _y: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -201,13 +257,18 @@ impl CustomOp1 for ColumnSum {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(storage, layout, self.name())?;
-        let (_, d) = rows(layout, self.name())?;
-        let mut sum = vec![0.0f32; d];
-        for row in x.chunks_exact(d) {
-            sum.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
-        }
-        Ok((CpuStorage::F32(sum), Shape::from(d)))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let x = contiguous(storage, layout, self.name())?;
+                let (_, d) = rows(layout, self.name())?;
+                let mut sum = vec![0.0f32; d];
+                for row in x.chunks_exact(d) {
+                    sum.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+                }
+                Ok((CpuStorage::F32(sum), Shape::from(d)))
+            },
+        )
     }
 }
 
@@ -247,20 +308,25 @@ impl CustomOp1 for Softmax {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(storage, layout, self.name())?;
-        let (_, d) = rows(layout, self.name())?;
-        let mut out = vec![0.0f32; x.len()];
-        for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0.0f32;
-            for (o, &v) in o.iter_mut().zip(row) {
-                *o = exp(v - max);
-                sum += *o;
-            }
-            let inv = 1.0 / sum;
-            o.iter_mut().for_each(|v| *v *= inv);
-        }
-        Ok((CpuStorage::F32(out), layout.shape().clone()))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let x = contiguous(storage, layout, self.name())?;
+                let (_, d) = rows(layout, self.name())?;
+                let mut out = vec![0.0f32; x.len()];
+                for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let mut sum = 0.0f32;
+                    for (o, &v) in o.iter_mut().zip(row) {
+                        *o = exp(v - max);
+                        sum += *o;
+                    }
+                    let inv = 1.0 / sum;
+                    o.iter_mut().for_each(|v| *v *= inv);
+                }
+                Ok((CpuStorage::F32(out), layout.shape().clone()))
+            },
+        )
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
@@ -274,16 +340,21 @@ impl CustomOp2 for SoftmaxGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (y, dy) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
-        let (_, d) = rows(l1, self.name())?;
-        let mut out = vec![0.0f32; y.len()];
-        for ((y, dy), o) in y.chunks_exact(d).zip(dy.chunks_exact(d)).zip(out.chunks_exact_mut(d)) {
-            let dot: f32 = y.iter().zip(dy).map(|(a, b)| a * b).sum();
-            for ((o, &y), &g) in o.iter_mut().zip(y).zip(dy) {
-                *o = y * (g - dot);
-            }
-        }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let (y, dy) = (contiguous(s1, l1, self.name())?, contiguous(s2, l2, self.name())?);
+                let (_, d) = rows(l1, self.name())?;
+                let mut out = vec![0.0f32; y.len()];
+                for ((y, dy), o) in y.chunks_exact(d).zip(dy.chunks_exact(d)).zip(out.chunks_exact_mut(d)) {
+                    let dot: f32 = y.iter().zip(dy).map(|(a, b)| a * b).sum();
+                    for ((o, &y), &g) in o.iter_mut().zip(y).zip(dy) {
+                        *o = y * (g - dot);
+                    }
+                }
+                Ok((CpuStorage::F32(out), l1.shape().clone()))
+            },
+        )
     }
 }
 
@@ -336,17 +407,22 @@ impl CustomOp3 for LayerNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, self.name())?;
-        let (g, b) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
-        let (_, d) = layer_norm_dims(l1, l2, l3, false, self.name())?;
-        let mut out = vec![0.0f32; x.len()];
-        for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-            let (mean, inv_std) = row_moments(row, self.eps);
-            for (((o, &v), &g), &b) in o.iter_mut().zip(row).zip(g).zip(b) {
-                *o = (v - mean) * inv_std * g + b;
-            }
-        }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let x = contiguous(s1, l1, self.name())?;
+                let (g, b) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
+                let (_, d) = layer_norm_dims(l1, l2, l3, false, self.name())?;
+                let mut out = vec![0.0f32; x.len()];
+                for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                    let (mean, inv_std) = row_moments(row, self.eps);
+                    for (((o, &v), &g), &b) in o.iter_mut().zip(row).zip(g).zip(b) {
+                        *o = (v - mean) * inv_std * g + b;
+                    }
+                }
+                Ok((CpuStorage::F32(out), l1.shape().clone()))
+            },
+        )
     }
 
     fn bwd(
@@ -377,32 +453,37 @@ impl CustomOp3 for LayerNormGrad {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, self.name())?;
-        let (g, dy) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
-        let (n, d) = layer_norm_dims(l1, l2, l3, true, self.name())?;
-        let mut out = vec![0.0f32; (n + 2) * d];
-        let (dx, params) = out.split_at_mut(n * d);
-        let (dg, db) = params.split_at_mut(d);
-        let mut xhat = vec![0.0f32; d];
-        for ((row, dy), dx) in x.chunks_exact(d).zip(dy.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
-            let (mean, inv_std) = row_moments(row, self.eps);
-            xhat.iter_mut().zip(row).for_each(|(h, &v)| *h = (v - mean) * inv_std);
-            // dxhat = dy * g; dx = inv_std (dxhat - mean(dxhat) - xhat mean(dxhat xhat))
-            let (mut s1, mut s2) = (0.0f32, 0.0f32);
-            for ((&h, &dy), &g) in xhat.iter().zip(dy).zip(g) {
-                s1 += dy * g;
-                s2 += dy * g * h;
-            }
-            let (m1, m2) = (s1 / d as f32, s2 / d as f32);
-            for (((dx, &h), &dy), &g) in dx.iter_mut().zip(&xhat).zip(dy).zip(g) {
-                *dx = inv_std * (dy * g - m1 - h * m2);
-            }
-            for (((dg, db), &h), &dy) in dg.iter_mut().zip(db.iter_mut()).zip(&xhat).zip(dy) {
-                *dg += dy * h;
-                *db += dy;
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from((n + 2, d))))
+        with_wide_simd(
+            #[inline(always)]
+            || {
+                let x = contiguous(s1, l1, self.name())?;
+                let (g, dy) = (contiguous(s2, l2, self.name())?, contiguous(s3, l3, self.name())?);
+                let (n, d) = layer_norm_dims(l1, l2, l3, true, self.name())?;
+                let mut out = vec![0.0f32; (n + 2) * d];
+                let (dx, params) = out.split_at_mut(n * d);
+                let (dg, db) = params.split_at_mut(d);
+                let mut xhat = vec![0.0f32; d];
+                for ((row, dy), dx) in x.chunks_exact(d).zip(dy.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+                    let (mean, inv_std) = row_moments(row, self.eps);
+                    xhat.iter_mut().zip(row).for_each(|(h, &v)| *h = (v - mean) * inv_std);
+                    // dxhat = dy * g; dx = inv_std (dxhat - mean(dxhat) - xhat mean(dxhat xhat))
+                    let (mut s1, mut s2) = (0.0f32, 0.0f32);
+                    for ((&h, &dy), &g) in xhat.iter().zip(dy).zip(g) {
+                        s1 += dy * g;
+                        s2 += dy * g * h;
+                    }
+                    let (m1, m2) = (s1 / d as f32, s2 / d as f32);
+                    for (((dx, &h), &dy), &g) in dx.iter_mut().zip(&xhat).zip(dy).zip(g) {
+                        *dx = inv_std * (dy * g - m1 - h * m2);
+                    }
+                    for (((dg, db), &h), &dy) in dg.iter_mut().zip(db.iter_mut()).zip(&xhat).zip(dy) {
+                        *dg += dy * h;
+                        *db += dy;
+                    }
+                }
+                Ok((CpuStorage::F32(out), Shape::from((n + 2, d))))
+            },
+        )
     }
 }
 
