@@ -4,7 +4,11 @@
 Usage: python3 tools/plot_training.py runs/<run>/metrics.jsonl docs/<prefix>
 Writes <prefix>_episode.png (return, episode length, tracking error, timeout fraction),
 <prefix>_terms.png (each reward term's mean episode sum) and <prefix>_speed.png (env steps/s and
-the split of iteration time into simulation, inference and update). Needs matplotlib.
+the split of iteration time into simulation, inference and update).
+
+       python3 tools/plot_training.py --compare docs/<name>.png LABEL=metrics.jsonl ...
+Overlays the episode curves of several runs against env steps (e.g. two encoders at equal env
+steps) in one figure. Needs matplotlib.
 """
 import json
 import sys
@@ -33,9 +37,7 @@ def series(rows, key):
 def main(path, prefix):
     rows = load(path)
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
-    for ax, (key, label) in zip(axes.flat, [("return", "mean episode return"), ("length", "mean episode length (steps)"),
-                                            ("tracking_error_xy", "tracking error |v_xy - cmd_xy| (m/s, t >= 2 s)"),
-                                            ("timeout_fraction", "fraction of episodes reaching the 20 s limit")]):
+    for ax, (key, label) in zip(axes.flat, EPISODE_PANELS):
         ax.plot(*series(rows, key), lw=1)
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("env steps (millions)")
@@ -72,5 +74,29 @@ def main(path, prefix):
     fig.savefig(f"{prefix}_speed.png", dpi=110)
 
 
+EPISODE_PANELS = [("return", "mean episode return"), ("length", "mean episode length (steps)"),
+                  ("tracking_error_xy", "tracking error |v_xy - cmd_xy| (m/s, t >= 2 s)"),
+                  ("timeout_fraction", "fraction of episodes reaching the 20 s limit")]
+
+
+def compare(out, runs):
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    for spec in runs:
+        label, path = spec.split("=", 1)
+        rows = load(path)
+        for ax, (key, _) in zip(axes.flat, EPISODE_PANELS):
+            ax.plot(*series(rows, key), lw=1, label=label)
+    for ax, (_, title) in zip(axes.flat, EPISODE_PANELS):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps (millions)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    if sys.argv[1] == "--compare":
+        compare(sys.argv[2], sys.argv[3:])
+    else:
+        main(sys.argv[1], sys.argv[2])

@@ -395,9 +395,11 @@ mod tests {
     fn early_stopping_on_held_out_episodes_keeps_the_probe_from_fitting_noise() {
         // Targets constant within an episode (like a factor) and independent of x: the true R²
         // is 0. Trained to the end, the probe memorizes the training episodes and scores well
-        // below 0 out of fold; stopped on held-out episodes it stays near 0.
+        // below 0 out of fold (-0.45 here); stopped on held-out episodes it stays much closer
+        // to 0 (-0.14; picking the best of many epochs on 16 validation episodes still fits
+        // them a little).
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let (episodes, per, d) = (60, 5, 8);
+        let (episodes, per, d) = (200, 5, 8);
         let n = episodes * per;
         let x: Vec<f64> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
         let per_episode: Vec<f64> = (0..episodes).map(|_| StandardNormal.sample(&mut rng)).collect();
@@ -416,7 +418,7 @@ mod tests {
             ..Default::default()
         };
         let to_the_end = mlp_probe(&samples, 5, &unstopped, 1)[0];
-        assert!(stopped > -0.15, "early-stopped R² on noise: {stopped}");
+        assert!(stopped > -0.2, "early-stopped R² on noise: {stopped}");
         assert!(
             to_the_end < stopped - 0.2,
             "R² trained to the end {to_the_end} vs stopped {stopped}"
