@@ -100,6 +100,8 @@ fn keep_freed_pages() {
 
 fn main() -> ExitCode {
     keep_freed_pages();
+    // Before any thread starts, so that every thread inherits it.
+    policy::ops::flush_subnormals_to_zero();
     let cli = Cli::parse();
     set_tensor_threads(cli.tensor_threads);
     tracing_subscriber::fmt()

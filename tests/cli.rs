@@ -80,11 +80,23 @@ fn training_writes_metrics_and_checkpoints_and_resume_continues_the_run() {
         "a resume with a different configuration is refused"
     );
 
+    // As if the first run had gone on past its last checkpoint and been killed in iteration 4:
+    // a metrics line for iteration 3 the resumed run will recompute.
+    let metrics_path = run.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&metrics_path).expect("metrics");
+    let mut stale: serde_json::Value = serde_json::from_str(text.lines().last().expect("a line")).expect("json");
+    stale["iteration"] = serde_json::json!(3);
+    stale["stale"] = serde_json::json!(true);
+    std::fs::write(&metrics_path, format!("{text}{stale}\n")).expect("append");
+
     let resumed = dynamite(
         &dir,
         &[&common[..], &["--set", "train.iterations=3", "--resume"]].concat(),
     );
     assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    let superseded = std::fs::read_to_string(run.join("metrics.superseded.jsonl")).expect("set-aside metrics");
+    assert_eq!(superseded.lines().count(), 1, "the stale line is set aside, not lost");
+    assert!(superseded.contains("\"stale\":true"));
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
         .expect("metrics")
         .lines()

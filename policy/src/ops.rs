@@ -68,6 +68,32 @@ pub(crate) fn with_wide_simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Sets this thread's SSE/AVX control register to flush subnormal results to zero and to read
+/// subnormal inputs as zero (FTZ and DAZ; what `torch.set_flush_denormal(True)` does). Threads
+/// started afterwards inherit it. Why: as a policy trains, attention probabilities and products
+/// of small gradients fall into the subnormal range, where every x86 multiply or add that meets
+/// one takes a slow microcode path; a DynaMITE run's update went from 11 s to 50 s per iteration
+/// between its 60th and 90th iteration that way. Values below 1.2e-38 carry no information for
+/// these models. Returns whether the register was set (false on other architectures).
+pub fn flush_subnormals_to_zero() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        const FTZ: u32 = 1 << 15;
+        const DAZ: u32 = 1 << 6;
+        // SAFETY: reading and writing MXCSR only changes how this thread rounds subnormals.
+        #[allow(unsafe_code, deprecated)]
+        unsafe {
+            use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+            _mm_setcsr(_mm_getcsr() | FTZ | DAZ);
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op}: only f32 is supported");
@@ -523,6 +549,26 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    #[test]
+    fn subnormals_are_flushed_to_zero_here_and_in_threads_started_afterwards() {
+        fn run() -> f32 {
+            std::hint::black_box(1e-30f32) * std::hint::black_box(1e-10f32)
+        }
+        assert!(run() > 0.0, "the product is a subnormal before");
+        std::thread::spawn(|| {
+            if flush_subnormals_to_zero() {
+                assert_eq!(run(), 0.0, "flushed on this thread");
+                let child = std::thread::spawn(run).join().expect("child");
+                assert_eq!(child, 0.0, "inherited by a thread started afterwards");
+                // Subnormal inputs read as zero too.
+                let sub = std::hint::black_box(f32::from_bits(1));
+                assert_eq!(std::hint::black_box(sub) * 2.0, 0.0);
+            }
+        })
+        .join()
+        .expect("thread");
+    }
 
     #[test]
     fn exp_is_within_two_ulp_of_std_over_the_range() {
