@@ -257,6 +257,28 @@ fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
 }
 
 /// The evaluations of one trained cell (each skipped when its result exists).
+/// Each run of `task` in grid order with its parsed `runs/<run>/eval/<file>`; runs without the
+/// file (not evaluated yet) are left out.
+fn evaluations(p: &Preset, task: &str, file: &str) -> Vec<(Cell, serde_json::Value)> {
+    p.cells()
+        .into_iter()
+        .filter(|c| c.task == task)
+        .filter_map(|c| {
+            let path = PathBuf::from("runs").join(c.run_name(p.name)).join("eval").join(file);
+            read_json(&path).ok().map(|v| (c, v))
+        })
+        .collect()
+}
+
+/// The values of `evaluations` grouped by model name.
+fn by_model(runs: Vec<(Cell, serde_json::Value)>) -> BTreeMap<String, Vec<serde_json::Value>> {
+    let mut out: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
+    for (cell, v) in runs {
+        out.entry(cell.model.to_string()).or_default().push(v);
+    }
+    out
+}
+
 fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow::Result<()> {
     let cfg = config_args(p, cell);
     let sim_id = crate::train::sim_identity(&cfg);
@@ -342,14 +364,7 @@ pub type ParetoPoint = (String, f64, f64);
 
 /// The per-model summary of the in-distribution evaluations.
 fn id_summary(p: &Preset, task: &str) -> serde_json::Value {
-    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
-    for cell in p.cells().iter().filter(|c| c.task == task) {
-        let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
-        let Ok(id) = read_json(&eval.join("id.json")) else {
-            continue;
-        };
-        by_model.entry(cell.model.to_string()).or_default().push(id);
-    }
+    let by_model = by_model(evaluations(p, task, "id.json"));
     let mut table = serde_json::Map::new();
     for (model, ids) in &by_model {
         let col = |k: &str| ids.iter().filter_map(|v| v[k].as_f64()).collect::<Vec<_>>();
@@ -370,26 +385,24 @@ type SeedReturns = (String, u64, f64, Option<f64>);
 
 /// Per run with results, its `SeedReturns`.
 fn per_seed_returns(p: &Preset, task: &str) -> Vec<SeedReturns> {
-    let mut out = Vec::new();
-    for cell in p.cells().iter().filter(|c| c.task == task) {
-        let eval = PathBuf::from("runs").join(cell.run_name(p.name)).join("eval");
-        let Some(id) = read_json(&eval.join("id.json"))
-            .ok()
-            .and_then(|v| v["mean_return"].as_f64())
-        else {
-            continue;
-        };
-        let severe = read_json(&eval.join("all/suite.json")).ok().and_then(|all| {
+    let severe: Vec<(Cell, f64)> = evaluations(p, task, "all/suite.json")
+        .into_iter()
+        .filter_map(|(cell, all)| {
             let v: Vec<f64> = all["sweeps"]
                 .as_array()?
                 .iter()
                 .filter_map(|s| s["derived"]["severe_mean"].as_f64())
                 .collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-        });
-        out.push((cell.model.to_string(), cell.seed, id, severe));
-    }
-    out
+            (!v.is_empty()).then(|| (cell, v.iter().sum::<f64>() / v.len() as f64))
+        })
+        .collect();
+    evaluations(p, task, "id.json")
+        .into_iter()
+        .filter_map(|(cell, id)| {
+            let severe = severe.iter().find(|(c, _)| *c == cell).map(|(_, v)| *v);
+            Some((cell.model.to_string(), cell.seed, id["mean_return"].as_f64()?, severe))
+        })
+        .collect()
 }
 
 /// The study's 2x2 factorial (DynaMITE = bottleneck + aux, `no_aux` = bottleneck, `aux_only` =
@@ -449,21 +462,11 @@ fn factorial_markdown(f: &serde_json::Value) -> String {
 /// Per model, per push magnitude: the push-recovery outcomes of its seeds' `all` suites, each a
 /// `mean_ci` over seeds.
 fn push_summary(p: &Preset, task: &str) -> serde_json::Value {
-    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
-    for cell in p.cells().iter().filter(|c| c.task == task) {
-        let path = PathBuf::from("runs")
-            .join(cell.run_name(p.name))
-            .join("eval/all/suite.json");
-        if let Some(rows) = read_json(&path)
-            .ok()
-            .and_then(|s| s["push_recovery"]["magnitudes"].as_array().cloned())
-        {
-            by_model
-                .entry(cell.model.to_string())
-                .or_default()
-                .push(serde_json::Value::Array(rows));
-        }
-    }
+    let runs = evaluations(p, task, "all/suite.json")
+        .into_iter()
+        .filter_map(|(cell, s)| Some((cell, s["push_recovery"].get("magnitudes")?.clone())))
+        .collect();
+    let by_model = by_model(runs);
     let mut out = serde_json::Map::new();
     for (model, seeds) in by_model {
         let mut magnitudes: Vec<f64> = seeds
@@ -525,20 +528,12 @@ fn push_markdown(push: &serde_json::Value) -> String {
 
 /// Per model, the representation metrics averaged over seeds.
 fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
-    let mut by_model: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
-    for cell in p.cells().iter().filter(|c| c.task == task) {
-        let path = PathBuf::from("runs")
-            .join(cell.run_name(p.name))
-            .join("eval/representation/suite.json");
-        if let Ok(s) = read_json(&path)
-            && s["representation"].get("targets").is_some()
-        {
-            by_model
-                .entry(cell.model.to_string())
-                .or_default()
-                .push(s["representation"].clone());
-        }
-    }
+    let runs = evaluations(p, task, "representation/suite.json")
+        .into_iter()
+        .filter(|(_, s)| s["representation"].get("targets").is_some())
+        .map(|(cell, s)| (cell, s["representation"].clone()))
+        .collect();
+    let by_model = by_model(runs);
     let mut out = serde_json::Map::new();
     for (model, reps) in by_model {
         let col = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| reps.iter().filter_map(f).collect::<Vec<_>>();
@@ -658,19 +653,14 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
     for &task in &p.tasks {
         let out = root.join(task);
         std::fs::create_dir_all(&out)?;
-        let mut inputs = Vec::new();
-        for cell in p.cells().iter().filter(|c| c.task == task) {
-            let path = PathBuf::from("runs")
-                .join(cell.run_name(p.name))
-                .join("eval/all/suite.json");
-            if let Ok(suite) = read_json(&path) {
-                inputs.push(Input {
-                    model: cell.model.to_string(),
-                    seed: cell.seed,
-                    suite,
-                });
-            }
-        }
+        let mut inputs: Vec<Input> = evaluations(p, task, "all/suite.json")
+            .into_iter()
+            .map(|(cell, suite)| Input {
+                model: cell.model.to_string(),
+                seed: cell.seed,
+                suite,
+            })
+            .collect();
         // The report compares its first model with each other one: DynaMITE against the baselines.
         inputs.sort_by_key(|i| i.model != "dynamite");
         let id = id_summary(p, task);

@@ -54,12 +54,14 @@ pub(crate) fn with_wide_simd<R>(f: impl FnOnce() -> R) -> R {
         fn avx2<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+        let has_avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+        if has_avx2 && std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl")
+        {
             // SAFETY: the CPU has the features `avx512` is compiled for.
             #[allow(unsafe_code)]
             return unsafe { avx512(f) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if has_avx2 {
             // SAFETY: the CPU has the features `avx2` is compiled for.
             #[allow(unsafe_code)]
             return unsafe { avx2(f) };

@@ -298,7 +298,17 @@ impl Figure for PushCurves<'_> {
             ("mean_recovery_s", "recovery time of the recovered (s)"),
         ];
         for (panel, (key, label)) in panels.iter().zip(outcomes) {
-            let all: Vec<(f64, f64, f64, f64)> = models.iter().flat_map(|(_, rows)| push_points(rows, key)).collect();
+            // A rate's t-interval can leave [0, 1]; its bars are drawn inside.
+            let points = |rows: &serde_json::Value| -> Vec<(f64, f64, f64, f64)> {
+                let p = push_points(rows, key);
+                if key != "recovery_rate" {
+                    return p;
+                }
+                p.into_iter()
+                    .map(|(x, m, lo, hi)| (x, m, lo.max(0.0), hi.min(1.0)))
+                    .collect()
+            };
+            let all: Vec<(f64, f64, f64, f64)> = models.iter().flat_map(|(_, rows)| points(rows)).collect();
             let xs = padded(all.iter().map(|p| p.0));
             let ys = padded(all.iter().flat_map(|p| [p.2, p.3]));
             let mut chart = ChartBuilder::on(panel)
@@ -314,7 +324,7 @@ impl Figure for PushCurves<'_> {
                 .draw()?;
             for (model, rows) in &models {
                 let c = color(model);
-                let p = push_points(rows, key);
+                let p = points(rows);
                 chart
                     .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
                     .label(model.as_str())
