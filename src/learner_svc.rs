@@ -91,6 +91,9 @@ struct Learner {
     connected: bool,
     /// Clients watch their link to the router (peers may have none).
     watch_router: bool,
+    /// When the actors' heartbeats and the router link were last checked. Kept across
+    /// iterations: iterations shorter than the check period must not postpone the checks.
+    last_liveness_check: Instant,
     /// This iteration's chunk decoding: (seconds, bytes, messages).
     ingest: (f64, u64, u64),
 }
@@ -164,6 +167,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         metrics: std::io::BufWriter::new(metrics_file),
         connected: true,
         watch_router: args.bus.mode == bus::Mode::Client,
+        last_liveness_check: Instant::now(),
         ingest: (0.0, 0, 0),
     };
     learner.run_loop()
@@ -388,15 +392,14 @@ impl Learner {
             .into_iter()
             .filter(|c| self.trainer.iteration() - c.policy_version <= self.cfg.dist.max_policy_lag)
             .collect();
-        let mut last_check = Instant::now();
         loop {
             while let Some(m) = heartbeats.try_recv() {
                 self.on_heartbeat(&m);
             }
-            if last_check.elapsed() > Duration::from_millis(500) {
+            if self.last_liveness_check.elapsed() > Duration::from_millis(500) {
                 self.mark_lost_actors();
                 self.check_connection();
-                last_check = Instant::now();
+                self.last_liveness_check = Instant::now();
             }
             if let Some(m) = chunks.recv_timeout(Duration::from_millis(20)) {
                 let t_decode = Instant::now();
