@@ -17,7 +17,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use gemm::Parallelism;
 
-use crate::ops::{sigmoid, tanh, with_wide_simd};
+use crate::ops::{contiguous, sigmoid, tanh, with_wide_simd};
 
 /// LSTM weights.
 #[derive(Debug, Clone)]
@@ -335,16 +335,6 @@ fn cell_backward(
     }
 }
 
-fn slice<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else {
-        candle_core::bail!("lstm-sequence: only f32 is supported");
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("lstm-sequence: the inputs must be contiguous");
-    };
-    Ok(&data[start..end])
-}
-
 /// Runs `f` on the f32 elements of contiguous CPU tensors, borrowed in place (no copies).
 fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Result<R> {
     let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
@@ -353,7 +343,7 @@ fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Result
         let candle_core::Storage::Cpu(cpu) = &**storage else {
             candle_core::bail!("lstm-sequence: only the CPU is supported");
         };
-        slices.push(slice(cpu, layout)?);
+        slices.push(contiguous(cpu, layout, "lstm-sequence")?);
     }
     Ok(f(&slices))
 }
@@ -385,7 +375,11 @@ impl CustomOp3 for LstmSequence {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let d = self.dims(l1.dims(), l2.dims(), l3.dims())?;
-        let (p, w, s0) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+        let (p, w, s0) = (
+            contiguous(s1, l1, self.name())?,
+            contiguous(s2, l2, self.name())?,
+            contiguous(s3, l3, self.name())?,
+        );
         let (out, act) = with_wide_simd(
             #[inline(always)]
             || forward(p, w, s0, &self.keep, d),
