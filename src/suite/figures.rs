@@ -7,6 +7,7 @@
 use std::path::Path;
 
 use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// Registers the embedded font with the plotting backend (once).
@@ -77,6 +78,49 @@ fn padded(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     }
     let pad = ((hi - lo) * 0.05).max(0.5 * f64::EPSILON.max((hi.abs() + 1.0) * 1e-3));
     lo - pad..hi + pad
+}
+
+/// A chart with f64 axes.
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// One model's mean curve `(x, mean, lo, hi)` with its interval bars, in the model's colour and
+/// with a legend entry; `markers` also marks each mean.
+fn draw_mean_with_ci<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    model: &str,
+    pts: &[(f64, f64, f64, f64)],
+    markers: bool,
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let c = color(model);
+    chart
+        .draw_series(LineSeries::new(pts.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
+        .label(model)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+    chart.draw_series(
+        pts.iter()
+            .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(2))),
+    )?;
+    if markers {
+        chart.draw_series(pts.iter().map(|q| Circle::new((q.0, q.1), 3, c.filled())))?;
+    }
+    Ok(())
+}
+
+/// The legend of a panel of model curves.
+fn draw_legend<'a, DB: DrawingBackend + 'a>(chart: &mut Chart<'a, DB>) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .label_font(("sans-serif", 12))
+        .draw()?;
+    Ok(())
 }
 
 struct LearningCurves<'a>(&'a crate::study::Curves);
@@ -241,23 +285,9 @@ impl Figure for SweepCurves<'_> {
                 .label_style(("sans-serif", 13))
                 .draw()?;
             for m in &models {
-                let c = color(m);
-                let p = pts(m);
-                chart
-                    .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
-                    .label(m.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
-                chart.draw_series(
-                    p.iter()
-                        .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(2))),
-                )?;
+                draw_mean_with_ci(&mut chart, m, &pts(m), false)?;
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.8))
-                .label_font(("sans-serif", 12))
-                .draw()?;
+            draw_legend(&mut chart)?;
         }
         Ok(())
     }
@@ -323,24 +353,9 @@ impl Figure for PushCurves<'_> {
                 .label_style(("sans-serif", 13))
                 .draw()?;
             for (model, rows) in &models {
-                let c = color(model);
-                let p = points(rows);
-                chart
-                    .draw_series(LineSeries::new(p.iter().map(|q| (q.0, q.1)), c.stroke_width(2)))?
-                    .label(model.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
-                chart.draw_series(
-                    p.iter()
-                        .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(2))),
-                )?;
-                chart.draw_series(p.iter().map(|q| Circle::new((q.0, q.1), 3, c.filled())))?;
+                draw_mean_with_ci(&mut chart, model, &points(rows), true)?;
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.8))
-                .label_font(("sans-serif", 12))
-                .draw()?;
+            draw_legend(&mut chart)?;
         }
         Ok(())
     }
