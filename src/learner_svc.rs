@@ -88,7 +88,8 @@ struct Learner {
     counters: Counters,
     carried: Vec<TrajectoryChunk>,
     metrics: std::io::BufWriter<std::fs::File>,
-    connected: bool,
+    /// The router link as of the last check.
+    router_link: RouterLink,
     /// Clients watch their link to the router (peers may have none).
     watch_router: bool,
     /// When the actors' heartbeats and the router link were last checked. Kept across
@@ -150,6 +151,8 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(1);
+    // The routers reached at start-up: a router lost before the first link check is a loss.
+    let router_link = RouterLink::starting_with(bus.router_ids());
     let mut learner = Learner {
         expect: expect(&args.bus.run, &cfg)?,
         shape: chunk_shape(&cfg),
@@ -165,7 +168,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         counters: Counters::default(),
         carried: Vec::new(),
         metrics: std::io::BufWriter::new(metrics_file),
-        connected: true,
+        router_link,
         watch_router: args.bus.mode == bus::Mode::Client,
         last_liveness_check: Instant::now(),
         ingest: (0.0, 0, 0),
@@ -323,17 +326,19 @@ impl Learner {
         }
     }
 
+    /// Counts router links lost and regained (see [`RouterLink`]).
     fn check_connection(&mut self) {
-        if self.watch_router {
-            let now = self.bus.routers() > 0;
-            if self.connected && !now {
-                self.counters.add("bus_disconnects", 1);
-                tracing::warn!("lost the router");
-            } else if !self.connected && now {
-                self.counters.add("bus_reconnects", 1);
-                tracing::info!("router reconnected");
-            }
-            self.connected = now;
+        if !self.watch_router {
+            return;
+        }
+        let change = self.router_link.update(self.bus.router_ids());
+        if change.lost {
+            self.counters.add("bus_disconnects", 1);
+            tracing::warn!("lost the router");
+        }
+        if change.regained {
+            self.counters.add("bus_reconnects", 1);
+            tracing::info!("router reconnected");
         }
     }
 
@@ -605,5 +610,91 @@ pub fn flatten(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, f
             }
         }
         _ => {}
+    }
+}
+
+/// The routers a client was linked to at its last check, by identity. Comparing identities
+/// rather than only "is one up" matters: a router restarted within one check period (loopback
+/// reconnects take milliseconds) is a lost link and a new one, though a router is up at both
+/// checks.
+#[derive(Debug, Default)]
+struct RouterLink {
+    routers: Vec<String>,
+    /// A link was lost and no new one has come up since.
+    awaiting_reconnect: bool,
+}
+
+/// What one check saw.
+#[derive(Debug, PartialEq, Eq)]
+struct LinkChange {
+    lost: bool,
+    regained: bool,
+}
+
+impl RouterLink {
+    /// The link as first seen.
+    fn starting_with(routers: Vec<String>) -> Self {
+        Self {
+            routers,
+            awaiting_reconnect: false,
+        }
+    }
+
+    /// Records the routers seen now (see [`bus::Bus::router_ids`]).
+    fn update(&mut self, now: Vec<String>) -> LinkChange {
+        let lost = self.routers.iter().any(|r| !now.contains(r));
+        let gained = now.iter().any(|r| !self.routers.contains(r));
+        self.awaiting_reconnect |= lost;
+        let regained = gained && self.awaiting_reconnect;
+        if regained {
+            self.awaiting_reconnect = false;
+        }
+        self.routers = now;
+        LinkChange { lost, regained }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn change(lost: bool, regained: bool) -> LinkChange {
+        LinkChange { lost, regained }
+    }
+
+    #[test]
+    fn the_first_link_is_not_a_reconnect() {
+        let mut link = RouterLink::default();
+        assert_eq!(link.update(ids(&[])), change(false, false));
+        assert_eq!(link.update(ids(&["a"])), change(false, false));
+        assert_eq!(link.update(ids(&["a"])), change(false, false));
+    }
+
+    #[test]
+    fn a_router_gone_then_back_is_one_loss_and_one_reconnect() {
+        let mut link = RouterLink::default();
+        link.update(ids(&["a"]));
+        assert_eq!(link.update(ids(&[])), change(true, false));
+        assert_eq!(link.update(ids(&[])), change(false, false));
+        assert_eq!(link.update(ids(&["b"])), change(false, true));
+        assert_eq!(link.update(ids(&["b"])), change(false, false));
+    }
+
+    #[test]
+    fn a_router_lost_before_the_first_check_is_counted() {
+        let mut link = RouterLink::starting_with(ids(&["a"]));
+        assert_eq!(link.update(ids(&[])), change(true, false));
+        assert_eq!(link.update(ids(&["b"])), change(false, true));
+    }
+
+    #[test]
+    fn a_restart_between_two_checks_is_still_counted() {
+        let mut link = RouterLink::default();
+        link.update(ids(&["a"]));
+        assert_eq!(link.update(ids(&["b"])), change(true, true));
     }
 }

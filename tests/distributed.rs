@@ -312,8 +312,11 @@ fn a_restarted_router_is_rejoined_by_every_service_and_the_gap_is_counted() {
     let _router = Proc::start(&c.dir, "router2", &c.args("router", &[]));
     let bus = c.client();
     let mut metrics = LearnerMetrics::new(&bus, &c.keys());
-    let (it, m) = metrics.wait("the disconnect counted", |_, m| counter(m, "bus_disconnects") >= 1.0);
-    assert!(counter(&m, "bus_reconnects") >= 1.0, "{m:?}");
+    // A metrics line can be published between the check that saw the router gone and the one
+    // that saw it back, so wait for both counts rather than expecting them on one line.
+    let (it, _) = metrics.wait("the disconnect and the reconnect counted", |_, m| {
+        counter(m, "bus_disconnects") >= 1.0 && counter(m, "bus_reconnects") >= 1.0
+    });
     metrics.wait("full iterations after the restart", |i, m| {
         i >= it + 3 && batch(m) == 64.0
     });

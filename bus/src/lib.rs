@@ -241,6 +241,20 @@ impl Bus {
         self.session.info().routers_zid().wait().count()
     }
 
+    /// The identities of the routers this session is connected to, sorted. A restarted router
+    /// has a new identity, so a restart is visible even if the link came back between two polls.
+    pub fn router_ids(&self) -> Vec<String> {
+        let mut ids: Vec<String> = self
+            .session
+            .info()
+            .routers_zid()
+            .wait()
+            .map(|z| z.to_string())
+            .collect();
+        ids.sort();
+        ids
+    }
+
     /// Peers this session is connected to.
     pub fn peers(&self) -> usize {
         self.session.info().peers_zid().wait().count()
@@ -304,6 +318,7 @@ mod tests {
         let reply = b.get("t/latest", Duration::from_secs(5)).expect("get");
         assert_eq!(reply, Some(vec![1, 2, 3]));
         assert_eq!(b.routers(), 1);
+        assert_eq!(b.router_ids().len(), 1);
         drop(router);
     }
 }
