@@ -155,14 +155,15 @@ impl Preset {
     }
 }
 
-/// Single-process training speed on a 2-core machine, env steps/s (BENCHMARKS.md): the cost
-/// estimate's basis.
+/// Single-process training speed on a 2-core machine, env steps/s (BENCHMARKS.md, 512 envs):
+/// the cost estimate's basis. MLP and DynaMITE are measured on `flat` runs; the LSTM figure
+/// predates its fused recurrence and overstates its cost; the other attention models are
+/// costed as DynaMITE.
 fn steps_per_second(model: &str) -> f64 {
     match model {
-        "mlp" => 2_800.0,
+        "mlp" => 4_500.0,
         "lstm" => 1_900.0,
-        "depth_1" => 900.0,
-        _ => 500.0,
+        _ => 950.0,
     }
 }
 
