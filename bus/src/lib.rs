@@ -236,11 +236,6 @@ impl Bus {
         Ok(None)
     }
 
-    /// Routers this session is connected to.
-    pub fn routers(&self) -> usize {
-        self.session.info().routers_zid().wait().count()
-    }
-
     /// The identities of the routers this session is connected to, sorted. A restarted router
     /// has a new identity, so a restart is visible even if the link came back between two polls.
     pub fn router_ids(&self) -> Vec<String> {
@@ -317,7 +312,6 @@ mod tests {
         assert_eq!(got.bytes.len(), 3 << 20);
         let reply = b.get("t/latest", Duration::from_secs(5)).expect("get");
         assert_eq!(reply, Some(vec![1, 2, 3]));
-        assert_eq!(b.routers(), 1);
         assert_eq!(b.router_ids().len(), 1);
         drop(router);
     }
