@@ -155,30 +155,65 @@ impl Preset {
     }
 }
 
-/// Single-process training speed on a 2-core machine, env steps/s (BENCHMARKS.md, 512 envs):
-/// the cost estimate's basis. MLP and DynaMITE are measured on `flat` runs; the LSTM figure
-/// predates its fused recurrence and overstates its cost; the other attention models are
-/// costed as DynaMITE.
-fn steps_per_second(model: &str) -> f64 {
+/// Training cost on a 2-core machine, seconds per 1,000 env steps, split into the part actor
+/// machines share (simulation and inference) and the part the learner does alone (the PPO
+/// update). Measured (BENCHMARKS.md): MLP 1.85 s + 0.86 s per 12,288 steps (`flat`, 512 envs,
+/// quiet machine); LSTM 0.96 s + 0.27 s per 6,144 steps (the pilot's `randomized` runs, 256
+/// envs); DynaMITE 3.00 s + 8.57 s per 12,288 steps (`flat`, 512 envs, iterations 506-600 of
+/// `flat-dynamite-cap` on an idle machine). The other attention models are costed as DynaMITE.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StepCost {
+    collect_s: f64,
+    update_s: f64,
+}
+
+fn step_cost(model: &str) -> StepCost {
     match model {
-        "mlp" => 4_500.0,
-        "lstm" => 1_900.0,
-        _ => 950.0,
+        "mlp" => StepCost {
+            collect_s: 0.151,
+            update_s: 0.070,
+        },
+        "lstm" => StepCost {
+            collect_s: 0.156,
+            update_s: 0.044,
+        },
+        _ => StepCost {
+            collect_s: 0.244,
+            update_s: 0.697,
+        },
     }
 }
 
-/// Estimated hours of a 2-core machine for training the whole grid.
-pub fn estimated_hours(p: &Preset) -> f64 {
+/// Estimated hours for training the whole grid, one run after another, with `actor_machines`
+/// 2-core actor machines feeding one 2-core learner under synchronous PPO: the collection
+/// spreads over the actors, the update does not.
+pub fn estimated_hours(p: &Preset, actor_machines: f64) -> f64 {
+    let thousands = p.env_steps_per_run() as f64 / 1e3;
     p.cells()
         .iter()
-        .map(|c| p.env_steps_per_run() as f64 / steps_per_second(c.model))
+        .map(|c| {
+            let cost = step_cost(c.model);
+            thousands * (cost.collect_s / actor_machines + cost.update_s)
+        })
         .sum::<f64>()
         / 3600.0
 }
 
+/// The cost estimate's one-line summary.
+fn cost_line(p: &Preset) -> String {
+    let one = estimated_hours(p, 1.0);
+    let many = estimated_hours(p, 32.0);
+    format!(
+        "estimated training cost: {one:.1} h on one 2-core machine; {many:.1} h with 32 actor machines \
+         feeding one learner ({:.0} % of that is the learner's PPO update, which more actors do not \
+         shorten); evaluation adds {} episodes per run",
+        100.0 * estimated_hours(p, f64::INFINITY) / many,
+        (31 + 7) * p.episodes_per_level + p.id_episodes
+    )
+}
+
 fn print_plan(p: &Preset) {
     let cells = p.cells();
-    let hours = estimated_hours(p);
     println!(
         "study `{}`: {} runs ({} tasks), {} envs x 24 steps x {} iterations = {:.1} M env steps each",
         p.name,
@@ -191,12 +226,7 @@ fn print_plan(p: &Preset) {
     for (model, seeds) in &p.groups {
         println!("  {model:>14}: seeds {seeds:?}");
     }
-    println!(
-        "estimated training cost: {hours:.1} h on one 2-core machine (about {:.1} h on 32 actor machines \
-         with the distributed learner); evaluation adds {} episodes per run",
-        hours / 32.0,
-        (31 + 7) * p.episodes_per_level + p.id_episodes
-    );
+    println!("{}", cost_line(p));
 }
 
 /// The newest checkpoint's iteration of run directory `dir`, if any.
@@ -737,7 +767,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
         println!("wrote {}", write_report(&p)?.display());
         return Ok(());
     }
-    if estimated_hours(&p) > 24.0 && !args.yes {
+    if estimated_hours(&p, 1.0) > 24.0 && !args.yes {
         anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
     }
     let t0 = Instant::now();
@@ -771,14 +801,28 @@ mod tests {
             [("mlp", 1), ("lstm", 1), ("dynamite", 1)]
         );
         assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
-        assert!(estimated_hours(&p) < 2.5, "{}", estimated_hours(&p));
+        assert!(estimated_hours(&p, 1.0) < 2.5, "{}", estimated_hours(&p, 1.0));
     }
 
     #[test]
     fn the_paper_grid_has_the_studys_seeds_and_every_ablation() {
         let p = preset("paper").expect("paper");
         assert_eq!(p.cells().len(), 4 * 10 + 8 * 5);
-        assert!(estimated_hours(&p) > 24.0, "the paper preset asks for --yes");
+        assert!(estimated_hours(&p, 1.0) > 24.0, "the paper preset asks for --yes");
         assert!(preset("huge").is_err());
+    }
+
+    #[test]
+    fn more_actor_machines_shorten_the_collection_but_not_the_update() {
+        let p = preset("paper").expect("paper");
+        let (one, many, update_only) = (
+            estimated_hours(&p, 1.0),
+            estimated_hours(&p, 32.0),
+            estimated_hours(&p, f64::INFINITY),
+        );
+        assert!(one > many && many > update_only && update_only > 0.0);
+        // Each DynaMITE-like run spends ~74 % of its single-machine time in the update, so no
+        // number of actors takes the grid below ~3/4 of its one-machine cost.
+        assert!(update_only / one > 0.6, "{update_only} of {one}");
     }
 }
