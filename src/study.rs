@@ -523,8 +523,10 @@ fn push_summary(p: &Preset, task: &str) -> serde_json::Value {
                         })
                         .collect()
                 };
+                let total = |key: &str| at(key).iter().sum::<f64>() as u64;
                 json!({
-                    "magnitude": m, "recovery_rate": mean_ci(&at("recovery_rate")), "fall_rate": mean_ci(&at("fall_rate")),
+                    "magnitude": m, "pushed": total("pushed"), "episodes": total("episodes"),
+                    "recovery_rate": mean_ci(&at("recovery_rate")), "fall_rate": mean_ci(&at("fall_rate")),
                     "mean_recovery_s": mean_ci(&at("mean_recovery_s")), "mean_peak_error": mean_ci(&at("mean_peak_error")),
                 })
             })
@@ -538,15 +540,19 @@ fn push_summary(p: &Preset, task: &str) -> serde_json::Value {
 fn push_markdown(push: &serde_json::Value) -> String {
     let mut s = String::from(
         "## Push recovery (means over seeds [95 % t-interval]; a fall is a failure, never a recovery)\n\n\
-         | model | push (m/s) | recovery rate | fall rate | recovery time of the recovered (s) | peak error (m/s) |\n\
-         | --- | ---: | ---: | ---: | ---: | ---: |\n",
+         Rates are over the episodes still standing at the push (`pushed`, summed over seeds); an \
+         episode that fell before it is not pushed, and with none pushed there is no rate (`-`).\n\n\
+         | model | push (m/s) | pushed / episodes | recovery rate | fall rate | recovery time of the recovered (s) | peak error (m/s) |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for (model, rows) in push.as_object().into_iter().flatten() {
         for r in rows.as_array().into_iter().flatten() {
             let _ = writeln!(
                 s,
-                "| {model} | {} | {} | {} | {} | {} |",
+                "| {model} | {} | {} / {} | {} | {} | {} | {} |",
                 fmt_num(&r["magnitude"]),
+                r["pushed"],
+                r["episodes"],
                 fmt_ci(&r["recovery_rate"]),
                 fmt_ci(&r["fall_rate"]),
                 fmt_ci(&r["mean_recovery_s"]),
@@ -594,7 +600,13 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
 }
 
 fn fmt_num(x: &serde_json::Value) -> String {
-    x.as_f64().map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into())
+    // A value that rounds to zero prints as 0.000, never -0.000 (a zero-width interval's bound).
+    x.as_f64()
+        .map(|x| match format!("{x:.3}") {
+            z if z == "-0.000" => "0.000".into(),
+            text => text,
+        })
+        .unwrap_or_else(|| "-".into())
 }
 
 /// `mean [t-interval]` of a `mean_ci` value.

@@ -2,7 +2,7 @@
 //! with its penalty chosen by inner cross-validation, evaluated by K-fold cross-validation
 //! **grouped by episode** (samples of one episode are strongly correlated, so an episode never
 //! contributes to both the training and the test side of a fold), scored as pooled
-//! out-of-fold R².
+//! out-of-fold R², with predictions clipped to the training side's factor range.
 
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
@@ -20,7 +20,7 @@ pub fn grouped_folds(groups: &[u64], k: usize, seed: u64) -> Vec<usize> {
     groups.iter().map(|g| fold_of[g]).collect()
 }
 
-/// A fitted ridge model: standardized features internally, intercept unpenalized.
+/// A fitted ridge model: standardized features internally, intercept light_penalty.
 #[derive(Debug, Clone)]
 pub struct Ridge {
     mean: Vec<f64>,
@@ -94,12 +94,32 @@ fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
         .collect()
 }
 
+/// The model's predictions for the rows `idx` of `x`, clipped to the range of `y_train`. The
+/// factors are bounded (the sim's factor contract), so a prediction beyond every training value
+/// is an extrapolation the probe has no evidence for. Without the clip, one held-out episode
+/// whose latent lay up to 8 sd outside the training episodes decided a pooled R² on its own
+/// (-1.4, where the probe without that episode's predictions gave 0.24).
+fn predict_within_range(model: &Ridge, x: &[f64], d: usize, idx: &[usize], y_train: &[f64]) -> Vec<f64> {
+    let lo = y_train.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = y_train.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    model
+        .predict(&rows(x, d, idx))
+        .into_iter()
+        .map(|p| p.clamp(lo, hi))
+        .collect()
+}
+
 /// The penalties tried by the inner cross-validation.
-pub const ALPHAS: [f64; 7] = [1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0];
+/// On standardized features the Gram matrix's diagonal is the sample count, so the largest
+/// penalties (up to 1e6, far above the ~1e4 samples a representation suite collects) shrink the
+/// probe to the training mean: when the code holds nothing about a factor, the inner CV can pick
+/// "predict the mean" and the out-of-fold R² stays near 0 instead of far below it.
+pub const ALPHAS: [f64; 10] = [1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6];
 
 /// Pooled out-of-fold R² of a ridge probe from `x` (`n × d`) to `y`, with `k` outer folds
 /// grouped by `groups` (episode ids) and the penalty chosen per outer fold by a grouped inner
-/// cross-validation on its training side. Returns (R², the chosen alphas).
+/// cross-validation on its training side; predictions are clipped to the training side's range
+/// of `y`. Returns (R², the chosen alphas).
 pub fn ridge_probe(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, seed: u64) -> (f64, Vec<f64>) {
     let n = y.len();
     let folds = grouped_folds(groups, k, seed);
@@ -119,43 +139,75 @@ pub fn ridge_probe(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, see
         let alpha = best_alpha(&xt, d, &yt, &gt, k.clamp(2, 3), seed ^ (f as u64 + 1));
         chosen.push(alpha);
         let model = Ridge::fit(&xt, d, &yt, alpha);
-        for (&i, p) in test.iter().zip(model.predict(&rows(x, d, &test))) {
+        for (&i, p) in test.iter().zip(predict_within_range(&model, x, d, &test, &yt)) {
             pred[i] = p;
         }
     }
     (r2(y, &pred), chosen)
 }
 
-/// The penalty with the best pooled grouped-CV R² on (x, y).
+/// The penalty chosen by grouped inner cross-validation on (x, y), by the one-standard-error
+/// rule (Hastie, Tibshirani & Friedman, *The Elements of Statistical Learning*, §7.10): the
+/// largest penalty whose mean fold MSE is within one standard error of the best one. Picking
+/// the bare minimum is unstable when the scores are near-tied, as they are when the code holds
+/// little about the factor; on a collinear code (a collapsed latent) a near-zero penalty then
+/// fits the near-null directions and extrapolates wildly on the held-out episodes.
 fn best_alpha(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, seed: u64) -> f64 {
     let n = y.len();
     let folds = grouped_folds(groups, k, seed);
-    let mut best = (f64::NEG_INFINITY, ALPHAS[0]);
-    for alpha in ALPHAS {
-        let mut pred = vec![0.0; n];
-        for f in 0..k {
-            let train: Vec<usize> = (0..n).filter(|&i| folds[i] != f).collect();
-            let test: Vec<usize> = (0..n).filter(|&i| folds[i] == f).collect();
-            if test.is_empty() || train.is_empty() {
-                continue;
-            }
-            let yt: Vec<f64> = train.iter().map(|&i| y[i]).collect();
-            let m = Ridge::fit(&rows(x, d, &train), d, &yt, alpha);
-            for (&i, p) in test.iter().zip(m.predict(&rows(x, d, &test))) {
-                pred[i] = p;
-            }
-        }
-        let score = r2(y, &pred);
-        if score > best.0 {
-            best = (score, alpha);
-        }
-    }
-    best.1
+    let fold_mse: Vec<Vec<f64>> = ALPHAS
+        .iter()
+        .map(|&alpha| {
+            (0..k)
+                .filter_map(|f| {
+                    let train: Vec<usize> = (0..n).filter(|&i| folds[i] != f).collect();
+                    let test: Vec<usize> = (0..n).filter(|&i| folds[i] == f).collect();
+                    if test.is_empty() || train.is_empty() {
+                        return None;
+                    }
+                    let yt: Vec<f64> = train.iter().map(|&i| y[i]).collect();
+                    let m = Ridge::fit(&rows(x, d, &train), d, &yt, alpha);
+                    let sse: f64 = test
+                        .iter()
+                        .zip(predict_within_range(&m, x, d, &test, &yt))
+                        .map(|(&i, p)| (y[i] - p).powi(2))
+                        .sum();
+                    Some(sse / test.len() as f64)
+                })
+                .collect()
+        })
+        .collect();
+    one_standard_error_choice(&ALPHAS, &fold_mse)
+}
+
+/// The largest of `alphas` (ascending) whose mean of `fold_mse` is within one standard error
+/// (of the best alpha's fold MSEs) of the best mean.
+pub fn one_standard_error_choice(alphas: &[f64], fold_mse: &[Vec<f64>]) -> f64 {
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let Some(best) = (0..alphas.len())
+        .filter(|&i| !fold_mse[i].is_empty())
+        .min_by(|&a, &b| mean(&fold_mse[a]).total_cmp(&mean(&fold_mse[b])))
+    else {
+        return alphas[0];
+    };
+    let folds = &fold_mse[best];
+    let m = mean(folds);
+    let se = if folds.len() > 1 {
+        (folds.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (folds.len() - 1) as f64).sqrt()
+            / (folds.len() as f64).sqrt()
+    } else {
+        0.0
+    };
+    (0..alphas.len())
+        .rev()
+        .find(|&i| !fold_mse[i].is_empty() && mean(&fold_mse[i]) <= m + se)
+        .map_or(alphas[best], |i| alphas[i])
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::Rng;
     use rand_distr::{Distribution, StandardNormal};
 
     #[test]
@@ -197,5 +249,93 @@ mod tests {
         let z: Vec<f64> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
         let (score, _) = ridge_probe(&z, d, &y, &groups, 5, 1);
         assert!(score.abs() < 0.03, "R² {score}");
+    }
+
+    #[test]
+    fn the_largest_penalty_within_one_standard_error_of_the_best_is_chosen() {
+        let alphas = [0.1, 1.0, 10.0, 100.0];
+        // Best mean 1.0 at alpha 1 (folds 0.8, 1.0, 1.2: sd 0.2, SE 0.2/sqrt 3 = 0.1155).
+        let fold_mse = vec![
+            vec![1.0, 1.1, 1.2],   // mean 1.10: within 1 SE
+            vec![0.8, 1.0, 1.2],   // mean 1.00: the best
+            vec![1.05, 1.1, 1.15], // mean 1.10: within, and larger
+            vec![1.1, 1.2, 1.3],   // mean 1.20: beyond 1.1155
+        ];
+        assert_eq!(one_standard_error_choice(&alphas, &fold_mse), 10.0);
+        // Zero spread: only the best itself qualifies.
+        let exact = vec![vec![2.0, 2.0], vec![1.0, 1.0], vec![1.5, 1.5], vec![3.0, 3.0]];
+        assert_eq!(one_standard_error_choice(&alphas, &exact), 1.0);
+    }
+
+    #[test]
+    fn one_episode_off_the_training_support_does_not_decide_the_score() {
+        // Dimension 0 carries the factor, dimension 1 is noise. In one episode the code leaves
+        // the training support (8 sd out, as a latent does in a fall unlike the others) while
+        // its factor stays ordinary: a linear fit extrapolates far beyond every factor value.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let (episodes, per) = (60, 20);
+        let (mut x, mut y, mut groups) = (Vec::new(), Vec::new(), Vec::new());
+        for e in 0..episodes {
+            let factor: f64 = rng.random_range(-1.0..1.0);
+            let off = if e == 17 { 8.0 } else { 0.0 };
+            for _ in 0..per {
+                let (a, b): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+                x.extend([factor + 0.5 * a + off, b]);
+                y.push(factor);
+                groups.push(e as u64);
+            }
+        }
+        // Population R² of the signal: Var(f) / (Var(f) + 0.25) = (1/3) / (1/3 + 1/4) = 0.571.
+        // The episode still bends the fits that train on it (0.32 here); without the clip its
+        // own held-out predictions take the score to -0.64.
+        let (score, alphas) = ridge_probe(&x, 2, &y, &groups, 5, 2);
+        assert!(score > 0.25 && score < 0.65, "R² {score}, alphas {alphas:?}");
+    }
+
+    #[test]
+    fn a_code_of_episode_noise_is_shrunk_to_the_mean_not_overfitted() {
+        // 100 episodes x 20 samples: the 24-d code is an episode-level random vector (plus a
+        // little per-sample noise), the factor an independent per-episode value. With only ~80
+        // training episodes, a lightly penalized fit matches the training episodes' factors
+        // through the code and scores far below 0 out of fold (-0.22 at 1e3, the largest
+        // penalty of an earlier grid); the inner CV must pick a penalty that shrinks it to the
+        // mean (-0.02).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (episodes, per, d) = (100, 20, 24);
+        let codes: Vec<f64> = (0..episodes * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let factors: Vec<f64> = (0..episodes).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let mut x = Vec::new();
+        let (mut y, mut groups) = (Vec::new(), Vec::new());
+        for e in 0..episodes {
+            for _ in 0..per {
+                for j in 0..d {
+                    let noise: f64 = StandardNormal.sample(&mut rng);
+                    x.push(codes[e * d + j] + 0.1 * noise);
+                }
+                y.push(factors[e]);
+                groups.push(e as u64);
+            }
+        }
+        let (score, alphas) = ridge_probe(&x, d, &y, &groups, 5, 3);
+        let light_penalty = {
+            let folds = grouped_folds(&groups, 5, 3);
+            let mut pred = vec![0.0; y.len()];
+            for f in 0..5 {
+                let train: Vec<usize> = (0..y.len()).filter(|&i| folds[i] != f).collect();
+                let test: Vec<usize> = (0..y.len()).filter(|&i| folds[i] == f).collect();
+                let yt: Vec<f64> = train.iter().map(|&i| y[i]).collect();
+                let m = Ridge::fit(&rows(&x, d, &train), d, &yt, 1e3);
+                for (&i, p) in test.iter().zip(m.predict(&rows(&x, d, &test))) {
+                    pred[i] = p;
+                }
+            }
+            r2(&y, &pred)
+        };
+        assert!(
+            light_penalty < -0.15,
+            "the old grid's largest penalty: R² {light_penalty}"
+        );
+        assert!(score > -0.1 && score < 0.05, "R² {score}, alphas {alphas:?}");
+        assert!(alphas.iter().all(|a| *a >= 1e4), "alphas {alphas:?}");
     }
 }

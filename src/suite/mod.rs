@@ -260,7 +260,7 @@ pub fn run_suite(
 
 #[cfg(test)]
 mod tests {
-    use super::push::score_push;
+    use super::push::{magnitude_summary, score_push};
     use super::sweeps::derived;
     use super::*;
 
@@ -275,6 +275,26 @@ mod tests {
         assert!(!ok.fell);
         assert_eq!(ok.recovery_s, Some(2.0 * 0.02));
         assert_eq!(ok.peak_error, 2.0);
+    }
+
+    #[test]
+    fn rates_are_over_the_pushed_episodes_and_absent_when_none_was_pushed() {
+        // Every episode fell before the push: no rate at all, not a recovery or fall rate of 0.
+        let none = magnitude_summary(2.0, 6, 6, &[]);
+        assert_eq!(none["pushed"], 0);
+        assert_eq!(none["fell_before_push"], 6);
+        for key in ["fall_rate", "recovery_rate", "mean_recovery_s", "mean_peak_error"] {
+            assert!(none[key].is_null(), "{key}: {}", none[key]);
+        }
+        // Two of six stood until the push: one recovered in 0.04 s, one fell.
+        let recovered = score_push(&[0.5, 0.1, 0.1], &[0.1; 3], false, 0.3, 2, 0.02);
+        let fell = score_push(&[0.5, 0.9], &[0.1; 2], true, 0.3, 2, 0.02);
+        let two = magnitude_summary(2.0, 6, 4, &[recovered, fell]);
+        assert_eq!(two["pushed"], 2);
+        assert_eq!(two["fall_rate"], 0.5);
+        assert_eq!(two["recovery_rate"], 0.5);
+        assert!((two["mean_recovery_s"].as_f64().unwrap() - 0.02).abs() < 1e-6);
+        assert!((two["mean_peak_error"].as_f64().unwrap() - 0.7).abs() < 1e-6);
     }
 
     #[test]

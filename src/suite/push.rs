@@ -78,6 +78,33 @@ pub fn score_push(errors: &[f32], rewards: &[f32], fell: bool, threshold: f32, h
     }
 }
 
+/// One magnitude's row: the rates are over the pushed episodes only, and null when none was
+/// pushed (every episode fell before the push): a policy that never stood has no recovery rate,
+/// not a rate of 0.
+pub fn magnitude_summary(
+    magnitude: f32,
+    episodes: usize,
+    fell_before_push: usize,
+    outcomes: &[PushOutcome],
+) -> serde_json::Value {
+    let mean = |values: Vec<f64>| -> Option<f64> {
+        (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+    };
+    let share = |hits: usize| -> Option<f64> { (!outcomes.is_empty()).then(|| hits as f64 / outcomes.len() as f64) };
+    let recovered: Vec<f64> = outcomes.iter().filter_map(|o| o.recovery_s.map(f64::from)).collect();
+    json!({
+        "magnitude": magnitude,
+        "episodes": episodes,
+        "pushed": outcomes.len(),
+        "fell_before_push": fell_before_push,
+        "fall_rate": share(outcomes.iter().filter(|o| o.fell).count()),
+        "recovery_rate": share(recovered.len()),
+        "mean_recovery_s": mean(recovered),
+        "mean_peak_error": mean(outcomes.iter().map(|o| o.peak_error as f64).collect()),
+        "mean_post_push_return": mean(outcomes.iter().map(|o| o.post_push_return as f64).collect()),
+    })
+}
+
 /// Runs push recovery at each magnitude.
 pub fn run_push_recovery(
     driver: &mut CheckpointDriver,
@@ -136,19 +163,8 @@ pub fn run_push_recovery(
             .filter(|&i| !fell_before[i])
             .map(|i| score_push(&errors[i], &rewards[i], fell[i], protocol.threshold, hold, dt))
             .collect();
-        let n = outcomes.len().max(1) as f64;
-        let recovered: Vec<f64> = outcomes.iter().filter_map(|o| o.recovery_s.map(f64::from)).collect();
-        out.push(json!({
-            "magnitude": m,
-            "episodes": episodes,
-            "pushed": outcomes.len(),
-            "fell_before_push": fell_before.iter().filter(|f| **f).count(),
-            "fall_rate": outcomes.iter().filter(|o| o.fell).count() as f64 / n,
-            "recovery_rate": recovered.len() as f64 / n,
-            "mean_recovery_s": if recovered.is_empty() { None } else { Some(recovered.iter().sum::<f64>() / recovered.len() as f64) },
-            "mean_peak_error": outcomes.iter().map(|o| o.peak_error as f64).sum::<f64>() / n,
-            "mean_post_push_return": outcomes.iter().map(|o| o.post_push_return as f64).sum::<f64>() / n,
-        }));
+        let fell_before_push = fell_before.iter().filter(|f| **f).count();
+        out.push(magnitude_summary(m, episodes, fell_before_push, &outcomes));
     }
     Ok(json!({
         "protocol": {
