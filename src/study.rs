@@ -536,6 +536,15 @@ fn push_summary(p: &Preset, task: &str) -> serde_json::Value {
     serde_json::Value::Object(out)
 }
 
+/// Whether any model had an episode standing at its push (so a recovery rate exists).
+fn any_pushed(push: &serde_json::Value) -> bool {
+    push.as_object()
+        .into_iter()
+        .flatten()
+        .flat_map(|(_, rows)| rows.as_array().into_iter().flatten())
+        .any(|r| r["pushed"].as_u64().is_some_and(|n| n > 0))
+}
+
 /// The push-recovery table: one row per (model, magnitude).
 fn push_markdown(push: &serde_json::Value) -> String {
     let mut s = String::from(
@@ -745,8 +754,18 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         };
         let push = push_summary(p, task);
         let sweeps_md = if push.as_object().is_some_and(|o| !o.is_empty()) {
-            crate::suite::figures::push_curves(&push, &out.join("push_recovery"))?;
-            format!("{sweeps_md}\n{}", push_markdown(&push))
+            let stem = out.join("push_recovery");
+            let figure = if any_pushed(&push) {
+                crate::suite::figures::push_curves(&push, &stem)?;
+                String::new()
+            } else {
+                // An empty figure would read as "recovered 0 %": no file at all, and a line.
+                for ext in ["png", "svg"] {
+                    let _ = std::fs::remove_file(stem.with_extension(ext));
+                }
+                "\nNo episode of any model stood until its push, so there is no push-recovery figure.\n".into()
+            };
+            format!("{sweeps_md}\n{}{figure}", push_markdown(&push))
         } else {
             sweeps_md
         };
@@ -822,6 +841,16 @@ mod tests {
         assert_eq!(p.cells().len(), 4 * 10 + 8 * 5);
         assert!(estimated_hours(&p, 1.0) > 24.0, "the paper preset asks for --yes");
         assert!(preset("huge").is_err());
+    }
+
+    #[test]
+    fn a_push_figure_needs_an_episode_that_stood_until_its_push() {
+        let none = json!({ "mlp": [{ "magnitude": 1.0, "pushed": 0, "episodes": 18 }], "lstm": [{ "magnitude": 1.0, "pushed": 0, "episodes": 18 }] });
+        assert!(!any_pushed(&none));
+        let one = json!({ "mlp": [{ "magnitude": 1.0, "pushed": 0 }], "lstm": [{ "magnitude": 2.0, "pushed": 3 }] });
+        assert!(any_pushed(&one));
+        let table = push_markdown(&none);
+        assert!(table.contains("| mlp | 1.000 | 0 / 18 | - | - | - | - |"), "{table}");
     }
 
     #[test]
