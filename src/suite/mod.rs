@@ -293,8 +293,8 @@ mod tests {
         assert_eq!(two["pushed"], 2);
         assert_eq!(two["fall_rate"], 0.5);
         assert_eq!(two["recovery_rate"], 0.5);
-        assert!((two["mean_recovery_s"].as_f64().unwrap() - 0.02).abs() < 1e-6);
-        assert!((two["mean_peak_error"].as_f64().unwrap() - 0.7).abs() < 1e-6);
+        assert!((two["mean_recovery_s"].as_f64().expect("a recovery time") - 0.02).abs() < 1e-6);
+        assert!((two["mean_peak_error"].as_f64().expect("a peak error") - 0.7).abs() < 1e-6);
     }
 
     #[test]
