@@ -133,7 +133,10 @@ pub fn markdown(report: &serde_json::Value) -> String {
         }
     }
     if let Some(iv) = report.get("interventions") {
-        let _ = writeln!(s, "## Interventions (each factor subspace clamped to its mean)\n");
+        let _ = writeln!(
+            s,
+            "## Interventions (each factor subspace clamped to its mean, or to its mean at one end of its parameter's range)\n"
+        );
         if let Some(skip) = iv["skipped"].as_str() {
             let _ = writeln!(s, "{skip}\n");
         } else {
@@ -145,18 +148,30 @@ pub fn markdown(report: &serde_json::Value) -> String {
             );
             let _ = writeln!(
                 s,
-                "| factor subspace | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
+                "| factor subspace | clamped to | latent shift (RMS) | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
             );
-            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            let _ = writeln!(s, "| --- | --- | ---: | ---: | ---: | ---: |");
             for r in iv["factors"].as_array().into_iter().flatten() {
-                let _ = writeln!(
-                    s,
-                    "| {} | {} | {} | {} |",
-                    r["factor"].as_str().unwrap_or("?"),
-                    f(&r["delta_reward_per_step"], 4),
-                    f(&r["delta_falls_per_1000_steps"], 2),
-                    f(&r["action_change_rms"], 4)
-                );
+                let factor = r["factor"].as_str().unwrap_or("?");
+                let mut row = |to: String, v: &serde_json::Value| {
+                    let _ = writeln!(
+                        s,
+                        "| {factor} | {to} | {} | {} | {} | {} |",
+                        f(&v["latent_shift_rms"], 4),
+                        f(&v["delta_reward_per_step"], 4),
+                        f(&v["delta_falls_per_1000_steps"], 2),
+                        f(&v["action_change_rms"], 4)
+                    );
+                };
+                row("its mean".into(), r);
+                for lv in r["clamped_to_level_means"].as_array().into_iter().flatten() {
+                    let to = format!(
+                        "its mean at {} = {}",
+                        lv["parameter"].as_str().unwrap_or("?"),
+                        f(&lv["pinned_at"], 2)
+                    );
+                    row(to, lv);
+                }
             }
             let _ = writeln!(s);
         }
@@ -314,6 +329,34 @@ mod tests {
         assert_eq!(d["worst_case"], 1.0);
         assert_eq!(d["degradation"], 8.0);
         assert_eq!(d["retention"], 0.2);
+    }
+
+    #[test]
+    fn level_interventions_pin_each_subspaces_parameter_at_both_ends_of_its_range() {
+        let mut cfg = SimConfig::default();
+        cfg.task.randomization.friction = [0.3, 2.0];
+        cfg.task.randomization.delay_steps = [0, 3];
+        let levels = super::representation::factor_level_pins(&cfg);
+        let names: Vec<&str> = levels.iter().map(|(n, _)| *n).collect();
+        assert_eq!(
+            names,
+            [
+                "friction",
+                "added_mass",
+                "motor_strength",
+                "contact_stiffness_hz",
+                "delay_steps"
+            ]
+        );
+        let [(low, low_pins), (high, high_pins)] = levels[0].1;
+        assert_eq!((low, high), (0.3f32 as f64, 2.0));
+        assert_eq!(low_pins.friction, Some(0.3));
+        assert_eq!(high_pins.friction, Some(2.0));
+        // Only the subspace's own parameter is pinned.
+        assert_eq!(low_pins.motor_strength, None);
+        assert_eq!(low_pins.delay_steps, None);
+        assert_eq!(levels[4].1[1].1.delay_steps, Some(3));
+        assert_eq!(levels[4].1[1].1.friction, None);
     }
 
     #[test]

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use actor::CheckpointDriver;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
+use sim::dynamics::DynamicsPins;
 use sim::{SimConfig, VecEnv};
 
 /// Pearson correlation of latent dimension `j` of `z` (`n × dim`) with `y`.
@@ -167,16 +168,21 @@ pub fn run_representation(
     }))
 }
 
-/// Runs the policy `steps` control steps on `envs` envs with an optional latent clamp; returns
+/// Runs the policy `steps` control steps on `envs` envs under `pins` with an optional latent
+/// clamp; returns
 /// (mean reward per step, falls per 1000 env steps, RMS change of the mean action against the
 /// unclamped model on the same inputs, mean latent).
 fn intervention_run(
     driver: &mut CheckpointDriver,
     cfg: &SimConfig,
+    pins: DynamicsPins,
     clamp: Option<&policy::LatentClamp>,
     (envs, steps, seed, threads): (usize, usize, u64, usize),
 ) -> anyhow::Result<(f64, f64, f64, Vec<f64>)> {
     let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
+    venv.set_pins(pins);
+    // Pins take effect at a reset.
+    venv.reset_all();
     driver.reset(envs);
     let (mut reward, mut falls, mut sq, mut count) = (0.0f64, 0usize, 0.0f64, 0usize);
     let mut z_sum: Vec<f64> = Vec::new();
@@ -219,9 +225,64 @@ fn intervention_run(
     ))
 }
 
-/// Interventions on DynaMITE's factor subspaces: each subspace in turn is clamped to its mean
-/// over an unclamped run (same envs, same seed), and the change in reward per step, in falls
-/// and in the mean action (RMS against the unclamped model on the same inputs) is reported.
+/// The physics pins at the low and high ends of the task's range of the parameter that each
+/// DynaMITE factor subspace (friction, mass, motor, contact, delay) is trained to predict.
+pub(super) fn factor_level_pins(cfg: &SimConfig) -> [(&'static str, [(f64, DynamicsPins); 2]); 5] {
+    let r = &cfg.task.randomization;
+    let ends = |range: [f32; 2], pin: fn(&mut DynamicsPins, f32)| {
+        range.map(|v| {
+            let mut p = DynamicsPins::default();
+            pin(&mut p, v);
+            (f64::from(v), p)
+        })
+    };
+    [
+        ("friction", ends(r.friction, |p, v| p.friction = Some(v))),
+        ("added_mass", ends(r.added_mass, |p, v| p.added_mass = Some(v))),
+        (
+            "motor_strength",
+            ends(r.motor_strength, |p, v| p.motor_strength = Some(v)),
+        ),
+        (
+            "contact_stiffness_hz",
+            ends(r.contact_stiffness_hz, |p, v| p.contact_stiffness_hz = Some(v)),
+        ),
+        (
+            "delay_steps",
+            ends(r.delay_steps.map(|d| d as f32), |p, v| p.delay_steps = Some(v as u32)),
+        ),
+    ]
+}
+
+/// One clamped run on the task's own dynamics: the latent dimensions from `start` held at
+/// `values`; its reward, falls and action change, and their change against `base` (the
+/// unclamped run's reward per step and falls per 1000 steps).
+fn clamped_run(
+    driver: &mut CheckpointDriver,
+    cfg: &SimConfig,
+    start: usize,
+    values: &[f64],
+    (base_reward, base_falls): (f64, f64),
+    run: (usize, usize, u64, usize),
+) -> anyhow::Result<serde_json::Value> {
+    let clamp = policy::LatentClamp {
+        start,
+        values: values.iter().map(|&x| x as f32).collect(),
+    };
+    let (reward, falls, action_rms, _) = intervention_run(driver, cfg, DynamicsPins::default(), Some(&clamp), run)?;
+    Ok(json!({
+        "reward_per_step": reward, "delta_reward_per_step": reward - base_reward,
+        "falls_per_1000_steps": falls, "delta_falls_per_1000_steps": falls - base_falls,
+        "action_change_rms": action_rms,
+    }))
+}
+
+/// Interventions on DynaMITE's factor subspaces, each run on the task's own dynamics: every
+/// subspace clamped (a) to its mean over the unclamped run, and (b) to its mean over a run with
+/// that subspace's physics parameter pinned at the low or the high end of its range ("values
+/// from other factor levels": the policy is told the dynamics are at that end while they are
+/// not). Reported per clamp: reward per step, falls per 1000 steps, their change against the
+/// unclamped run, and the RMS change of the mean action on the same inputs.
 pub fn run_interventions(
     driver: &mut CheckpointDriver,
     cfg: &SimConfig,
@@ -235,26 +296,43 @@ pub fn run_interventions(
         return Ok(json!({ "skipped": "interventions need DynaMITE heads conditioned on a factorized latent" }));
     }
     let run = (envs, steps, seed, threads);
-    let (base_reward, base_falls, _, z_mean) = intervention_run(driver, cfg, None, run)?;
+    let free = DynamicsPins::default();
+    let (base_reward, base_falls, _, z_mean) = intervention_run(driver, cfg, free, None, run)?;
     let names = ["friction", "mass", "motor", "contact", "delay"];
+    let levels = factor_level_pins(cfg);
     let mut start = 0;
     let mut rows = Vec::new();
-    for (name, &width) in names.iter().zip(&pc.factor_latent_dims) {
-        let clamp = policy::LatentClamp {
-            start,
-            values: z_mean[start..start + width].iter().map(|&x| x as f32).collect(),
-        };
-        let (reward, falls, action_rms, _) = intervention_run(driver, cfg, Some(&clamp), run)?;
-        rows.push(json!({
-            "factor": name, "dims": [start, start + width], "reward_per_step": reward,
-            "delta_reward_per_step": reward - base_reward, "falls_per_1000_steps": falls,
-            "delta_falls_per_1000_steps": falls - base_falls, "action_change_rms": action_rms,
-        }));
+    for ((name, &width), (parameter, ends)) in names.iter().zip(&pc.factor_latent_dims).zip(&levels) {
+        let base = (base_reward, base_falls);
+        let mut row = clamped_run(driver, cfg, start, &z_mean[start..start + width], base, run)?;
+        row["factor"] = json!(name);
+        row["dims"] = json!([start, start + width]);
+        let mut swaps = Vec::new();
+        for (value, pins) in ends {
+            let (_, _, _, z_level) = intervention_run(driver, cfg, *pins, None, run)?;
+            let level = &z_level[start..start + width];
+            let mut swap = clamped_run(driver, cfg, start, level, base, run)?;
+            // How far the level's mean lies from the unclamped mean (0: the subspace does not
+            // respond to this parameter, so the clamp cannot tell the policy anything new).
+            let shift = level
+                .iter()
+                .zip(&z_mean[start..start + width])
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                / width as f64;
+            swap["latent_shift_rms"] = json!(shift.sqrt());
+            swap["parameter"] = json!(parameter);
+            swap["pinned_at"] = json!(value);
+            swaps.push(swap);
+        }
+        row["clamped_to_level_means"] = json!(swaps);
+        rows.push(row);
         start += width;
     }
     Ok(json!({
         "envs": envs, "steps": steps, "baseline_reward_per_step": base_reward,
-        "baseline_falls_per_1000_steps": base_falls, "clamped_to": "the subspace's mean over the unclamped run",
+        "baseline_falls_per_1000_steps": base_falls,
+        "clamped_to": "the subspace's mean over the unclamped run; clamped_to_level_means: its mean over a run with the parameter pinned at each end of its range",
         "factors": rows,
     }))
 }
