@@ -14,7 +14,7 @@
 //!
 //! - **Representation**: the latent with the true factors on the task's domain randomization
 //!   (probes, mutual information, disentanglement, geometry), and interventions that clamp each
-//!   DynaMITE factor subspace to its mean.
+//!   DynaMITE factor subspace to its mean, and to its mean at either end of its parameter's range.
 //!
 //! Results go to `<out>/suite.json`, `<out>/suite.md` and figures as `<out>/*.png` and `*.svg`.
 
@@ -248,7 +248,11 @@ pub fn run_suite(
         let mut rcfg = task.clone();
         rcfg.task.observation.noise = false;
         rcfg.task.pushes.enabled = false;
-        report["representation"] = run_representation(driver, &rcfg, 32, 400, seed, threads)?;
+        let collection = out.join("latents.safetensors");
+        report["representation"] = run_representation(driver, &rcfg, (32, 400, seed, threads), Some(&collection))?;
+        if report["representation"].get("samples").is_some() {
+            report["representation"]["collection"] = json!("latents.safetensors");
+        }
         report["interventions"] = run_interventions(driver, &rcfg, 32, 400, seed, threads)?;
     }
     let wall = t0.elapsed().as_secs_f64();

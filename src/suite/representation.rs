@@ -2,6 +2,7 @@
 //! DynaMITE's factor subspaces.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
 use actor::CheckpointDriver;
 use rand::{Rng, SeedableRng};
@@ -26,6 +27,35 @@ fn pearson(z: &[f64], dim: usize, j: usize, y: &[f64]) -> f64 {
     }
 }
 
+/// Writes the collected samples as safetensors, for analyses beyond this suite: `latent`
+/// (f32, samples x dim), `factors` (f32, samples x targets: the sim's normalized factor
+/// targets, names in the metadata), `env` and `episode` (u32 per sample: the env column and
+/// that column's episode counter, so (env, episode) names an episode).
+fn write_collection(path: &Path, z: &[f64], dim: usize, v: &[f64], groups: &[u64]) -> anyhow::Result<()> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let n = groups.len();
+    let f32_bytes = |x: &[f64]| -> Vec<u8> { x.iter().flat_map(|&a| (a as f32).to_le_bytes()).collect() };
+    let u32_bytes =
+        |x: &mut dyn Iterator<Item = u64>| -> Vec<u8> { x.flat_map(|a| (a as u32).to_le_bytes()).collect() };
+    let latent = f32_bytes(z);
+    let factors = f32_bytes(v);
+    let env = u32_bytes(&mut groups.iter().map(|g| g / 1_000_000));
+    let episode = u32_bytes(&mut groups.iter().map(|g| g % 1_000_000));
+    let nt = sim::dynamics::N_TARGETS;
+    let views = [
+        ("latent", TensorView::new(Dtype::F32, vec![n, dim], &latent)?),
+        ("factors", TensorView::new(Dtype::F32, vec![n, nt], &factors)?),
+        ("env", TensorView::new(Dtype::U32, vec![n], &env)?),
+        ("episode", TensorView::new(Dtype::U32, vec![n], &episode)?),
+    ];
+    let meta = std::collections::HashMap::from([(
+        "factor_names".to_string(),
+        serde_json::to_string(&sim::dynamics::TARGET_NAMES)?,
+    )]);
+    let bytes = safetensors::serialize(views, Some(meta))?;
+    learner::trainer::write_atomic(path, &bytes)
+}
+
 /// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
 /// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
 /// true factor values and episode ids, and analyses it: per factor target a ridge probe and an MLP probe (R²,
@@ -35,10 +65,8 @@ fn pearson(z: &[f64], dim: usize, j: usize, y: &[f64]) -> f64 {
 pub fn run_representation(
     driver: &mut CheckpointDriver,
     cfg: &SimConfig,
-    envs: usize,
-    steps: usize,
-    seed: u64,
-    threads: usize,
+    (envs, steps, seed, threads): (usize, usize, u64, usize),
+    dump: Option<&Path>,
 ) -> anyhow::Result<serde_json::Value> {
     use evaluator::{disentangle, geometry, mi, probe};
     let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
@@ -67,6 +95,9 @@ pub fn run_representation(
     }
     let n = groups.len();
     let nt = sim::dynamics::N_TARGETS;
+    if let Some(path) = dump {
+        write_collection(path, &z, dim, &v, &groups)?;
+    }
     let column = |k: usize| -> Vec<f64> { (0..n).map(|i| v[i * nt + k]).collect() };
     let varying: Vec<usize> = (0..nt)
         .filter(|&k| {
@@ -335,4 +366,50 @@ pub fn run_interventions(
         "clamped_to": "the subspace's mean over the unclamped run; clamped_to_level_means: its mean over a run with the parameter pinned at each end of its range",
         "factors": rows,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_collection_round_trips_with_episode_ids() {
+        let dir = std::env::temp_dir().join(format!("dynamite-collection-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("latents.safetensors");
+        let nt = sim::dynamics::N_TARGETS;
+        // Three samples of a 2-d latent: env 0 episode 0, env 1 episode 0, env 0 episode 1.
+        let z = [0.5, -0.25, 1.0, 2.0, -1.0, 0.0];
+        let v: Vec<f64> = (0..3 * nt).map(|i| i as f64 / 10.0).collect();
+        let groups = [0, 1_000_000, 1];
+        write_collection(&path, &z, 2, &v, &groups).expect("written");
+        let bytes = std::fs::read(&path).expect("read");
+        let file = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
+        let latent = file.tensor("latent").expect("latent");
+        assert_eq!(latent.shape(), [3, 2]);
+        let first: Vec<f32> = latent.data()[..8]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        assert_eq!(first, [0.5, -0.25]);
+        assert_eq!(file.tensor("factors").expect("factors").shape(), [3, nt]);
+        let ids = |name: &str| -> Vec<u32> {
+            file.tensor(name)
+                .expect(name)
+                .data()
+                .chunks_exact(4)
+                .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect()
+        };
+        assert_eq!(ids("env"), [0, 1, 0]);
+        assert_eq!(ids("episode"), [0, 0, 1]);
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("metadata");
+        let names = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("factor_names"))
+            .expect("factor names");
+        assert!(names.contains("friction"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
