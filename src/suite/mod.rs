@@ -44,7 +44,18 @@ fn round6(x: f32) -> f64 {
 /// Markdown tables of a suite result.
 pub fn markdown(report: &serde_json::Value) -> String {
     let mut s = String::new();
-    let f = |v: &serde_json::Value, p: usize| v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
+    // A value that rounds to zero prints without a sign ("-0.0000" reads as a measured loss).
+    let f = |v: &serde_json::Value, p: usize| {
+        v.as_f64()
+            .map(|x| {
+                let text = format!("{x:.p$}");
+                match text.strip_prefix('-') {
+                    Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+                    _ => text,
+                }
+            })
+            .unwrap_or_else(|| "-".into())
+    };
     let _ = writeln!(
         s,
         "# Evaluation suite: {} (policy version {})\n",
