@@ -10,6 +10,10 @@ use serde_json::json;
 use sim::dynamics::DynamicsPins;
 use sim::{SimConfig, VecEnv};
 
+/// A sample's episode id is `env * EPISODE_ID_STRIDE + that env's episode counter`: one u64
+/// that names the episode for the grouped folds, and splits back into its two parts.
+const EPISODE_ID_STRIDE: u64 = 1_000_000;
+
 /// Pearson correlation of latent dimension `j` of `z` (`n × dim`) with `y`.
 fn pearson(z: &[f64], dim: usize, j: usize, y: &[f64]) -> f64 {
     let n = y.len() as f64;
@@ -39,8 +43,8 @@ fn write_collection(path: &Path, z: &[f64], dim: usize, v: &[f64], groups: &[u64
         |x: &mut dyn Iterator<Item = u64>| -> Vec<u8> { x.flat_map(|a| (a as u32).to_le_bytes()).collect() };
     let latent = f32_bytes(z);
     let factors = f32_bytes(v);
-    let env = u32_bytes(&mut groups.iter().map(|g| g / 1_000_000));
-    let episode = u32_bytes(&mut groups.iter().map(|g| g % 1_000_000));
+    let env = u32_bytes(&mut groups.iter().map(|g| g / EPISODE_ID_STRIDE));
+    let episode = u32_bytes(&mut groups.iter().map(|g| g % EPISODE_ID_STRIDE));
     let nt = sim::dynamics::N_TARGETS;
     let views = [
         ("latent", TensorView::new(Dtype::F32, vec![n, dim], &latent)?),
@@ -84,7 +88,7 @@ pub fn run_representation(
         dim = d;
         z.extend(features.iter().map(|&x| f64::from(x)));
         v.extend(targets.iter().map(|&x| f64::from(x)));
-        groups.extend((0..envs).map(|e| e as u64 * 1_000_000 + episode_of[e]));
+        groups.extend((0..envs).map(|e| e as u64 * EPISODE_ID_STRIDE + episode_of[e]));
         let step = venv.step(&acted.actions);
         let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
         for (e, done) in ended.iter().enumerate() {
@@ -200,9 +204,8 @@ pub fn run_representation(
 }
 
 /// Runs the policy `steps` control steps on `envs` envs under `pins` with an optional latent
-/// clamp; returns
-/// (mean reward per step, falls per 1000 env steps, RMS change of the mean action against the
-/// unclamped model on the same inputs, mean latent).
+/// clamp; returns (mean reward per step, falls per 1000 env steps, RMS change of the mean action
+/// against the unclamped model on the same inputs, mean latent).
 fn intervention_run(
     driver: &mut CheckpointDriver,
     cfg: &SimConfig,
@@ -381,7 +384,7 @@ mod tests {
         // Three samples of a 2-d latent: env 0 episode 0, env 1 episode 0, env 0 episode 1.
         let z = [0.5, -0.25, 1.0, 2.0, -1.0, 0.0];
         let v: Vec<f64> = (0..3 * nt).map(|i| i as f64 / 10.0).collect();
-        let groups = [0, 1_000_000, 1];
+        let groups = [0, EPISODE_ID_STRIDE, 1];
         write_collection(&path, &z, 2, &v, &groups).expect("written");
         let bytes = std::fs::read(&path).expect("read");
         let file = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");

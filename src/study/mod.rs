@@ -1,0 +1,394 @@
+//! `dynamite study --preset pilot|paper`: trains and evaluates a grid of runs (models x seeds x
+//! tasks), then writes the study report. Every stage is resumable and skips what is done: a run
+//! whose newest checkpoint has reached the budget is not trained again, a partly trained one is
+//! resumed exactly from its checkpoint, and an evaluation whose JSON exists is not rerun. So the
+//! same command continues an interrupted study, on this machine or on another that has the
+//! study directory.
+//!
+//! Layout: `runs/study-<preset>/<task>-<model>-s<seed>/` per run (the `train` layout, plus
+//! `eval/id.json`, `eval/all/` and `eval/representation/`), and `runs/study-<preset>/report/`
+//! with `study.json`, `report.md` and the figures (PNG and SVG).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+
+use crate::config::ConfigArgs;
+
+mod report;
+pub use report::{Curves, write_report};
+
+/// Arguments of `dynamite study`.
+#[derive(Debug, clap::Args)]
+pub struct StudyArgs {
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
+    /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
+    #[arg(long, value_parser = ["pilot", "paper"])]
+    preset: String,
+    /// Print the grid and its estimated cost; run nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Only write the report from what has been trained and evaluated so far.
+    #[arg(long)]
+    report_only: bool,
+    /// Start even though the estimated cost exceeds a day of this machine (the `paper` preset).
+    #[arg(long)]
+    yes: bool,
+    /// Simulation threads for the evaluations.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+/// A study grid and its budgets.
+#[derive(Debug, Clone)]
+pub struct Preset {
+    /// Preset name (the study directory is `runs/study-<name>`).
+    pub name: &'static str,
+    /// Models with their training seeds.
+    pub groups: Vec<(&'static str, Vec<u64>)>,
+    /// Task presets.
+    pub tasks: Vec<&'static str>,
+    /// Envs per run.
+    pub n_envs: usize,
+    /// PPO iterations per run (24 steps per env each).
+    pub iterations: u64,
+    /// Episodes per sweep level and push magnitude.
+    pub episodes_per_level: usize,
+    /// Episodes of the in-distribution evaluation.
+    pub id_episodes: usize,
+    /// Evaluation seed (the same for every checkpoint).
+    pub eval_seed: u64,
+}
+
+/// One run of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    /// Task preset.
+    pub task: &'static str,
+    /// Model preset.
+    pub model: &'static str,
+    /// Training seed.
+    pub seed: u64,
+}
+
+impl Cell {
+    /// Run name under `runs/`.
+    pub fn run_name(&self, preset: &str) -> String {
+        format!("study-{preset}/{}-{}-s{}", self.task, self.model, self.seed)
+    }
+}
+
+/// The study's four encoders.
+pub const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
+/// The study's ablations.
+pub const ABLATIONS: [&str; 8] = [
+    "no_aux",
+    "no_latent",
+    "single_latent",
+    "aux_only",
+    "depth_1",
+    "depth_4",
+    "seq_len_4",
+    "seq_len_16",
+];
+
+/// The named preset.
+pub fn preset(name: &str) -> anyhow::Result<Preset> {
+    match name {
+        "pilot" => Ok(Preset {
+            name: "pilot",
+            groups: ["mlp", "lstm", "dynamite"]
+                .iter()
+                .map(|&m| (m, vec![1, 2, 3]))
+                .collect(),
+            tasks: vec!["randomized"],
+            n_envs: 256,
+            iterations: 60,
+            episodes_per_level: 6,
+            id_episodes: 24,
+            eval_seed: 42,
+        }),
+        // The study's seeds (main comparison and OOD sweeps 42-51, ablations 42-46), its
+        // randomized task, and a budget a walking policy needs (the MLP walked on `flat` after
+        // 7.4 M steps; 50 M is ~5x the study's 10 M and ~1/6 of the stock Isaac Lab recipe).
+        "paper" => Ok(Preset {
+            name: "paper",
+            groups: MAIN_MODELS
+                .iter()
+                .map(|&m| (m, (42..=51).collect()))
+                .chain(ABLATIONS.iter().map(|&m| (m, (42..=46).collect())))
+                .collect(),
+            tasks: vec!["randomized"],
+            n_envs: 4096,
+            iterations: 509,
+            episodes_per_level: 50,
+            id_episodes: 100,
+            eval_seed: 42,
+        }),
+        other => anyhow::bail!("no study preset `{other}`: allowed pilot, paper"),
+    }
+}
+
+impl Preset {
+    /// Every run, in the order they are trained (seed-major, so a partial study has every model).
+    pub fn cells(&self) -> Vec<Cell> {
+        let max_seeds = self.groups.iter().map(|(_, s)| s.len()).max().unwrap_or(0);
+        let mut cells = Vec::new();
+        for &task in &self.tasks {
+            for i in 0..max_seeds {
+                for (model, seeds) in &self.groups {
+                    if let Some(&seed) = seeds.get(i) {
+                        cells.push(Cell { task, model, seed });
+                    }
+                }
+            }
+        }
+        cells
+    }
+
+    /// Env steps of one run.
+    pub fn env_steps_per_run(&self) -> u64 {
+        self.n_envs as u64 * 24 * self.iterations
+    }
+}
+
+/// Training cost on a 2-core machine, seconds per 1,000 env steps, split into the part actor
+/// machines share (simulation and inference) and the part the learner does alone (the PPO
+/// update). Measured (BENCHMARKS.md): MLP 1.85 s + 0.86 s per 12,288 steps (`flat`, 512 envs,
+/// quiet machine); LSTM 0.96 s + 0.27 s per 6,144 steps (the pilot's `randomized` runs, 256
+/// envs); DynaMITE 3.00 s + 8.57 s per 12,288 steps (`flat`, 512 envs, iterations 506-600 of
+/// `flat-dynamite-cap` on an idle machine). The other attention models are costed as DynaMITE.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StepCost {
+    collect_s: f64,
+    update_s: f64,
+}
+
+fn step_cost(model: &str) -> StepCost {
+    match model {
+        "mlp" => StepCost {
+            collect_s: 0.151,
+            update_s: 0.070,
+        },
+        "lstm" => StepCost {
+            collect_s: 0.156,
+            update_s: 0.044,
+        },
+        _ => StepCost {
+            collect_s: 0.244,
+            update_s: 0.697,
+        },
+    }
+}
+
+/// Estimated hours for training the whole grid, one run after another, with `actor_machines`
+/// 2-core actor machines feeding one 2-core learner under synchronous PPO: the collection
+/// spreads over the actors, the update does not.
+pub fn estimated_hours(p: &Preset, actor_machines: f64) -> f64 {
+    let thousands = p.env_steps_per_run() as f64 / 1e3;
+    p.cells()
+        .iter()
+        .map(|c| {
+            let cost = step_cost(c.model);
+            thousands * (cost.collect_s / actor_machines + cost.update_s)
+        })
+        .sum::<f64>()
+        / 3600.0
+}
+
+/// The cost estimate's one-line summary.
+fn cost_line(p: &Preset) -> String {
+    let one = estimated_hours(p, 1.0);
+    let many = estimated_hours(p, 32.0);
+    format!(
+        "estimated training cost: {one:.1} h on one 2-core machine; {many:.1} h with 32 actor machines \
+         feeding one learner ({:.0} % of that is the learner's PPO update, which more actors do not \
+         shorten); evaluation adds {} episodes per run",
+        100.0 * estimated_hours(p, f64::INFINITY) / many,
+        (31 + 7) * p.episodes_per_level + p.id_episodes
+    )
+}
+
+fn print_plan(p: &Preset) {
+    let cells = p.cells();
+    println!(
+        "study `{}`: {} runs ({} tasks), {} envs x 24 steps x {} iterations = {:.1} M env steps each",
+        p.name,
+        cells.len(),
+        p.tasks.len(),
+        p.n_envs,
+        p.iterations,
+        p.env_steps_per_run() as f64 / 1e6
+    );
+    for (model, seeds) in &p.groups {
+        println!("  {model:>14}: seeds {seeds:?}");
+    }
+    println!("{}", cost_line(p));
+}
+
+/// The newest checkpoint's iteration of run directory `dir`, if any.
+fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
+    let Some(stem) = learner::latest_checkpoint(&dir.join("ckpt"))? else {
+        return Ok(None);
+    };
+    let name = stem.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let it = name
+        .trim_start_matches('v')
+        .parse::<u64>()
+        .with_context(|| format!("checkpoint name {name}"))?;
+    Ok(Some((it, stem)))
+}
+
+fn config_args(p: &Preset, cell: &Cell) -> ConfigArgs {
+    ConfigArgs {
+        task: cell.task.into(),
+        gains: "train".into(),
+        rewards: "isaaclab".into(),
+        model: cell.model.into(),
+        config: None,
+        overrides: vec![
+            format!("ppo.n_envs={}", p.n_envs),
+            format!("train.seed={}", cell.seed),
+            format!("train.iterations={}", p.iterations),
+            "train.checkpoint_every=20".into(),
+            "train.minutes=0".into(),
+        ],
+    }
+}
+
+/// Trains one cell to the budget (fresh, resumed, or skipped when done); returns its final stem.
+fn train_cell(p: &Preset, cell: &Cell) -> anyhow::Result<PathBuf> {
+    let name = cell.run_name(p.name);
+    let dir = PathBuf::from("runs").join(&name);
+    let done = trained_iterations(&dir)?;
+    if let Some((it, stem)) = &done
+        && *it >= p.iterations
+    {
+        println!("{name}: trained ({it} iterations), skipped");
+        return Ok(stem.clone());
+    }
+    let resume = done.is_some();
+    println!("{name}: {}", if resume { "resuming" } else { "training" });
+    crate::train::run(&crate::train::TrainArgs::new(
+        config_args(p, cell),
+        name.clone(),
+        resume,
+    ))?;
+    trained_iterations(&dir)?
+        .map(|(_, stem)| stem)
+        .with_context(|| format!("{name}: no checkpoint after training"))
+}
+
+fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow::Result<()> {
+    let cfg = config_args(p, cell);
+    let sim_id = crate::train::sim_identity(&cfg);
+    let eval_dir = stem
+        .parent()
+        .and_then(Path::parent)
+        .context("checkpoint outside a run directory")?
+        .join("eval");
+    std::fs::create_dir_all(&eval_dir)?;
+    let id_path = eval_dir.join("id.json");
+    if !id_path.exists() {
+        let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
+        let id = crate::eval::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
+        learner::trainer::write_atomic(&id_path, &serde_json::to_vec_pretty(&id)?)?;
+    }
+    for suite in ["all", "representation"] {
+        let out = eval_dir.join(suite);
+        if out.join("suite.json").exists() || (suite == "representation" && cell.model == "mlp") {
+            continue;
+        }
+        let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
+        let t0 = Instant::now();
+        crate::suite::run_suite(
+            &mut driver,
+            cfg.resolve()?,
+            suite,
+            p.episodes_per_level,
+            p.eval_seed,
+            threads,
+            &stem.display().to_string(),
+            &out,
+        )?;
+        println!(
+            "{}: suite {suite} in {:.0} s",
+            cell.run_name(p.name),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// Runs `dynamite study`.
+pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
+    let p = preset(&args.preset)?;
+    print_plan(&p);
+    if args.dry_run {
+        return Ok(());
+    }
+    if args.report_only {
+        println!("wrote {}", write_report(&p)?.display());
+        return Ok(());
+    }
+    if estimated_hours(&p, 1.0) > 24.0 && !args.yes {
+        anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
+    }
+    let t0 = Instant::now();
+    for cell in p.cells() {
+        let stem = train_cell(&p, &cell)?;
+        evaluate_cell(&p, &cell, &stem, args.threads)?;
+        // The report is rewritten after every run, so a partial study always has one.
+        write_report(&p)?;
+    }
+    let root = write_report(&p)?;
+    println!(
+        "study `{}` done in {:.1} h: {}",
+        p.name,
+        t0.elapsed().as_secs_f64() / 3600.0,
+        root.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pilot_grid_is_three_models_by_three_seeds_seed_major() {
+        let p = preset("pilot").expect("pilot");
+        let cells = p.cells();
+        assert_eq!(cells.len(), 9);
+        assert_eq!(
+            cells[..3].iter().map(|c| (c.model, c.seed)).collect::<Vec<_>>(),
+            [("mlp", 1), ("lstm", 1), ("dynamite", 1)]
+        );
+        assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
+        assert!(estimated_hours(&p, 1.0) < 2.5, "{}", estimated_hours(&p, 1.0));
+    }
+
+    #[test]
+    fn the_paper_grid_has_the_studys_seeds_and_every_ablation() {
+        let p = preset("paper").expect("paper");
+        assert_eq!(p.cells().len(), 4 * 10 + 8 * 5);
+        assert!(estimated_hours(&p, 1.0) > 24.0, "the paper preset asks for --yes");
+        assert!(preset("huge").is_err());
+    }
+
+    #[test]
+    fn more_actor_machines_shorten_the_collection_but_not_the_update() {
+        let p = preset("paper").expect("paper");
+        let (one, many, update_only) = (
+            estimated_hours(&p, 1.0),
+            estimated_hours(&p, 32.0),
+            estimated_hours(&p, f64::INFINITY),
+        );
+        assert!(one > many && many > update_only && update_only > 0.0);
+        // Each DynaMITE-like run spends ~74 % of its single-machine time in the update, so no
+        // number of actors takes the grid below ~3/4 of its one-machine cost.
+        assert!(update_only / one > 0.6, "{update_only} of {one}");
+    }
+}
