@@ -86,6 +86,17 @@ impl PpoConfig {
         if self.learning_rate.is_nan() || self.learning_rate <= 0.0 {
             return bad("learning_rate", "> 0");
         }
+        let [lo, hi] = self.lr_bounds;
+        if self.adaptive_lr {
+            if lo.is_nan() || hi.is_nan() || lo <= 0.0 || lo > hi {
+                return bad("lr_bounds", "[lo, hi] with 0 < lo <= hi");
+            }
+            // The schedule applies a bound only when it moves the rate, so a start outside the
+            // bounds would stay there for as long as the KL stays in its band.
+            if !(lo..=hi).contains(&self.learning_rate) {
+                return bad("learning_rate", &format!("within ppo.lr_bounds [{lo:e}, {hi:e}]"));
+            }
+        }
         if self.clip.is_nan() || self.clip <= 0.0 || self.clip >= 1.0 {
             return bad("clip", "(0, 1)");
         }
@@ -492,6 +503,34 @@ mod tests {
         let got = value_loss(&v, &v_old, &ret, None)?.to_scalar::<f32>()?;
         assert!((got - 1.0).abs() < 1e-6);
         Ok(())
+    }
+
+    #[test]
+    fn a_learning_rate_outside_its_adaptive_bounds_is_a_config_error() {
+        let above = PpoConfig {
+            learning_rate: 1e-3,
+            lr_bounds: [1e-5, 3e-4],
+            ..PpoConfig::default()
+        };
+        let err = above.validate().expect_err("1e-3 above the 3e-4 bound");
+        assert!(err.contains("ppo.learning_rate") && err.contains("lr_bounds"), "{err}");
+        let inverted = PpoConfig {
+            lr_bounds: [1e-2, 1e-5],
+            ..PpoConfig::default()
+        };
+        assert!(
+            inverted
+                .validate()
+                .expect_err("inverted bounds")
+                .contains("ppo.lr_bounds")
+        );
+        // Without the adaptive schedule the bounds are not used.
+        let fixed = PpoConfig {
+            adaptive_lr: false,
+            ..above
+        };
+        assert!(fixed.validate().is_ok());
+        assert!(PpoConfig::default().validate().is_ok());
     }
 
     #[test]
