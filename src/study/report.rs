@@ -298,13 +298,7 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
 }
 
 fn fmt_num(x: &serde_json::Value) -> String {
-    // A value that rounds to zero prints as 0.000, never -0.000 (a zero-width interval's bound).
-    x.as_f64()
-        .map(|x| match format!("{x:.3}") {
-            z if z == "-0.000" => "0.000".into(),
-            text => text,
-        })
-        .unwrap_or_else(|| "-".into())
+    crate::suite::fmt_fixed(x, 3)
 }
 
 /// `mean [t-interval]` of a `mean_ci` value.

@@ -41,21 +41,24 @@ fn round6(x: f32) -> f64 {
     (f64::from(x) * 1e6).round() / 1e6
 }
 
+/// A table cell: `v` with `places` decimals, `-` when it is not a number. A value that rounds
+/// to zero prints without a sign ("-0.0000" reads as a measured loss).
+pub fn fmt_fixed(v: &serde_json::Value, places: usize) -> String {
+    v.as_f64()
+        .map(|x| {
+            let text = format!("{x:.places$}");
+            match text.strip_prefix('-') {
+                Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+                _ => text,
+            }
+        })
+        .unwrap_or_else(|| "-".into())
+}
+
 /// Markdown tables of a suite result.
 pub fn markdown(report: &serde_json::Value) -> String {
     let mut s = String::new();
-    // A value that rounds to zero prints without a sign ("-0.0000" reads as a measured loss).
-    let f = |v: &serde_json::Value, p: usize| {
-        v.as_f64()
-            .map(|x| {
-                let text = format!("{x:.p$}");
-                match text.strip_prefix('-') {
-                    Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
-                    _ => text,
-                }
-            })
-            .unwrap_or_else(|| "-".into())
-    };
+    let f = fmt_fixed;
     let _ = writeln!(
         s,
         "# Evaluation suite: {} (policy version {})\n",
