@@ -167,9 +167,14 @@ impl RunConfig {
 
     fn from_table(mut table: Table) -> anyhow::Result<Self> {
         let take = |table: &mut Table, key: &str| table.remove(key).unwrap_or(Value::Table(Table::new()));
-        let model: PolicyConfig = take(&mut table, "model")
+        let mut model: PolicyConfig = take(&mut table, "model")
             .try_into()
             .context("invalid configuration [model]")?;
+        model.validate().map_err(|e| anyhow::anyhow!("invalid config {e}"))?;
+        if model.uses_history() {
+            // Recorded resolved, so that a run's config and checkpoints say what the heads read.
+            model.heads = Some(model.head_input());
+        }
         let ppo: PpoConfig = take(&mut table, "ppo")
             .try_into()
             .context("invalid configuration [ppo]")?;

@@ -224,7 +224,9 @@ fn evaluate_version(
     suite: Option<SuiteRequest>,
 ) -> anyhow::Result<serde_json::Value> {
     let ckpt = decode_checkpoint(bytes, expect)?;
-    let meta: ModelMeta = serde_json::from_str(&ckpt.meta_json).context("checkpoint metadata")?;
+    let meta = ModelMeta::from_json(ckpt.meta_json.as_bytes())
+        .map_err(anyhow::Error::msg)
+        .context("checkpoint metadata")?;
     if meta.policy_version != version {
         anyhow::bail!("asked for v{version}, got v{}", meta.policy_version);
     }

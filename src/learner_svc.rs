@@ -479,6 +479,7 @@ impl Learner {
                     ep.total_reward,
                     ep.length,
                     ep.terminated,
+                    ep.diverged,
                     ep.tracking_error_xy,
                     ep.terms.iter().map(|(k, v)| (k.as_str(), *v)),
                 );

@@ -50,6 +50,7 @@ pub struct EpisodeAgg {
     ret: f64,
     len: f64,
     timeouts: usize,
+    diverged: usize,
     track_xy: f64,
     track_n: usize,
     terms: std::collections::BTreeMap<String, f64>,
@@ -62,6 +63,7 @@ impl EpisodeAgg {
             ep.total_reward,
             ep.length,
             ep.reason.is_termination(),
+            ep.reason == sim::EndReason::Diverged,
             ep.tracking_error_xy,
             ep.terms.iter().map(|(k, v)| (k.as_str(), *v)),
         );
@@ -73,6 +75,7 @@ impl EpisodeAgg {
         total_reward: f32,
         length: u32,
         terminated: bool,
+        diverged: bool,
         tracking_error_xy: f32,
         terms: impl Iterator<Item = (&'a str, f32)>,
     ) {
@@ -80,6 +83,7 @@ impl EpisodeAgg {
         self.ret += total_reward as f64;
         self.len += length as f64;
         self.timeouts += usize::from(!terminated);
+        self.diverged += usize::from(diverged);
         if tracking_error_xy.is_finite() {
             self.track_xy += tracking_error_xy as f64;
             self.track_n += 1;
@@ -99,6 +103,7 @@ impl EpisodeAgg {
             "return": if self.n > 0 { json!(self.ret / n) } else { json!(null) },
             "length": if self.n > 0 { json!(self.len / n) } else { json!(null) },
             "timeout_fraction": if self.n > 0 { json!(self.timeouts as f64 / n) } else { json!(null) },
+            "diverged": self.diverged,
             "tracking_error_xy": if self.track_n > 0 { json!(self.track_xy / self.track_n as f64) } else { json!(null) },
             "terms": terms,
         })
@@ -210,6 +215,7 @@ pub fn metrics_line(
     let (t_sim, t_inf, t_iter) = timing;
     json!({
         "iteration": trainer.iteration(), "env_steps": trainer.env_steps(), "wall_s": wall_s,
+        "build": env!("DYNAMITE_BUILD"),
         "env_steps_per_s": report.env_steps as f64 / t_iter.max(1e-9), "batch_env_steps": report.env_steps,
         "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": report.seconds,
         "episode": episodes.to_json(), "loss": report.stats, "aux_targets": sim::dynamics::TARGET_NAMES,

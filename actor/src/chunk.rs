@@ -98,6 +98,7 @@ pub fn to_chunk(r: &Rollout, origin: &ChunkOrigin<'_>, history_len: usize) -> Tr
             total_reward: ep.total_reward,
             length: ep.length,
             terminated: ep.reason.is_termination(),
+            diverged: ep.reason == sim::EndReason::Diverged,
             tracking_error_xy: ep.tracking_error_xy,
             tracking_error_yaw: ep.tracking_error_yaw,
             terms: ep.terms.iter().map(|(k, v)| (k.clone(), *v)).collect(),

@@ -12,7 +12,11 @@ use crate::model::{ActorCritic, PolicyConfig};
 use crate::normalizer::ObsNormalizer;
 
 /// Version of the model-file format.
-pub const MODEL_FORMAT_VERSION: u32 = 1;
+///
+/// * 2: `policy.heads` says what the heads of a history model read (`HeadInput`).
+/// * 1: `policy.heads_use_latent`; DynaMITE's heads read `[h ; z]` (as in the study's code) or,
+///   when false, `h`. Read by migrating to 2 with exactly that meaning, never as the new default.
+pub const MODEL_FORMAT_VERSION: u32 = 2;
 
 /// Errors reading or writing model files.
 #[derive(Debug, thiserror::Error)]
@@ -57,6 +61,40 @@ pub struct ModelMeta {
     pub obs_layout: Vec<String>,
     /// Simulation identity: task, gains and reward presets, e.g. `flat/train/isaaclab`.
     pub sim_preset: String,
+}
+
+impl ModelMeta {
+    /// Parses a sidecar, migrating older format versions to the current one.
+    pub fn from_json(bytes: &[u8]) -> Result<Self, String> {
+        let mut value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+        if value.get("format_version").and_then(serde_json::Value::as_u64) == Some(1) {
+            migrate_v1(&mut value)?;
+        }
+        serde_json::from_value(value).map_err(|e| e.to_string())
+    }
+}
+
+/// Format 1 → 2: `policy.heads_use_latent` becomes the head input it meant, `[h ; z]` or `h`
+/// (models without a latent read `h` either way).
+fn migrate_v1(value: &mut serde_json::Value) -> Result<(), String> {
+    let policy = value
+        .get_mut("policy")
+        .and_then(serde_json::Value::as_object_mut)
+        .ok_or("format 1 metadata without a `policy` object")?;
+    let used_latent = policy
+        .remove("heads_use_latent")
+        .map(|v| v.as_bool().ok_or("`policy.heads_use_latent` is not a boolean"))
+        .transpose()?
+        .unwrap_or(true);
+    let is_dynamite = policy.get("kind").and_then(serde_json::Value::as_str) == Some("dynamite");
+    let heads = if is_dynamite && used_latent {
+        "pooled_latent"
+    } else {
+        "pooled"
+    };
+    policy.insert("heads".into(), heads.into());
+    value["format_version"] = MODEL_FORMAT_VERSION.into();
+    Ok(())
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
@@ -110,9 +148,9 @@ pub fn load_model(
         path: sidecar.clone(),
         source,
     })?;
-    let meta: ModelMeta = serde_json::from_slice(&text).map_err(|e| CheckpointError::Metadata {
+    let meta = ModelMeta::from_json(&text).map_err(|message| CheckpointError::Metadata {
         path: sidecar.clone(),
-        message: e.to_string(),
+        message,
     })?;
     let bytes = std::fs::read(&weights).map_err(|source| CheckpointError::Io {
         path: weights.clone(),
@@ -236,6 +274,43 @@ mod tests {
                 .all(|e| !e.file_name().to_string_lossy().ends_with(".tmp"))
         );
         Ok(())
+    }
+
+    /// A format-1 DynaMITE sidecar (every committed DynaMITE checkpoint before the head change)
+    /// reads as the `[h ; z]` heads it was trained with, never as the paper's `[o_t ; z]`.
+    #[test]
+    fn format_1_dynamite_checkpoints_load_with_the_heads_they_were_trained_with() {
+        let v1 = |kind: &str, used: bool| {
+            let mut cfg = serde_json::to_value(PolicyConfig::default()).expect("serializes");
+            let obj = cfg.as_object_mut().expect("object");
+            obj.remove("heads");
+            obj.insert("kind".into(), kind.into());
+            obj.insert("heads_use_latent".into(), used.into());
+            let meta = serde_json::json!({
+                "format_version": 1, "policy_version": 3, "policy": cfg,
+                "normalizer": ObsNormalizer::new(48), "obs_layout": ["a"], "sim_preset": "flat/train/isaaclab",
+            });
+            ModelMeta::from_json(meta.to_string().as_bytes()).expect("migrates")
+        };
+        let m = v1("dynamite", true);
+        assert_eq!(m.format_version, MODEL_FORMAT_VERSION);
+        assert_eq!(m.policy.head_input(), crate::model::HeadInput::PooledLatent);
+        assert_eq!(
+            v1("dynamite", false).policy.head_input(),
+            crate::model::HeadInput::Pooled
+        );
+        assert_eq!(
+            v1("transformer", true).policy.head_input(),
+            crate::model::HeadInput::Pooled
+        );
+        // And the migrated model builds with the old head width: 128 + 24.
+        let model = ActorCritic::new(&m.policy, 0, &Device::Cpu).expect("builds");
+        let actor_in = model
+            .named_vars()
+            .into_iter()
+            .find(|(n, _)| n == "actor.0.weight")
+            .map(|(_, v)| v.dims()[1]);
+        assert_eq!(actor_in, Some(152));
     }
 
     #[test]

@@ -13,5 +13,5 @@ pub mod normalizer;
 pub mod ops;
 pub mod transformer;
 
-pub use model::{ActorCritic, LatentClamp, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
+pub use model::{ActorCritic, HeadInput, LatentClamp, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
 pub use normalizer::ObsNormalizer;

@@ -32,6 +32,61 @@ pub enum LatentKind {
     Single,
 }
 
+/// What the policy and value heads of a history model read.
+///
+/// The study's paper feeds DynaMITE's heads "the latent z concatenated with the current
+/// observation o_t" (`obs_latent`); its code feeds them the pooled history features and z
+/// (`pooled_latent`), which makes z no bottleneck. The factorial's "no bottleneck" cells read the
+/// pooled features (`pooled`); `obs_pooled` adds o_t to them, so that the bottleneck factor can
+/// be read apart from "the heads see o_t directly".
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadInput {
+    /// `[o_t ; z]`: the normalized current observation and the latent (the paper's DynaMITE).
+    ObsLatent,
+    /// `[h ; z]`: the pooled history features and the latent (as in the study's code).
+    PooledLatent,
+    /// `h`: the pooled history features (Transformer, `aux_only`).
+    Pooled,
+    /// `[o_t ; h]`: the current observation and the pooled features.
+    ObsPooled,
+}
+
+impl HeadInput {
+    /// Every value, for error messages.
+    pub const ALL: [&'static str; 4] = ["obs_latent", "pooled_latent", "pooled", "obs_pooled"];
+
+    /// Whether the heads read the latent (so that clamping it can change the action).
+    pub fn reads_latent(self) -> bool {
+        matches!(self, Self::ObsLatent | Self::PooledLatent)
+    }
+
+    /// Whether the heads read the current observation directly.
+    pub fn reads_obs(self) -> bool {
+        matches!(self, Self::ObsLatent | Self::ObsPooled)
+    }
+
+    /// Whether the heads read the pooled history features.
+    pub fn reads_pooled(self) -> bool {
+        !matches!(self, Self::ObsLatent)
+    }
+
+    /// Width of the heads' input.
+    pub fn width(self, obs_dim: usize, d_model: usize, z_dim: usize) -> usize {
+        let mut w = 0;
+        if self.reads_obs() {
+            w += obs_dim;
+        }
+        if self.reads_pooled() {
+            w += d_model;
+        }
+        if self.reads_latent() {
+            w += z_dim;
+        }
+        w
+    }
+}
+
 /// Model hyperparameters (stored with every checkpoint).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -66,8 +121,10 @@ pub struct PolicyConfig {
     pub factor_latent_dims: Vec<usize>,
     /// Auxiliary targets per factor (the simulator's factor contract).
     pub factor_target_dims: Vec<usize>,
-    /// Whether the policy and value heads see the latent (`aux_only` switches this off).
-    pub heads_use_latent: bool,
+    /// What the policy and value heads of a history model read; `None` is the kind's default:
+    /// `obs_latent` for DynaMITE (the paper), `pooled` for the Transformer. Ignored by the MLP
+    /// and the LSTM.
+    pub heads: Option<HeadInput>,
 }
 
 impl Default for PolicyConfig {
@@ -88,7 +145,7 @@ impl Default for PolicyConfig {
             latent: LatentKind::Factorized,
             factor_latent_dims: vec![4, 6, 6, 4, 4],
             factor_target_dims: vec![1, 4, 3, 2, 1],
-            heads_use_latent: true,
+            heads: None,
         }
     }
 }
@@ -107,6 +164,32 @@ impl PolicyConfig {
     /// Total number of auxiliary targets.
     pub fn n_targets(&self) -> usize {
         self.factor_target_dims.iter().sum()
+    }
+
+    /// Size of the DynaMITE latent.
+    pub fn latent_dim(&self) -> usize {
+        self.factor_latent_dims.iter().sum()
+    }
+
+    /// What the heads read, the kind's default resolved.
+    pub fn head_input(&self) -> HeadInput {
+        self.heads.unwrap_or(match self.kind {
+            ModelKind::Dynamite => HeadInput::ObsLatent,
+            _ => HeadInput::Pooled,
+        })
+    }
+
+    /// Checks that the head input fits the model kind: only DynaMITE has a latent to read.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let heads = self.head_input();
+        if heads.reads_latent() && self.kind != ModelKind::Dynamite {
+            return Err(format!(
+                "model.heads = {heads:?} reads a latent, which only `kind = \"dynamite\"` has; allowed for \
+                 {:?}: \"pooled\", \"obs_pooled\"",
+                self.kind
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -189,6 +272,24 @@ pub struct PolicyOutput {
 struct Latent {
     heads: Vec<MlpStack>,
     aux_heads: Vec<MlpStack>,
+}
+
+impl Latent {
+    /// The latent `[B, 24]` (each subspace `tanh` of its head over the pooled features) and the
+    /// auxiliary predictions `[B, n_targets]` decoded from each subspace.
+    fn forward(&self, pooled: &Tensor) -> Result<(Tensor, Tensor)> {
+        let zs = self
+            .heads
+            .iter()
+            .map(|h| h.forward(pooled)?.tanh())
+            .collect::<Result<Vec<_>>>()?;
+        let preds = zs
+            .iter()
+            .zip(&self.aux_heads)
+            .map(|(z, a)| a.forward(z))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((Tensor::cat(&zs, D::Minus1)?, Tensor::cat(&preds, D::Minus1)?))
+    }
 }
 
 enum Body {
@@ -289,13 +390,8 @@ impl ActorCritic {
                 let latent = (cfg.kind == ModelKind::Dynamite)
                     .then(|| build_latent(cfg, vb.pp("latent")))
                     .transpose()?;
-                let z_dim: usize = cfg.factor_latent_dims.iter().sum();
-                let head_in = cfg.d_model
-                    + if latent.is_some() && cfg.heads_use_latent {
-                        z_dim
-                    } else {
-                        0
-                    };
+                cfg.validate().map_err(candle_core::Error::Msg)?;
+                let head_in = cfg.head_input().width(cfg.obs_dim, cfg.d_model, cfg.latent_dim());
                 let actor = MlpStack::new(head_in, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
                 let critic = MlpStack::new(head_in, &[cfg.head_hidden], 1, vb.pp("critic"))?;
                 (
@@ -411,31 +507,19 @@ impl ActorCritic {
                 PolicyInput::History { obs, prev_act, mask },
             ) => {
                 let pooled = encoder.forward(obs, prev_act, mask)?;
-                let (features, aux, head_in) = match latent {
-                    None => (pooled.clone(), None, pooled),
+                let (z, aux) = match latent {
+                    None => (None, None),
                     Some(lat) => {
-                        let zs = lat
-                            .heads
-                            .iter()
-                            .map(|h| h.forward(&pooled)?.tanh())
-                            .collect::<Result<Vec<_>>>()?;
-                        let preds = zs
-                            .iter()
-                            .zip(&lat.aux_heads)
-                            .map(|(z, a)| a.forward(z))
-                            .collect::<Result<Vec<_>>>()?;
-                        let mut z = Tensor::cat(&zs, D::Minus1)?;
-                        if let Some(c) = clamp {
-                            z = c.apply(&z)?;
-                        }
-                        let head_in = if self.cfg.heads_use_latent {
-                            Tensor::cat(&[&pooled, &z], D::Minus1)?
-                        } else {
-                            pooled
+                        let (z, aux) = lat.forward(&pooled)?;
+                        let z = match clamp {
+                            Some(c) => c.apply(&z)?,
+                            None => z,
                         };
-                        (z, Some(Tensor::cat(&preds, D::Minus1)?), head_in)
+                        (Some(z), Some(aux))
                     }
                 };
+                let head_in = self.head_input(obs, &pooled, z.as_ref())?;
+                let features = z.unwrap_or(pooled);
                 Ok(PolicyOutput {
                     mean: actor.forward(&head_in)?,
                     value: critic.forward(&head_in)?.squeeze(1)?,
@@ -449,6 +533,28 @@ impl ActorCritic {
                 self.cfg.kind
             ))),
         }
+    }
+
+    /// The heads' input `[B, width]` of a history model: the pieces `PolicyConfig::head_input`
+    /// names, concatenated in the order o_t, h, z. o_t is the window's last token.
+    fn head_input(&self, obs: &Tensor, pooled: &Tensor, z: Option<&Tensor>) -> Result<Tensor> {
+        let heads = self.cfg.head_input();
+        let mut parts: Vec<Tensor> = Vec::with_capacity(3);
+        if heads.reads_obs() {
+            let (_, l, _) = obs.dims3()?;
+            parts.push(obs.narrow(1, l - 1, 1)?.squeeze(1)?);
+        }
+        if heads.reads_pooled() {
+            parts.push(pooled.clone());
+        }
+        if heads.reads_latent() {
+            let z = z.ok_or_else(|| candle_core::Error::Msg("the heads read a latent this model lacks".into()))?;
+            parts.push(z.clone());
+        }
+        if parts.len() == 1 {
+            return Ok(parts.remove(0));
+        }
+        Tensor::cat(&parts, D::Minus1)
     }
 
     /// Forward pass of a feed-forward model over normalized observations `[B, obs_dim]`.

@@ -406,7 +406,7 @@ impl G1Env {
             if !sane {
                 break;
             }
-            let contacts = self.world.ground_contacts(self.cfg.physics.dt_s);
+            let contacts = self.world.ground_normal_forces(self.cfg.physics.dt_s);
             forbidden_contact |= contacts.iter().any(|(p, _)| self.contact_part_mask[*p]);
             foot_contact = [0, 1].map(|f| {
                 contacts
@@ -418,7 +418,8 @@ impl G1Env {
 
         if !sane || !self.state_is_sane() {
             self.n_diverged += 1;
-            return self.finish(0.0, EndReason::Diverged);
+            let penalty = self.divergence_penalty();
+            return self.finish(penalty, EndReason::Diverged);
         }
         let end = self.check_termination(forbidden_contact);
         let inputs = self.reward_inputs(prev_action, foot_contact, end.is_some_and(EndReason::is_termination));
@@ -523,6 +524,26 @@ impl G1Env {
             gait_phase: (self.step_in_episode as f32 * dt / self.cfg.rewards.gait_period_s).fract(),
             terminated,
         }
+    }
+
+    /// The reward of a step whose physics diverged: the termination penalty alone, booked like
+    /// any reward. A diverged episode ends as a fall would; without the penalty, diverging
+    /// would be a way out of the fall's penalty that a policy could learn to use.
+    fn divergence_penalty(&mut self) -> f32 {
+        let dt = self.cfg.control_dt_s();
+        let mut total = 0.0;
+        for (i, (term, weight)) in self.active_terms.iter().enumerate() {
+            if *term == RewardTerm::TerminationPenalty {
+                let r = weight * dt;
+                self.stats.terms[i] += r;
+                total += r;
+            }
+        }
+        if self.cfg.rewards.only_positive {
+            total = total.max(0.0);
+        }
+        self.stats.total += total;
+        total
     }
 
     fn accumulate_rewards(&mut self, inputs: &RewardInputs) -> f32 {

@@ -18,7 +18,8 @@ pub enum EndReason {
     BaseHeight,
     /// Roll or pitch beyond the limit.
     Orientation,
-    /// Non-finite or exploding state (terminal, no penalty, never bootstrapped).
+    /// Non-finite or exploding state: terminal with the termination penalty, like a fall (never
+    /// bootstrapped), and counted apart.
     Diverged,
 }
 

@@ -16,6 +16,12 @@ use crate::terrain::Ground;
 /// Gravity in m/s^2 along -z.
 pub const GRAVITY: f32 = 9.81;
 
+/// Passive viscous damping on every degree of freedom of the multibody (the twelve joints and
+/// the base's six), N m s/rad. Zero, as in the reference model: mjlab's `g1.xml` (from which the
+/// description is derived) sets no joint damping, and MuJoCo's free joint has none; the only
+/// joint damping is the PD's `kd`, which the actuation presets set and the episode scales.
+pub const JOINT_DAMPING: f32 = 0.0;
+
 /// Which part of the robot a collider belongs to (index into the robot's part list).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Part {
@@ -51,6 +57,9 @@ pub struct G1World {
     parts: Vec<Part>,
     /// Torques applied in the last substep (after clamping and strength), N m.
     last_torques: [f32; N_JOINTS],
+    /// Where the base body's frame origin sits in the pelvis frame: the base's centre of mass
+    /// (with the episode's offset). See [`G1World::build`] for why the body is placed there.
+    base_com_in_pelvis: Vector,
 }
 
 /// Joint-level gains after the per-episode scales.
@@ -103,15 +112,23 @@ impl G1World {
         let ground_collider = insert_ground(&mut world, ground, dynamics);
         let mut parts = Vec::new();
 
+        // rapier 0.36's free multibody root integrates its generalized velocity as the velocity
+        // of the body's frame origin and rotates about that origin, while its dynamics treat the
+        // same velocity as the centre of mass's. With the pelvis frame (CoM 0.14 m above its
+        // origin) every base rotation would add a fake translation of ω × 0.14 m. The base body
+        // therefore has its frame origin at its centre of mass; colliders and hip joints are
+        // placed relative to it, and `base_pose` maps back to the pelvis frame.
+        let base_com_in_pelvis = vec3(robot.base.com) + vec3(dynamics.com_offset);
+        let from_pelvis = -base_com_in_pelvis;
         let base = world.bodies.insert(
             RigidBodyBuilder::dynamic()
-                .pose(base_pose)
+                .pose(base_pose * Pose::from_translation(base_com_in_pelvis))
                 .can_sleep(false)
                 .additional_mass_properties(base_mass_properties(robot, dynamics)),
         );
         for shape in &robot.base.colliders {
             let collider = world.colliders.insert_with_parent(
-                robot_collider(shape, dynamics, BASE_GROUP, GROUND_GROUP),
+                robot_collider(shape, from_pelvis, dynamics, BASE_GROUP, GROUND_GROUP),
                 base,
                 &mut world.bodies,
             );
@@ -147,7 +164,7 @@ impl G1World {
             );
             for shape in &link.colliders {
                 let collider = world.colliders.insert_with_parent(
-                    robot_collider(shape, dynamics, own, GROUND_GROUP | other),
+                    robot_collider(shape, Vector::ZERO, dynamics, own, GROUND_GROUP | other),
                     body,
                     &mut world.bodies,
                 );
@@ -159,8 +176,17 @@ impl G1World {
             }
             local_axes[j] = vec3(link.axis);
             effort_limits[j] = link.effort_limit;
-            world.multibody_joints.insert(parent, body, revolute_joint(link), true);
+            // The hips hang from the pelvis frame, whose origin is `from_pelvis` off the base's.
+            let parent_offset = if parent == base { from_pelvis } else { Vector::ZERO };
+            world
+                .multibody_joints
+                .insert(parent, body, revolute_joint(link, parent_offset), true);
             links[j] = body;
+        }
+        // Mass properties otherwise reach the bodies only inside the first step (masses read 0
+        // before it).
+        for h in std::iter::once(base).chain(links) {
+            world.bodies[h].recompute_mass_properties_from_colliders(&world.colliders);
         }
 
         let multibody = world
@@ -180,6 +206,7 @@ impl G1World {
             ground_collider,
             parts,
             last_torques: [0.0; N_JOINTS],
+            base_com_in_pelvis,
         };
         g1.init_multibody(robot, q);
         g1
@@ -195,17 +222,17 @@ impl G1World {
                 .expect("every leg link is in the multibody")
                 .id;
         }
-        let link_ids = self.link_ids;
+        self.refresh_dof_indices();
         let mb = self
             .world
             .multibody_joints
             .get_multibody_mut(self.multibody)
             .expect("the robot's multibody exists");
         mb.set_self_contacts_enabled(true);
-        for (j, id) in link_ids.iter().enumerate() {
-            self.dof_idx[j] = mb.link(*id).expect("link ids come from the set").assembly_id();
-        }
         let mut disp = vec![0.0; mb.ndofs()];
+        // rapier gives every angular degree of freedom (the base's rotation included) a damping
+        // of 0.1 N m s/rad by default; the reference model has none (see `JOINT_DAMPING`).
+        mb.damping_mut().fill(JOINT_DAMPING);
         for j in 0..N_JOINTS {
             mb.armature_mut()[self.dof_idx[j]] = robot.links[j].armature;
             disp[self.dof_idx[j]] = q[j];
@@ -213,6 +240,15 @@ impl G1World {
         mb.apply_displacements(&disp);
         mb.forward_kinematics(&self.world.bodies, true);
         mb.update_rigid_bodies(&mut self.world.bodies, true);
+    }
+
+    /// Reads each joint's index in the generalized coordinates (they move when the root changes
+    /// between free and fixed).
+    fn refresh_dof_indices(&mut self) {
+        let mb = &self.world.multibody_joints[self.multibody];
+        for (j, id) in self.link_ids.iter().enumerate() {
+            self.dof_idx[j] = mb.link(*id).expect("link ids come from the set").assembly_id();
+        }
     }
 
     fn multibody(&self) -> &Multibody {
@@ -227,6 +263,11 @@ impl G1World {
                 .map(|l| l.joint().coords()[3])
                 .unwrap_or(f32::NAN)
         })
+    }
+
+    /// Index of joint `j` (policy order) in the multibody's generalized coordinates.
+    pub fn dof_index(&self, j: usize) -> usize {
+        self.dof_idx[j]
     }
 
     /// Joint velocities in policy order, rad/s.
@@ -280,59 +321,154 @@ impl G1World {
     }
 
     /// Adds `dv` (world frame, m/s) to the base's linear velocity. Rapier ignores `set_linvel` on
-    /// an awake multibody root, so this writes the root's generalized velocity directly.
+    /// an awake multibody root, so this writes the root's generalized velocity directly (the
+    /// velocity of the base's centre of mass, which is the base body's frame origin).
     pub fn push(&mut self, dv: Vector) {
+        let mut v = self.multibody_mut().generalized_velocity_mut();
+        v[0] += dv.x;
+        v[1] += dv.y;
+        v[2] += dv.z;
+    }
+
+    /// Base (pelvis) pose in the world.
+    pub fn base_pose(&self) -> Pose {
+        *self.world.bodies[self.base].position() * Pose::from_translation(-self.base_com_in_pelvis)
+    }
+
+    /// Base linear velocity of the pelvis origin in the world frame.
+    pub fn base_linvel_world(&self) -> Vector {
+        self.velocity_at(0, self.base_pose().translation)
+    }
+
+    /// Base angular velocity in the world frame.
+    pub fn base_angvel_world(&self) -> Vector {
+        self.body_velocity(0).1
+    }
+
+    /// Pose of body `body_idx` (0 = base, in the pelvis frame; 1 + j = link of joint j).
+    pub fn body_pose(&self, body_idx: usize) -> Pose {
+        if body_idx == 0 {
+            self.base_pose()
+        } else {
+            *self.world.bodies[self.links[body_idx - 1]].position()
+        }
+    }
+
+    /// World velocity of the origin of body `body_idx` (the pelvis origin for the base).
+    pub fn body_linvel(&self, body_idx: usize) -> Vector {
+        self.velocity_at(body_idx, self.body_pose(body_idx).translation)
+    }
+
+    /// World velocity of the point `p` (world frame) moving with body `body_idx`.
+    fn velocity_at(&self, body_idx: usize, p: Vector) -> Vector {
+        let (v_com, w) = self.body_velocity(body_idx);
+        v_com + w.cross(p - self.body_center_of_mass(body_idx))
+    }
+
+    /// World centre of mass of body `body_idx`.
+    fn body_center_of_mass(&self, body_idx: usize) -> Vector {
+        self.world.bodies[self.body_handle(body_idx)].center_of_mass()
+    }
+
+    fn body_handle(&self, body_idx: usize) -> RigidBodyHandle {
+        if body_idx == 0 {
+            self.base
+        } else {
+            self.links[body_idx - 1]
+        }
+    }
+
+    /// Linear velocity of the centre of mass and angular velocity of body `body_idx`, both in
+    /// the world frame, from the multibody's current generalized velocity and body Jacobian.
+    ///
+    /// The rigid bodies' own velocities are refreshed from the multibody only at the start of
+    /// the next step, so after a step they are one substep old; the Jacobians and generalized
+    /// velocities are current (the poses were updated with them).
+    fn body_velocity(&self, body_idx: usize) -> (Vector, Vector) {
+        let mb = self.multibody();
+        let link = if body_idx == 0 { 0 } else { self.link_ids[body_idx - 1] };
+        let jac = mb.body_jacobian(link);
+        let qd = mb.generalized_velocity();
+        let row = |r: usize| jac.row(r).iter().zip(qd.iter()).map(|(a, b)| a * b).sum::<f32>();
+        (Vector::new(row(0), row(1), row(2)), Vector::new(row(3), row(4), row(5)))
+    }
+
+    /// Linear momentum of the whole robot, kg m/s.
+    pub fn linear_momentum(&self) -> Vector {
+        (0..=N_JOINTS)
+            .map(|b| self.body_velocity(b).0 * self.world.bodies[self.body_handle(b)].mass())
+            .sum()
+    }
+
+    /// Kinetic energy of the robot: every body's translation and rotation plus the motors'
+    /// reflected rotor inertia (armature), J.
+    pub fn kinetic_energy(&self) -> f32 {
+        let bodies: f32 = (0..=N_JOINTS)
+            .map(|b| {
+                let rb = &self.world.bodies[self.body_handle(b)];
+                let (v, w) = self.body_velocity(b);
+                let rot = rb.rotation();
+                let w_local = rot.inverse() * w;
+                let inertia = rb.mass_properties().local_mprops.reconstruct_inertia_matrix();
+                0.5 * rb.mass() * v.length_squared() + 0.5 * w_local.dot(inertia * w_local)
+            })
+            .sum();
+        let mb = self.multibody();
+        let qd = mb.generalized_velocity();
+        let rotors: f32 = self
+            .dof_idx
+            .iter()
+            .map(|&d| 0.5 * mb.armature()[d] * qd[d] * qd[d])
+            .sum();
+        bodies + rotors
+    }
+
+    /// Gravitational potential energy of the robot relative to z = 0, J.
+    pub fn potential_energy(&self) -> f32 {
+        let g = -self.world.gravity.z;
+        (0..=N_JOINTS)
+            .map(|b| self.world.bodies[self.body_handle(b)].mass() * g * self.body_center_of_mass(b).z)
+            .sum()
+    }
+
+    /// Pins the base in place (a robot hung on a stand): the multibody root becomes fixed.
+    pub fn fix_base(&mut self) {
+        self.world.bodies[self.base].set_body_type(RigidBodyType::Fixed, true);
+        let bodies = &self.world.bodies;
         let mb = self
             .world
             .multibody_joints
             .get_multibody_mut(self.multibody)
             .expect("the robot's multibody exists");
-        let mut v = mb.generalized_velocity_mut();
-        v[0] += dv.x;
-        v[1] += dv.y;
-        v[2] += dv.z;
-        // The rigid bodies mirror the multibody velocities only after the next step; update the
-        // base's so that reads before the next step are consistent.
-        let base = &mut self.world.bodies[self.base];
-        let lin = base.linvel() + dv;
-        base.set_linvel(lin, false);
+        mb.forward_kinematics(bodies, true);
+        self.refresh_dof_indices();
     }
 
-    /// Base (pelvis) pose in the world.
-    pub fn base_pose(&self) -> Pose {
-        *self.world.bodies[self.base].position()
+    /// Per-joint effective inertia `1 / (M⁻¹)_jj` (kg m², armature included) at the current
+    /// configuration: what joint `j`'s PD acts on with every other degree of freedom free. A
+    /// contact or a pinned body can only add to it.
+    pub fn effective_joint_inertias(&mut self) -> [f32; N_JOINTS] {
+        let bodies = &self.world.bodies;
+        let mb = self
+            .world
+            .multibody_joints
+            .get_multibody_mut(self.multibody)
+            .expect("the robot's multibody exists");
+        let inv = mb.dof_inverse_inertia(bodies);
+        std::array::from_fn(|j| 1.0 / inv[self.dof_idx[j]])
     }
 
-    /// Base linear velocity of the pelvis origin in the world frame.
-    pub fn base_linvel_world(&self) -> Vector {
-        let rb = &self.world.bodies[self.base];
-        rb.velocity_at_point(rb.translation())
+    fn multibody_mut(&mut self) -> &mut Multibody {
+        self.world
+            .multibody_joints
+            .get_multibody_mut(self.multibody)
+            .expect("the robot's multibody exists")
     }
 
-    /// Base angular velocity in the world frame.
-    pub fn base_angvel_world(&self) -> Vector {
-        self.world.bodies[self.base].angvel()
-    }
-
-    /// Pose of body `body_idx` (0 = base, 1 + j = link of joint j).
-    pub fn body_pose(&self, body_idx: usize) -> Pose {
-        let h = if body_idx == 0 {
-            self.base
-        } else {
-            self.links[body_idx - 1]
-        };
-        *self.world.bodies[h].position()
-    }
-
-    /// World velocity of the origin of body `body_idx`.
-    pub fn body_linvel(&self, body_idx: usize) -> Vector {
-        let h = if body_idx == 0 {
-            self.base
-        } else {
-            self.links[body_idx - 1]
-        };
-        let rb = &self.world.bodies[h];
-        rb.velocity_at_point(rb.translation())
+    /// The multibody's generalized velocity (the base's 6 degrees of freedom first, while the
+    /// base is free), for tests and tools that stage unusual motions.
+    pub fn generalized_velocity_mut(&mut self) -> rapier3d::na::DVectorViewMut<'_, f32> {
+        self.multibody_mut().generalized_velocity_mut()
     }
 
     /// The robot's collision parts.
@@ -350,9 +486,10 @@ impl G1World {
         &self.world.colliders[collider]
     }
 
-    /// Ground-contact force (world frame, N, on the robot) of every part touching the ground in
-    /// the last substep; parts not in contact are absent.
-    pub fn ground_contacts(&self, dt_s: f32) -> Vec<(usize, Vector)> {
+    /// Normal ground-contact force (world frame, N, on the robot) of every part touching the
+    /// ground in the last substep; parts not in contact are absent. Friction is not included:
+    /// rapier keeps the friction impulses in a per-step tangent basis it does not expose.
+    pub fn ground_normal_forces(&self, dt_s: f32) -> Vec<(usize, Vector)> {
         let mut res = Vec::new();
         for pair in self.world.narrow_phase.contact_pairs_with(self.ground_collider) {
             if !pair.has_any_active_contact() {
@@ -442,8 +579,9 @@ pub fn configure_solver(params: &mut IntegrationParameters, physics: &PhysicsCon
     params.static_contact_softness.natural_frequency = dynamics.contact_stiffness_hz;
 }
 
-/// The base's mass properties with the episode's added mass and centre-of-mass offset. The
-/// inertia is scaled with the mass, so the body stays a consistent (scaled) rigid body.
+/// The base's mass properties with the episode's added mass, in the base body's frame (whose
+/// origin is the centre of mass, the episode's offset included). The inertia is scaled with the
+/// mass, so the body stays a consistent (scaled) rigid body.
 fn base_mass_properties(robot: &RobotDescription, dynamics: &DynamicsParams) -> MassProperties {
     let base = &robot.base;
     let mass = base.mass + dynamics.added_mass;
@@ -454,20 +592,30 @@ fn base_mass_properties(robot: &RobotDescription, dynamics: &DynamicsParams) -> 
         Vector::new(i[0][1], i[1][1], i[2][1]) * scale,
         Vector::new(i[0][2], i[1][2], i[2][2]) * scale,
     );
-    MassProperties::with_inertia_matrix(vec3(base.com) + vec3(dynamics.com_offset), mass, inertia)
+    MassProperties::with_inertia_matrix(Vector::ZERO, mass, inertia)
 }
 
-fn robot_collider(shape: &ColliderShape, dynamics: &DynamicsParams, own: Group, filter: Group) -> ColliderBuilder {
+/// The collider of `shape`, moved by `offset` (the shape is given in the description's frame,
+/// the collider is placed in the body's).
+fn robot_collider(
+    shape: &ColliderShape,
+    offset: Vector,
+    dynamics: &DynamicsParams,
+    own: Group,
+    filter: Group,
+) -> ColliderBuilder {
     let builder = match shape {
-        ColliderShape::Sphere { center, radius, .. } => ColliderBuilder::ball(*radius).translation(vec3(*center)),
+        ColliderShape::Sphere { center, radius, .. } => {
+            ColliderBuilder::ball(*radius).translation(vec3(*center) + offset)
+        }
         ColliderShape::Capsule { a, b, radius, .. } => {
-            ColliderBuilder::capsule_from_endpoints(vec3(*a), vec3(*b), *radius)
+            ColliderBuilder::capsule_from_endpoints(vec3(*a) + offset, vec3(*b) + offset, *radius)
         }
         ColliderShape::Box {
             center,
             half_extents: h,
             ..
-        } => ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(vec3(*center)),
+        } => ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(vec3(*center) + offset),
     };
     with_contact_material(builder, dynamics)
         .density(0.0)
@@ -497,8 +645,9 @@ pub fn insert_ground(world: &mut PhysicsWorld, ground: &Ground, dynamics: &Dynam
 
 /// The revolute joint of `link`: frame 1 is the child frame's pose in the parent, rotated so that
 /// its x axis is the joint axis; frame 2 is the same rotation in the child. At angle 0 the child
-/// frame therefore sits exactly where the description puts it.
-fn revolute_joint(link: &crate::robot::LinkDescription) -> GenericJoint {
+/// frame therefore sits exactly where the description puts it. `parent_offset` moves the anchor
+/// from the description's parent frame into the parent body's frame.
+fn revolute_joint(link: &crate::robot::LinkDescription, parent_offset: Vector) -> GenericJoint {
     let axis = vec3(link.axis);
     let mut joint: GenericJoint = RevoluteJointBuilder::new(axis)
         .limits(link.limits)
@@ -507,7 +656,7 @@ fn revolute_joint(link: &crate::robot::LinkDescription) -> GenericJoint {
         .into();
     let axis_frame = joint.local_frame2.rotation;
     joint.set_local_frame1(Pose::from_parts(
-        vec3(link.parent_pos),
+        vec3(link.parent_pos) + parent_offset,
         quat(link.parent_quat) * axis_frame,
     ));
     joint.set_local_frame2(Pose::from_parts(Vector::ZERO, axis_frame));

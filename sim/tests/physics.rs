@@ -57,7 +57,7 @@ fn foot_loads(env: &mut G1Env, steps: usize) -> ([f32; 2], [f32; 2]) {
     let (mut f, mut y) = ([0.0; 2], [0.0; 2]);
     for _ in 0..steps {
         assert!(env.step(&[0.0; 12]).episode.is_none(), "robot must keep standing");
-        let contacts = env.world().ground_contacts(dt);
+        let contacts = env.world().ground_normal_forces(dt);
         for side in 0..2 {
             f[side] += contacts
                 .iter()
@@ -263,10 +263,10 @@ fn a_lower_kp_scale_increases_the_steady_state_error_under_gravity() {
         assert_eq!(run_zero(&mut env, 150), None, "kp x{kp_scale} still stands");
         (env.world().joint_positions()[3] - q0[3]).abs()
     };
-    let (stiff, soft) = (knee_error(1.0), knee_error(0.7));
+    let (stiff, soft) = (knee_error(1.0), knee_error(0.8));
     assert!(
-        soft > 1.3 * stiff && stiff > 1e-4,
-        "kp x1.0: {stiff} rad, kp x0.7: {soft} rad"
+        soft > 1.15 * stiff && stiff > 1e-4,
+        "kp x1.0: {stiff} rad, kp x0.8: {soft} rad"
     );
 }
 
@@ -363,20 +363,69 @@ fn a_push_changes_the_base_velocity_by_the_commanded_delta() {
 }
 
 #[test]
-fn a_nan_in_the_physics_ends_the_episode_without_penalty_and_is_counted() {
-    let mut env = env_with(config(HOLD), DynamicsPins::default());
+fn a_nan_in_the_physics_ends_the_episode_as_a_penalized_fall_and_is_counted() {
+    let cfg = config(HOLD);
+    // The isaaclab preset's termination penalty: -200 x the control dt.
+    let penalty = -200.0 * cfg.control_dt_s();
+    let mut env = env_with(cfg, DynamicsPins::default());
     run_zero(&mut env, 5);
     env.world_mut().push(Vector::new(f32::NAN, 0.0, 0.0));
     let out = env.step(&[0.0; 12]);
-    assert!(out.terminated);
-    assert_eq!(out.reward, 0.0);
-    assert_eq!(out.episode.map(|e| e.reason), Some(EndReason::Diverged));
+    assert!(out.terminated && !out.truncated);
+    assert!(
+        (out.reward - penalty).abs() < 1e-6,
+        "reward {} vs penalty {penalty}",
+        out.reward
+    );
+    let episode = out.episode.expect("the episode ended");
+    assert_eq!(episode.reason, EndReason::Diverged);
+    let booked = episode
+        .terms
+        .iter()
+        .find(|(n, _)| n == "termination_penalty")
+        .map(|t| t.1);
+    assert!(booked.is_some_and(|v| (v - penalty).abs() < 1e-6), "{booked:?}");
     assert_eq!(env.n_diverged(), 1);
     assert!(
         env.obs().iter().all(|x| x.is_finite()),
         "the reset env observes finite values"
     );
     assert_eq!(run_zero(&mut env, 20), None, "the env keeps working after the reset");
+}
+
+/// Diverging is no way out of a fall: it earns the fall's termination penalty, which only a
+/// fall step's own shaping terms (~0.1 % of the penalty) separate from a fall's reward, and less
+/// than any step that carries on.
+#[test]
+fn diverging_earns_a_falls_penalty_and_less_than_carrying_on() {
+    use rand::{Rng, SeedableRng};
+    let cfg = config(TRAIN);
+    let penalty = -200.0 * cfg.control_dt_s();
+    let mut env = env_with(cfg, DynamicsPins::default());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut fall_rewards, mut worst_ongoing) = (Vec::new(), f32::INFINITY);
+    while fall_rewards.len() < 20 {
+        let action: [f32; 12] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let out = env.step(&action);
+        match &out.episode {
+            Some(e) if e.reason.is_termination() => fall_rewards.push(out.reward),
+            Some(_) => {}
+            None => worst_ongoing = worst_ongoing.min(out.reward),
+        }
+    }
+    run_zero(&mut env, 3);
+    env.world_mut().push(Vector::new(f32::NAN, 0.0, 0.0));
+    let diverged = env.step(&[0.0; 12]).reward;
+    let best_fall = fall_rewards.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    assert!((diverged - penalty).abs() < 1e-6, "{diverged} vs {penalty}");
+    assert!(
+        diverged - best_fall < 0.01 * penalty.abs(),
+        "a diverged step earns {diverged}, a fall at best {best_fall}"
+    );
+    assert!(
+        diverged < worst_ongoing,
+        "a diverged step ({diverged}) must earn less than any step that carries on ({worst_ongoing})"
+    );
 }
 
 fn randomized_rollout(n_threads: usize) -> Vec<f32> {

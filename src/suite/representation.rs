@@ -326,7 +326,10 @@ pub fn run_interventions(
     threads: usize,
 ) -> anyhow::Result<serde_json::Value> {
     let pc = driver.config().clone();
-    if pc.kind != policy::ModelKind::Dynamite || pc.latent != policy::LatentKind::Factorized || !pc.heads_use_latent {
+    if pc.kind != policy::ModelKind::Dynamite
+        || pc.latent != policy::LatentKind::Factorized
+        || !pc.head_input().reads_latent()
+    {
         return Ok(json!({ "skipped": "interventions need DynaMITE heads conditioned on a factorized latent" }));
     }
     let run = (envs, steps, seed, threads);

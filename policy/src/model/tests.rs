@@ -53,12 +53,35 @@ fn every_variable_of_every_model_receives_a_nonzero_gradient() -> Result<()> {
             ..Default::default()
         },
         PolicyConfig {
-            kind: ModelKind::Dynamite,
-            heads_use_latent: false,
+            kind: ModelKind::Lstm,
             ..Default::default()
         },
-    ];
+    ]
+    .into_iter()
+    .chain(
+        // Every head layout of every history model (the trunk and latent heads must be trained
+        // whatever the heads read).
+        [
+            HeadInput::ObsLatent,
+            HeadInput::PooledLatent,
+            HeadInput::Pooled,
+            HeadInput::ObsPooled,
+        ]
+        .into_iter()
+        .map(|heads| PolicyConfig {
+            kind: ModelKind::Dynamite,
+            heads: Some(heads),
+            ..Default::default()
+        })
+        .chain([HeadInput::Pooled, HeadInput::ObsPooled].map(|heads| PolicyConfig {
+            kind: ModelKind::Transformer,
+            heads: Some(heads),
+            ..Default::default()
+        })),
+    );
+    let mut kinds_seen = std::collections::BTreeSet::new();
     for cfg in configs {
+        kinds_seen.insert(format!("{:?}", cfg.kind));
         let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
         let act = batch(8, 12, 2);
         let loss = if cfg.is_recurrent() {
@@ -83,9 +106,113 @@ fn every_variable_of_every_model_receives_a_nonzero_gradient() -> Result<()> {
                 .get(&var)
                 .unwrap_or_else(|| panic!("{:?}: `{name}` got no gradient", cfg.kind));
             let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
-            assert!(norm > 0.0, "{:?}: `{name}` has a zero gradient", cfg.kind);
+            assert!(
+                norm > 0.0,
+                "{:?} {:?}: `{name}` has a zero gradient",
+                cfg.kind,
+                cfg.heads
+            );
         }
     }
+    assert_eq!(kinds_seen.len(), 4, "every model kind is covered: {kinds_seen:?}");
+    Ok(())
+}
+
+#[test]
+fn the_heads_input_width_follows_the_head_layout() -> Result<()> {
+    let width = |kind, heads| -> Result<usize> {
+        let cfg = PolicyConfig {
+            kind,
+            heads,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
+        let w = model
+            .named_vars()
+            .into_iter()
+            .find(|(n, _)| n == "actor.0.weight")
+            .map(|(_, v)| v.dims()[1])
+            .expect("the actor has a first layer");
+        Ok(w)
+    };
+    // The paper's DynaMITE: [o_t ; z] = 48 + 24.
+    assert_eq!(width(ModelKind::Dynamite, None)?, 72);
+    assert_eq!(width(ModelKind::Dynamite, Some(HeadInput::PooledLatent))?, 128 + 24);
+    assert_eq!(width(ModelKind::Dynamite, Some(HeadInput::Pooled))?, 128);
+    assert_eq!(width(ModelKind::Dynamite, Some(HeadInput::ObsPooled))?, 48 + 128);
+    assert_eq!(width(ModelKind::Transformer, None)?, 128);
+    assert!(
+        ActorCritic::new(
+            &PolicyConfig {
+                kind: ModelKind::Transformer,
+                heads: Some(HeadInput::ObsLatent),
+                ..Default::default()
+            },
+            0,
+            &Device::Cpu
+        )
+        .is_err(),
+        "a Transformer has no latent for its heads to read"
+    );
+    Ok(())
+}
+
+/// With the paper's bottleneck the heads see the history only through z: a different history
+/// with the same current observation and the same z gives the same action and value. The
+/// study code's `[h ; z]` heads do not have that property (the control).
+#[test]
+fn with_the_bottleneck_the_history_reaches_the_heads_only_through_the_latent() -> Result<()> {
+    let run = |heads: HeadInput| -> Result<(f32, f32, f32)> {
+        let cfg = PolicyConfig {
+            kind: ModelKind::Dynamite,
+            heads: Some(heads),
+            output_gain: 1.0,
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 3, &Device::Cpu)?;
+        let (b, l) = (4, cfg.history_len);
+        let obs = batch(b * l, 48, 5).reshape((b, l, 48))?;
+        let prev_act = batch(b * l, 12, 6).reshape((b, l, 12))?;
+        let mask = Tensor::ones((b, l), DType::F32, &Device::Cpu)?;
+        // Another history: the first L-1 tokens differ, the current one (o_t, a_{t-1}) is kept.
+        let other_past = batch(b * (l - 1), 48, 50).reshape((b, l - 1, 48))?;
+        let obs2 = Tensor::cat(&[&other_past, &obs.narrow(1, l - 1, 1)?], 1)?;
+        let a = PolicyInput::History {
+            obs,
+            prev_act: prev_act.clone(),
+            mask: mask.clone(),
+        };
+        let b2 = PolicyInput::History {
+            obs: obs2,
+            prev_act,
+            mask,
+        };
+        // Hold z at the same values in both passes.
+        let z = LatentClamp {
+            start: 0,
+            values: (0..cfg.latent_dim()).map(|i| (i as f32 * 0.37).sin() * 0.8).collect(),
+        };
+        let (out_a, out_b) = (
+            model.forward_clamped(&a, Some(&z))?,
+            model.forward_clamped(&b2, Some(&z))?,
+        );
+        let free_a = model.forward_input(&a)?;
+        let free_b = model.forward_input(&b2)?;
+        let max = |x: Tensor| -> Result<f32> { x.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
+        Ok((
+            max((out_a.mean - out_b.mean)?)?,
+            max((out_a.value - out_b.value)?)?,
+            max((free_a.features.expect("z") - free_b.features.expect("z"))?)?,
+        ))
+    };
+    let (d_act, d_value, d_z) = run(HeadInput::ObsLatent)?;
+    assert!(d_z > 1e-3, "the other history must change z when it is free: {d_z}");
+    assert!(
+        d_act == 0.0 && d_value == 0.0,
+        "h leaked past the bottleneck: {d_act}, {d_value}"
+    );
+    let (d_act, _, _) = run(HeadInput::PooledLatent)?;
+    assert!(d_act > 1e-3, "the [h ; z] heads see the history directly: {d_act}");
     Ok(())
 }
 
