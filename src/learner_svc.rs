@@ -102,6 +102,13 @@ struct Learner {
 /// Runs the learner until its budget is spent or it is stopped.
 pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
+    if cfg.sim.task.randomization_curriculum.enabled {
+        // The actors sample the dynamics; they would need the scale with every weights message.
+        anyhow::bail!(
+            "invalid config `task.randomization_curriculum.enabled` = true: the distributed learner \
+             does not broadcast the curriculum's scale yet; allowed here: false (use `dynamite train`)"
+        );
+    }
     let dir = args.runs_dir.join(&args.bus.run);
     let sim_id = sim_identity(&args.config);
     let setup = trainer_setup(&cfg, &sim_id);

@@ -93,6 +93,16 @@ impl EpisodeAgg {
         }
     }
 
+    /// Mean length in control steps of the episodes added (None when none ended).
+    pub fn mean_length(&self) -> Option<f32> {
+        (self.n > 0).then(|| (self.len / self.n as f64) as f32)
+    }
+
+    /// Mean tracking error of the episodes long enough to measure it (None when there are none).
+    pub fn mean_tracking_error(&self) -> Option<f32> {
+        (self.track_n > 0).then(|| (self.track_xy / self.track_n as f64) as f32)
+    }
+
     /// Means over the episodes added (nulls when none ended).
     pub fn to_json(&self) -> serde_json::Value {
         let n = self.n.max(1) as f64;
@@ -175,11 +185,15 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         0,
         cfg.train.sim_threads,
     )?;
+    let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
     let trainer = if args.resume {
         check_resume_config(&cfg, &dir)?;
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
+        if let Some(scale) = extra.get("randomization_scale").and_then(serde_json::Value::as_f64) {
+            randomization_scale = scale as f32;
+        }
         let envs = collector_state_path(&stem);
         if envs.exists() {
             let bytes = std::fs::read(&envs).with_context(|| format!("reading {}", envs.display()))?;
@@ -200,7 +214,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
         Trainer::new(setup)?
     };
-    train(&cfg, &dir, trainer, collector)
+    train(&cfg, &dir, trainer, collector, randomization_scale)
 }
 
 /// The metrics line of one iteration.
@@ -280,7 +294,16 @@ fn set_aside_metrics_after(path: &Path, first_iteration: u64) -> anyhow::Result<
     Ok(())
 }
 
-fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Collector) -> anyhow::Result<()> {
+/// Runs iterations until the budget is spent. `randomization_scale` is the randomization
+/// curriculum's scale for the first of them (saved with every checkpoint).
+fn train(
+    cfg: &RunConfig,
+    dir: &Path,
+    mut trainer: Trainer,
+    mut collector: Collector,
+    mut randomization_scale: f32,
+) -> anyhow::Result<()> {
+    let curriculum = &cfg.sim.task.randomization_curriculum;
     let first_iteration = trainer.iteration() + 1;
     // A resumed run appends to the metrics of the iterations before it.
     if first_iteration > 1 {
@@ -302,13 +325,14 @@ fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Colle
         // after that iteration: stats from the reset states alone (zero joint velocities) would
         // blow up the inputs of the first rollout.
         let frozen = trainer.normalizer().clone();
+        collector.set_randomization_scale(randomization_scale);
         let rollout = collector.collect(trainer.model(), &frozen)?;
         let mut agg = EpisodeAgg::default();
         for (_, ep) in &rollout.episodes {
             agg.add(ep);
         }
         let report = trainer.update(&rollout.storage, &rollout.last_values)?;
-        let line = metrics_line(
+        let mut line = metrics_line(
             &trainer,
             &report,
             &agg,
@@ -319,6 +343,12 @@ fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Colle
             ),
             start.elapsed().as_secs_f64(),
             collector.n_diverged(),
+        );
+        line["randomization_scale"] = json!(randomization_scale);
+        randomization_scale = curriculum.next_scale(
+            randomization_scale,
+            agg.mean_length().map(|l| l / cfg.sim.episode_steps() as f32),
+            agg.mean_tracking_error(),
         );
         writeln!(metrics, "{line}")?;
         metrics.flush()?;
@@ -333,7 +363,10 @@ fn train(cfg: &RunConfig, dir: &Path, mut trainer: Trainer, mut collector: Colle
                 &collector_state_path(&trainer.checkpoint_stem(&ckpt)),
                 &collector.state_bytes()?,
             )?;
-            let stem = trainer.save(&ckpt, json!({ "action_rngs": collector.rngs() }))?;
+            let stem = trainer.save(
+                &ckpt,
+                json!({ "action_rngs": collector.rngs(), "randomization_scale": randomization_scale }),
+            )?;
             prune_collector_states(&ckpt, &stem);
         }
         if out_of_time {

@@ -148,30 +148,48 @@ fn untimed(line: &serde_json::Value) -> serde_json::Value {
     serde_json::json!({
         "iteration": line["iteration"], "env_steps": line["env_steps"], "episode": line["episode"],
         "loss": line["loss"], "gradient_flow": line["gradient_flow"], "action_std": line["action_std"],
+        "randomization_scale": line["randomization_scale"],
     })
 }
 
 #[test]
 fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupted_run() {
+    // The MLP also runs the randomization curriculum, gated so that it widens after every
+    // iteration in which an episode ends: its scale must survive the resume too.
+    let curriculum = [
+        "--set",
+        "task.randomization_curriculum.enabled=true",
+        "--set",
+        "task.randomization_curriculum.step=0.3",
+        "--set",
+        "task.randomization_curriculum.min_length_fraction=0",
+        "--set",
+        "task.randomization_curriculum.max_tracking_error=100",
+    ];
     for model in ["mlp", "lstm", "dynamite"] {
         let dir = scratch(&format!("exact-{model}"));
+        let with_curriculum: &[&str] = if model == "mlp" { &curriculum } else { &[] };
         let common = [
-            "train",
-            "--task",
-            "randomized",
-            "--model",
-            model,
-            "--set",
-            "ppo.n_envs=8",
-            "--set",
-            "ppo.rollout_len=16",
-            "--set",
-            "ppo.minibatches=2",
-            "--set",
-            "ppo.epochs=2",
-            "--set",
-            "train.checkpoint_every=1",
-        ];
+            &[
+                "train",
+                "--task",
+                "randomized",
+                "--model",
+                model,
+                "--set",
+                "ppo.n_envs=8",
+                "--set",
+                "ppo.rollout_len=16",
+                "--set",
+                "ppo.minibatches=2",
+                "--set",
+                "ppo.epochs=2",
+                "--set",
+                "train.checkpoint_every=1",
+            ][..],
+            with_curriculum,
+        ]
+        .concat();
         let run = |name: &str, extra: &[&str]| {
             let args = [&common[..], &["--run", name], extra].concat();
             let out = dynamite(&dir, &args);
@@ -194,6 +212,16 @@ fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupt
         let (whole, parts) = (lines("whole"), lines("parts"));
         assert_eq!(whole.len(), 3);
         assert_eq!(whole, parts, "{model}: the resumed run's metrics differ");
+        let scales: Vec<f64> = whole
+            .iter()
+            .map(|l| l["randomization_scale"].as_f64().expect("the scale is logged"))
+            .collect();
+        if model == "mlp" {
+            assert_eq!(scales[0], 0.0, "the curriculum starts at the nominal point");
+            assert!(scales[2] > scales[0], "and widens: {scales:?}");
+        } else {
+            assert_eq!(scales, [1.0; 3], "without the curriculum, the full ranges");
+        }
         let weights =
             |name: &str| std::fs::read(dir.join("runs").join(name).join("ckpt/v000003.safetensors")).expect("weights");
         assert!(

@@ -127,6 +127,11 @@ impl Collector {
         self.first.len()
     }
 
+    /// Sets the randomization curriculum's scale in every env (from each env's next episode on).
+    pub fn set_randomization_scale(&mut self, scale: f32) {
+        self.venv.set_randomization_scale(scale);
+    }
+
     /// Envs whose physics diverged so far.
     pub fn n_diverged(&self) -> u64 {
         self.venv.n_diverged()

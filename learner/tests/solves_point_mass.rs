@@ -1,7 +1,9 @@
 //! PPO end to end on a small continuous-control problem: a 1-D point under velocity control
-//! must learn to drive itself to the origin (x' = x + 0.1 a, reward -|x'|, 10-step episodes that
-//! end in a time-out, so the time-out bootstrap is exercised too).
-
+//! must learn to drive itself to the origin (x' = x + 0.1 a, reward 1 - |x'|). Episodes end in a
+//! time-out after 10 steps, the time is not observed, the episodes start staggered and a rollout
+//! is 16 steps long, so time-outs fall inside rollouts. A time-out must bootstrap from the value
+//! of its final observation: the value of standing at the origin is then 1 / (1 - gamma) = 10,
+//! while treating time-outs as terminal would teach ~4 (the mean truncated return).
 #![allow(clippy::needless_range_loop)] // index loops over parallel arrays read clearer here
 use candle_core::{Device, Tensor};
 use learner::{Adam, AdamParams, PpoConfig, RolloutStorage, ppo_update};
@@ -12,7 +14,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 const N: usize = 64;
+/// Episode length (steps).
 const T: usize = 10;
+/// Rollout length: not a multiple of the episode length.
+const ROLLOUT: usize = 16;
+const GAMMA: f32 = 0.9;
 
 struct Points {
     x: Vec<f32>,
@@ -20,17 +26,14 @@ struct Points {
 }
 
 impl Points {
+    /// The position only: the time within the episode is not observed.
     fn obs(&self) -> Vec<f32> {
-        self.x
-            .iter()
-            .zip(&self.t)
-            .flat_map(|(x, t)| [*x, *t as f32 / T as f32])
-            .collect()
+        self.x.clone()
     }
 }
 
 fn forward(model: &ActorCritic, obs: &[f32]) -> (Vec<f32>, Vec<f32>, Tensor) {
-    let x = Tensor::from_vec(obs.to_vec(), (obs.len() / 2, 2), &Device::Cpu).expect("shape");
+    let x = Tensor::from_vec(obs.to_vec(), (obs.len(), 1), &Device::Cpu).expect("shape");
     let out = model.forward(&x).expect("forward");
     (
         out.mean.flatten_all().and_then(|t| t.to_vec1()).expect("mean"),
@@ -50,7 +53,7 @@ fn greedy_score(model: &ActorCritic) -> f32 {
         let (mean, _, _) = forward(model, &p.obs());
         for i in 0..N {
             p.x[i] += 0.1 * mean[i].clamp(-3.0, 3.0);
-            total -= p.x[i].abs();
+            total += 1.0 - p.x[i].abs();
             p.t[i] += 1;
         }
     }
@@ -58,34 +61,36 @@ fn greedy_score(model: &ActorCritic) -> f32 {
 }
 
 #[test]
-fn ppo_learns_to_drive_a_point_mass_to_the_origin() {
+fn ppo_learns_to_drive_a_point_mass_to_the_origin_and_bootstraps_time_outs() {
     let cfg = PpoConfig {
         n_envs: N,
-        rollout_len: T,
+        rollout_len: ROLLOUT,
         minibatches: 2,
         epochs: 5,
-        gamma: 0.9,
+        gamma: GAMMA,
         ..Default::default()
     };
     let pcfg = PolicyConfig {
-        obs_dim: 2,
+        obs_dim: 1,
         act_dim: 1,
         hidden: vec![32, 32],
         ..Default::default()
     };
     let model = ActorCritic::new(&pcfg, 1, &Device::Cpu).expect("model");
     let mut adam = Adam::new(model.named_vars(), AdamParams::default()).expect("adam");
-    let identity = ObsNormalizer::new(2);
+    let identity = ObsNormalizer::new(1);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut lr = cfg.learning_rate;
     let before = greedy_score(&model);
     let mut p = Points {
         x: (0..N).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        t: vec![0; N],
+        // Staggered: the envs' episodes end at different steps of a rollout.
+        t: (0..N).map(|i| i % T).collect(),
     };
-    for _ in 0..60 {
-        let mut storage = RolloutStorage::new(T, N, 2, 1);
-        for _ in 0..T {
+    let mut timeouts_inside = 0;
+    for _ in 0..80 {
+        let mut storage = RolloutStorage::new(ROLLOUT, N, 1, 1);
+        for step in 0..ROLLOUT {
             let obs = p.obs();
             let (mean, values, mean_t) = forward(&model, &obs);
             let std = model.log_std().exp().and_then(|t| t.to_vec1::<f32>()).expect("std")[0];
@@ -102,10 +107,11 @@ fn ppo_learns_to_drive_a_point_mass_to_the_origin() {
             let mut rewards = vec![0.0; N];
             for i in 0..N {
                 p.x[i] += 0.1 * actions[i].clamp(-3.0, 3.0);
-                rewards[i] = -p.x[i].abs();
+                rewards[i] = 1.0 - p.x[i].abs();
                 p.t[i] += 1;
                 if p.t[i] == T {
-                    final_obs.extend([p.x[i], 1.0]);
+                    final_obs.push(p.x[i]);
+                    timeouts_inside += usize::from(step + 1 < ROLLOUT);
                 }
             }
             let final_values = if final_obs.is_empty() {
@@ -133,8 +139,16 @@ fn ppo_learns_to_drive_a_point_mass_to_the_origin() {
             .learning_rate;
     }
     let after = greedy_score(&model);
+    assert!(timeouts_inside > 0, "time-outs fall inside rollouts");
     assert!(
-        after > 0.5 * before && after > -0.25,
+        after > before && after > 0.75,
         "mean reward per step: before {before}, after {after}"
+    );
+    let v_origin = forward(&model, &[0.0]).1[0];
+    let bootstrapped = 1.0 / (1.0 - GAMMA);
+    assert!(
+        (v_origin - bootstrapped).abs() < 0.25 * bootstrapped,
+        "the value of holding the origin is {v_origin}, not 1 / (1 - gamma) = {bootstrapped}: time-outs \
+         are not bootstrapped"
     );
 }

@@ -330,6 +330,9 @@ pub struct TaskConfig {
     pub pushes: PushConfig,
     /// Dynamics randomization ranges.
     pub randomization: RandomizationConfig,
+    /// How training widens the randomization ranges from the nominal point (off by default:
+    /// the full ranges from the first episode).
+    pub randomization_curriculum: RandomizationCurriculum,
     /// Terrain generation and curriculum (used by the `terrain` task).
     pub terrain: TerrainConfig,
 }
@@ -345,6 +348,7 @@ impl Default for TaskConfig {
             reset: ResetConfig::default(),
             pushes: PushConfig::default(),
             randomization: RandomizationConfig::default(),
+            randomization_curriculum: RandomizationCurriculum::default(),
             terrain: TerrainConfig::default(),
         }
     }
@@ -362,6 +366,7 @@ impl TaskConfig {
         self.terminations.validate()?;
         self.pushes.validate()?;
         self.randomization.validate()?;
+        self.randomization_curriculum.validate()?;
         self.terrain.validate()
     }
 }
@@ -645,6 +650,32 @@ impl Default for RandomizationConfig {
 }
 
 impl RandomizationConfig {
+    /// The ranges widened from the nominal point by `scale` in [0, 1]: each bound moves to
+    /// `nominal + scale (bound - nominal)`, so 0 pins every factor at its nominal value and 1 is
+    /// the configured range (delay bounds are rounded to whole steps).
+    pub fn scaled(&self, scale: f32) -> Self {
+        if scale >= 1.0 {
+            return self.clone();
+        }
+        let s = scale.max(0.0);
+        let n = crate::dynamics::DynamicsParams::nominal();
+        let widen = |r: Range, nominal: f32| r.map(|b| nominal + s * (b - nominal));
+        let delay = self
+            .delay_steps
+            .map(|b| (n.delay_steps as f32 + s * (b as f32 - n.delay_steps as f32)).round() as u32);
+        Self {
+            friction: widen(self.friction, n.friction),
+            added_mass: widen(self.added_mass, n.added_mass),
+            com_offset: widen(self.com_offset, n.com_offset[0]),
+            motor_strength: widen(self.motor_strength, n.motor_strength),
+            kp_scale: widen(self.kp_scale, n.kp_scale),
+            kd_scale: widen(self.kd_scale, n.kd_scale),
+            restitution: widen(self.restitution, n.restitution),
+            contact_stiffness_hz: widen(self.contact_stiffness_hz, n.contact_stiffness_hz),
+            delay_steps: delay,
+        }
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
         check_range(self.friction, "task.randomization.friction", [0.0, 5.0])?;
         check_range(self.added_mass, "task.randomization.added_mass", [-5.0, 20.0])?;
@@ -664,6 +695,88 @@ impl RandomizationConfig {
             "task.randomization.delay_steps",
             format!("{:?}", self.delay_steps),
             &format!("[lo, hi] with 0 <= lo <= hi <= {MAX_DELAY_STEPS}"),
+        )
+    }
+}
+
+/// A curriculum over the randomization ranges: training starts at `start_scale` of the ranges
+/// (0: the nominal point) and widens them by `step` after each iteration whose finished episodes
+/// last at least `min_length_fraction` of the time limit on average and track the command within
+/// `max_tracking_error` m/s, until the full ranges (scale 1) are reached. The scale never shrinks.
+/// Evaluation always uses the full ranges; the scale is logged per iteration and saved with
+/// every checkpoint, so a resumed run continues where it was.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomizationCurriculum {
+    /// Whether the curriculum runs (otherwise the full ranges from the start).
+    pub enabled: bool,
+    /// The scale of the first iteration, in [0, 1].
+    pub start_scale: f32,
+    /// How much the scale grows after a qualifying iteration, in (0, 1].
+    pub step: f32,
+    /// Mean episode length, as a fraction of the time limit, an iteration must reach.
+    pub min_length_fraction: f32,
+    /// Mean tracking error (m/s) an iteration must stay within.
+    pub max_tracking_error: f32,
+}
+
+impl Default for RandomizationCurriculum {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            start_scale: 0.0,
+            step: 0.05,
+            min_length_fraction: 0.8,
+            max_tracking_error: 0.4,
+        }
+    }
+}
+
+impl RandomizationCurriculum {
+    /// The scale training starts with: `start_scale` when enabled, else the full ranges.
+    pub fn initial_scale(&self) -> f32 {
+        if self.enabled { self.start_scale } else { 1.0 }
+    }
+
+    /// The scale after an iteration at `scale` whose finished episodes had mean length
+    /// `length_fraction` of the time limit and mean tracking error `tracking_error` (None when
+    /// no episode finished, or none was long enough to measure tracking).
+    pub fn next_scale(&self, scale: f32, length_fraction: Option<f32>, tracking_error: Option<f32>) -> f32 {
+        if !self.enabled || scale >= 1.0 {
+            return 1.0;
+        }
+        // Tracking is measured from t >= 2 s on: an iteration without a measurement had only
+        // short episodes, which the length gate already refuses at any useful threshold.
+        let qualifies = length_fraction.is_some_and(|l| l >= self.min_length_fraction)
+            && tracking_error.is_none_or(|e| e <= self.max_tracking_error);
+        if qualifies { (scale + self.step).min(1.0) } else { scale }
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let f = "task.randomization_curriculum";
+        check(
+            (0.0..=1.0).contains(&self.start_scale),
+            &format!("{f}.start_scale"),
+            self.start_scale,
+            "[0, 1]",
+        )?;
+        check(
+            self.step > 0.0 && self.step <= 1.0,
+            &format!("{f}.step"),
+            self.step,
+            "(0, 1]",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.min_length_fraction),
+            &format!("{f}.min_length_fraction"),
+            self.min_length_fraction,
+            "[0, 1]",
+        )?;
+        check(
+            self.max_tracking_error > 0.0,
+            &format!("{f}.max_tracking_error"),
+            self.max_tracking_error,
+            "> 0 (m/s)",
         )
     }
 }
@@ -846,6 +959,55 @@ impl RewardConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scaled_ranges_grow_from_the_nominal_point_to_the_full_ranges() {
+        let full = RandomizationConfig {
+            friction: [0.3, 2.0],
+            added_mass: [-2.0, 5.0],
+            contact_stiffness_hz: [30.0, 90.0],
+            delay_steps: [0, 3],
+            ..RandomizationConfig::default()
+        };
+        let none = full.scaled(0.0);
+        assert_eq!(
+            none,
+            RandomizationConfig::default(),
+            "scale 0 pins every factor at nominal"
+        );
+        let half = full.scaled(0.5);
+        assert!((half.friction[0] - 0.65).abs() < 1e-6 && (half.friction[1] - 1.5).abs() < 1e-6);
+        assert!((half.added_mass[0] + 1.0).abs() < 1e-6 && (half.added_mass[1] - 2.5).abs() < 1e-6);
+        assert_eq!(half.contact_stiffness_hz, [45.0, 75.0]);
+        assert_eq!(half.delay_steps, [0, 2]);
+        assert_eq!(full.scaled(1.0), full);
+    }
+
+    #[test]
+    fn the_curriculum_widens_only_after_long_well_tracked_iterations_and_stops_at_one() {
+        let c = RandomizationCurriculum {
+            enabled: true,
+            step: 0.25,
+            ..RandomizationCurriculum::default()
+        };
+        assert_eq!(c.initial_scale(), 0.0);
+        assert_eq!(c.next_scale(0.0, Some(0.9), Some(0.3)), 0.25);
+        assert_eq!(c.next_scale(0.25, Some(0.5), Some(0.3)), 0.25, "episodes too short");
+        assert_eq!(c.next_scale(0.25, Some(0.9), Some(0.6)), 0.25, "tracking too poor");
+        assert_eq!(c.next_scale(0.25, None, None), 0.25, "no episode finished");
+        assert_eq!(
+            c.next_scale(0.25, Some(0.9), None),
+            0.5,
+            "tracking unmeasured: the length decides"
+        );
+        assert_eq!(c.next_scale(0.9, Some(1.0), Some(0.1)), 1.0);
+        assert_eq!(c.next_scale(1.0, Some(0.1), Some(2.0)), 1.0, "the scale never shrinks");
+        let off = RandomizationCurriculum::default();
+        assert_eq!((off.initial_scale(), off.next_scale(0.3, None, None)), (1.0, 1.0));
+        let bad = RandomizationCurriculum { step: 0.0, ..c };
+        let err = bad.validate().expect_err("a zero step never finishes");
+        assert_eq!(err.field, "task.randomization_curriculum.step");
+    }
 
     #[test]
     fn defaults_validate() {

@@ -31,6 +31,9 @@ pub struct G1Env {
     ground: Ground,
     dynamics: DynamicsParams,
     pins: DynamicsPins,
+    /// Fraction of the randomization ranges sampled at resets (the curriculum's scale; 1 = the
+    /// task's full ranges).
+    randomization_scale: f32,
     gains: PdGains,
     q_default: [f32; N_JOINTS],
     soft_limits: [[f32; 2]; N_JOINTS],
@@ -99,6 +102,7 @@ impl G1Env {
     /// Creates env `env_idx` of a run seeded `seed` and resets it.
     pub fn new(cfg: Arc<SimConfig>, robot: Arc<RobotDescription>, seed: u64, env_idx: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(env_seed(seed, env_idx));
+        let randomization_scale = cfg.task.randomization_curriculum.initial_scale();
         let q_default = cfg.actuation.default_pose.joint_angles();
         let soft_limits = std::array::from_fn(|j| {
             let [lo, hi] = robot.links[j].limits;
@@ -134,6 +138,7 @@ impl G1Env {
             ground,
             dynamics,
             pins: DynamicsPins::default(),
+            randomization_scale,
             q_default,
             soft_limits,
             active_terms,
@@ -230,6 +235,12 @@ impl G1Env {
         self.terrain_level
     }
 
+    /// Samples the following episodes' dynamics from `scale` of the randomization ranges
+    /// (`RandomizationConfig::scaled`; takes effect at the next reset).
+    pub fn set_randomization_scale(&mut self, scale: f32) {
+        self.randomization_scale = scale.clamp(0.0, 1.0);
+    }
+
     /// Pins factors for every following episode (takes effect at the next reset).
     pub fn set_pins(&mut self, pins: DynamicsPins) {
         self.pins = pins;
@@ -250,9 +261,10 @@ impl G1Env {
     /// Starts a new episode: samples dynamics (then applies pins), rebuilds the world with
     /// them, samples the reset state and a command.
     pub fn reset(&mut self) {
-        self.dynamics = self
-            .pins
-            .apply(DynamicsParams::sample(&self.cfg.task.randomization, &mut self.rng));
+        self.dynamics = self.pins.apply(DynamicsParams::sample(
+            &self.cfg.task.randomization.scaled(self.randomization_scale),
+            &mut self.rng,
+        ));
         self.gains = PdGains::new(&self.cfg.actuation, &self.dynamics);
         if self.cfg.task.name == TaskName::Terrain {
             let tile = HeightTile::generate(

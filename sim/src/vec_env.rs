@@ -115,6 +115,13 @@ impl VecEnv {
         }
     }
 
+    /// Sets the randomization curriculum's scale in every env (from the next episode on).
+    pub fn set_randomization_scale(&mut self, scale: f32) {
+        for e in &mut self.envs {
+            e.set_randomization_scale(scale);
+        }
+    }
+
     /// Resets every env now.
     pub fn reset_all(&mut self) {
         self.pool.install(|| self.envs.par_iter_mut().for_each(|e| e.reset()));

@@ -451,3 +451,39 @@ fn same_seed_gives_bitwise_identical_trajectories_on_one_and_two_threads() {
     assert_eq!(one.len(), two.len());
     assert!(one.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits()));
 }
+
+/// The curriculum's scale reaches the physics: at scale 0 every episode runs the nominal
+/// dynamics, at scale 1 they spread over the task's ranges.
+#[test]
+fn the_randomization_scale_decides_the_sampled_dynamics() {
+    let mut cfg = config(TRAIN);
+    cfg.task.randomization = toml::from_str::<SimConfig>(include_str!("../../presets/tasks/randomized.toml"))
+        .expect("task parses")
+        .task
+        .randomization;
+    cfg.task.randomization_curriculum.enabled = true;
+    let mut env = env_with(cfg, DynamicsPins::default());
+    assert_eq!(
+        *env.dynamics(),
+        DynamicsParams::nominal(),
+        "the curriculum starts at nominal"
+    );
+    for _ in 0..5 {
+        env.reset();
+        assert_eq!(*env.dynamics(), DynamicsParams::nominal());
+    }
+    env.set_randomization_scale(1.0);
+    let frictions: Vec<f32> = (0..20)
+        .map(|_| {
+            env.reset();
+            env.dynamics().friction
+        })
+        .collect();
+    let (lo, hi) = frictions
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &f| (a.min(f), b.max(f)));
+    assert!(
+        lo < 0.8 && hi > 1.4,
+        "friction over the full range [0.3, 2.0]: {lo}..{hi}"
+    );
+}
