@@ -194,8 +194,10 @@ pub fn markdown(report: &serde_json::Value) -> String {
         let p = &report["push_recovery"]["protocol"];
         let _ = writeln!(
             s,
-            "## Push recovery (walk {} s, one push, {} s window; recovered = error < {} m/s for {} s; a fall is a failure)\n",
-            p["settle_s"], p["window_s"], p["threshold_m_s"], p["hold_s"]
+            "## Push recovery (walk {} s, one push, {} s window; recovered = error within the episode's \
+             own mean error over the {} s before the push + {} m/s, held {} s, starting within {} s; a fall \
+             is a failure)\n",
+            p["settle_s"], p["window_s"], p["baseline_s"], p["margin_m_s"], p["hold_s"], p["return_within_s"]
         );
         let _ = writeln!(
             s,
@@ -297,17 +299,49 @@ mod tests {
     use super::sweeps::derived;
     use super::*;
 
+    fn rule(hold: usize, latest_start: usize) -> super::push::RecoveryRule {
+        super::push::RecoveryRule {
+            margin: 0.1,
+            hold,
+            latest_start,
+            dt: 0.02,
+        }
+    }
+
     #[test]
     fn a_fall_is_a_failure_never_a_recovery() {
-        // The error drops below the threshold and stays there, then the robot falls.
-        let errors = [2.0, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1];
+        // The error drops back to the baseline and stays there, then the robot falls.
+        let pre = [0.2; 5];
+        let errors = [2.0, 1.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2];
         let rewards = [0.1; 9];
-        let fell = score_push(&errors, &rewards, true, 0.3, 2, 0.02);
+        let fell = score_push(&pre, &errors, &rewards, true, rule(2, 10));
         assert!(fell.fell && fell.recovery_s.is_none());
-        let ok = score_push(&errors, &rewards[..8], false, 0.3, 2, 0.02);
+        let ok = score_push(&pre, &errors, &rewards[..8], false, rule(2, 10));
         assert!(!ok.fell);
         assert_eq!(ok.recovery_s, Some(2.0 * 0.02));
         assert_eq!(ok.peak_error, 2.0);
+    }
+
+    /// A policy that tracks at 0.75 m/s before the push recovers when it is back near 0.75,
+    /// which an absolute 0.3 m/s threshold would never grant; one that tracked at 0.1 must get
+    /// back below 0.2.
+    #[test]
+    fn recovery_is_judged_against_the_episodes_own_pre_push_error() {
+        let after = [1.5, 1.0, 0.8, 0.8, 0.8, 0.8];
+        let poor = score_push(&[0.75; 10], &after, &[0.0; 6], false, rule(3, 10));
+        assert!((poor.threshold - 0.85).abs() < 1e-6);
+        assert_eq!(poor.recovery_s, Some(2.0 * 0.02));
+        let good = score_push(&[0.1; 10], &after, &[0.0; 6], false, rule(3, 10));
+        assert_eq!(good.recovery_s, None, "0.8 is far from its own 0.1");
+    }
+
+    #[test]
+    fn recovery_must_start_within_the_deadline() {
+        let errors = [0.9, 0.9, 0.9, 0.1, 0.1, 0.1];
+        let late = score_push(&[0.1], &errors, &[0.0; 6], false, rule(3, 2));
+        assert_eq!(late.recovery_s, None, "back at step 3, after the deadline of 2");
+        let on_time = score_push(&[0.1], &errors, &[0.0; 6], false, rule(3, 3));
+        assert_eq!(on_time.recovery_s, Some(3.0 * 0.02));
     }
 
     #[test]
@@ -319,9 +353,9 @@ mod tests {
         for key in ["fall_rate", "recovery_rate", "mean_recovery_s", "mean_peak_error"] {
             assert!(none[key].is_null(), "{key}: {}", none[key]);
         }
-        // Two of six stood until the push: one recovered in 0.04 s, one fell.
-        let recovered = score_push(&[0.5, 0.1, 0.1], &[0.1; 3], false, 0.3, 2, 0.02);
-        let fell = score_push(&[0.5, 0.9], &[0.1; 2], true, 0.3, 2, 0.02);
+        // Two of six stood until the push: one recovered in 0.02 s, one fell.
+        let recovered = score_push(&[0.2], &[0.5, 0.1, 0.1], &[0.1; 3], false, rule(2, 10));
+        let fell = score_push(&[0.2], &[0.5, 0.9], &[0.1; 2], true, rule(2, 10));
         let two = magnitude_summary(2.0, 6, 4, &[recovered, fell]);
         assert_eq!(two["pushed"], 2);
         assert_eq!(two["fall_rate"], 0.5);
@@ -333,9 +367,9 @@ mod tests {
     #[test]
     fn recovery_needs_the_whole_hold_period() {
         let errors = [0.1, 0.5, 0.1, 0.1, 0.5, 0.1, 0.1, 0.1];
-        let out = score_push(&errors, &[0.0; 8], false, 0.3, 3, 0.02);
+        let out = score_push(&[0.2], &errors, &[0.0; 8], false, rule(3, 10));
         assert_eq!(out.recovery_s, Some(5.0 * 0.02));
-        let never = score_push(&[0.1, 0.5, 0.1, 0.5], &[0.0; 4], false, 0.3, 2, 0.02);
+        let never = score_push(&[0.2], &[0.1, 0.5, 0.1, 0.5], &[0.0; 4], false, rule(2, 10));
         assert_eq!(never.recovery_s, None);
     }
 

@@ -1,4 +1,7 @@
-//! Push recovery: one push of exact magnitude after walking, falls counted as failures.
+//! Push recovery: one push of exact magnitude after walking, falls counted as failures (the
+//! primary endpoint). Recovered means back within the episode's own pre-push tracking error plus
+//! a margin, held for a while, within a deadline after the push: an absolute threshold would
+//! make a policy that tracks poorly before the push unable ever to "recover".
 
 use actor::CheckpointDriver;
 use rand::SeedableRng;
@@ -14,22 +17,33 @@ use super::sweeps::{pushes_for, run_episodes};
 pub struct PushProtocol {
     /// Walking time before the push, s.
     pub settle_s: f32,
-    /// Window after the push, s.
-    pub window_s: f32,
-    /// Tracking error below which the robot counts as recovered, m/s.
-    pub threshold: f32,
-    /// How long the error must stay below the threshold, s.
+    /// The pre-push tracking baseline is the mean error over this long before the push, s.
+    pub baseline_s: f32,
+    /// Recovered: the error back within baseline + `margin`, m/s...
+    pub margin: f32,
+    /// ... held this long, s ...
     pub hold_s: f32,
+    /// ... starting at most this long after the push, s. Falls count over the whole window
+    /// (`return_within_s + hold_s`).
+    pub return_within_s: f32,
 }
 
 impl Default for PushProtocol {
     fn default() -> Self {
         Self {
             settle_s: 3.0,
-            window_s: 3.0,
-            threshold: 0.3,
-            hold_s: 0.5,
+            baseline_s: 1.0,
+            margin: 0.1,
+            hold_s: 1.0,
+            return_within_s: 3.0,
         }
+    }
+}
+
+impl PushProtocol {
+    /// Length of the observed window after the push, s.
+    pub fn window_s(&self) -> f32 {
+        self.return_within_s + self.hold_s
     }
 }
 
@@ -38,44 +52,63 @@ impl Default for PushProtocol {
 pub struct PushOutcome {
     /// Fell inside the window (a failure).
     pub fell: bool,
-    /// Seconds from the push to the start of the first hold period below the threshold.
+    /// Seconds from the push to the start of the first hold period within the threshold.
     pub recovery_s: Option<f32>,
     /// Largest tracking error in the window, m/s.
     pub peak_error: f32,
     /// Sum of rewards in the window.
     pub post_push_return: f32,
+    /// The episode's own threshold: pre-push mean error + margin, m/s.
+    pub threshold: f32,
 }
 
-/// Scores one env's post-push trace: the tracking errors of the steps it stood through, the
-/// rewards of every window step (the fall step included), and whether it fell in the window;
-/// `hold` steps below `threshold` in a row count as recovered, unless it fell.
-pub fn score_push(errors: &[f32], rewards: &[f32], fell: bool, threshold: f32, hold: usize, dt: f32) -> PushOutcome {
+/// How `score_push` judges a trace, in control steps.
+#[derive(Debug, Clone, Copy)]
+pub struct RecoveryRule {
+    /// Margin over the pre-push error, m/s.
+    pub margin: f32,
+    /// Steps the error must stay within the threshold.
+    pub hold: usize,
+    /// Latest step after the push at which the hold period may start.
+    pub latest_start: usize,
+    /// Control period, s.
+    pub dt: f32,
+}
+
+/// Scores one env's post-push trace: its pre-push errors (the baseline), the tracking errors of
+/// the window steps it stood through, the rewards of every window step (the fall step included),
+/// and whether it fell in the window. A fall is a failure whatever the error did before it.
+pub fn score_push(pre: &[f32], errors: &[f32], rewards: &[f32], fell: bool, rule: RecoveryRule) -> PushOutcome {
     let peak_error = errors.iter().copied().fold(0.0, f32::max);
     let post_push_return = rewards.iter().sum();
+    let baseline = if pre.is_empty() {
+        0.0
+    } else {
+        pre.iter().sum::<f32>() / pre.len() as f32
+    };
+    let threshold = baseline + rule.margin;
+    let mut outcome = PushOutcome {
+        fell,
+        recovery_s: None,
+        peak_error,
+        post_push_return,
+        threshold,
+    };
     if fell {
-        // A fall is a failure, whatever the error did before it.
-        return PushOutcome {
-            fell: true,
-            recovery_s: None,
-            peak_error,
-            post_push_return,
-        };
+        return outcome;
     }
     let mut run = 0;
-    let mut recovery_s = None;
     for (k, e) in errors.iter().enumerate() {
-        run = if *e < threshold { run + 1 } else { 0 };
-        if run >= hold {
-            recovery_s = Some((k + 1 - hold) as f32 * dt);
+        run = if *e <= threshold { run + 1 } else { 0 };
+        if run >= rule.hold {
+            let start = k + 1 - rule.hold;
+            if start <= rule.latest_start {
+                outcome.recovery_s = Some(start as f32 * rule.dt);
+            }
             break;
         }
     }
-    PushOutcome {
-        fell: false,
-        recovery_s,
-        peak_error,
-        post_push_return,
-    }
+    outcome
 }
 
 /// One magnitude's row: the rates are over the pushed episodes only, and null when none was
@@ -102,6 +135,7 @@ pub fn magnitude_summary(
         "mean_recovery_s": mean(recovered),
         "mean_peak_error": mean(outcomes.iter().map(|o| o.peak_error as f64).collect()),
         "mean_post_push_return": mean(outcomes.iter().map(|o| o.post_push_return as f64).collect()),
+        "mean_threshold": mean(outcomes.iter().map(|o| o.threshold as f64).collect()),
     })
 }
 
@@ -117,14 +151,21 @@ pub fn run_push_recovery(
 ) -> anyhow::Result<serde_json::Value> {
     let dt = cfg.control_dt_s();
     let push_step = (protocol.settle_s / dt).round() as u32;
-    let window = (protocol.window_s / dt).round() as usize;
-    let hold = (protocol.hold_s / dt).round() as usize;
+    let baseline_steps = (protocol.baseline_s / dt).round() as u32;
+    let window = (protocol.window_s() / dt).round() as usize;
+    let rule = RecoveryRule {
+        margin: protocol.margin,
+        hold: (protocol.hold_s / dt).round() as usize,
+        latest_start: (protocol.return_within_s / dt).round() as usize,
+        dt,
+    };
     let mut out = Vec::new();
     for (mi, &m) in magnitudes.iter().enumerate() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ((mi as u64 + 101) << 32));
         let pushes: Vec<Vec<PushEvent>> = (0..episodes)
             .map(|_| pushes_for(&mut rng, &[push_step], (m, m)))
             .collect();
+        let mut pre = vec![Vec::with_capacity(baseline_steps as usize); episodes];
         let mut errors = vec![Vec::with_capacity(window); episodes];
         let mut rewards = vec![Vec::with_capacity(window); episodes];
         let mut fell = vec![false; episodes];
@@ -155,21 +196,24 @@ pub fn run_push_recovery(
                     } else if in_window {
                         errors[i].push(venv.envs()[i].tracking_error_xy());
                         rewards[i].push(step.rewards[i]);
+                    } else if at[i] <= push_step && at[i] + baseline_steps > push_step {
+                        pre[i].push(venv.envs()[i].tracking_error_xy());
                     }
                 }
             },
         )?;
         let outcomes: Vec<PushOutcome> = (0..episodes)
             .filter(|&i| !fell_before[i])
-            .map(|i| score_push(&errors[i], &rewards[i], fell[i], protocol.threshold, hold, dt))
+            .map(|i| score_push(&pre[i], &errors[i], &rewards[i], fell[i], rule))
             .collect();
         let fell_before_push = fell_before.iter().filter(|f| **f).count();
         out.push(magnitude_summary(m, episodes, fell_before_push, &outcomes));
     }
     Ok(json!({
         "protocol": {
-            "settle_s": round6(protocol.settle_s), "window_s": round6(protocol.window_s),
-            "threshold_m_s": round6(protocol.threshold), "hold_s": round6(protocol.hold_s),
+            "settle_s": round6(protocol.settle_s), "window_s": round6(protocol.window_s()),
+            "baseline_s": round6(protocol.baseline_s), "margin_m_s": round6(protocol.margin),
+            "hold_s": round6(protocol.hold_s), "return_within_s": round6(protocol.return_within_s),
         },
         "magnitudes": out,
     }))
