@@ -283,6 +283,14 @@ fn preset(kind: &str, name: &str) -> anyhow::Result<Table> {
     text.parse::<Table>().with_context(|| format!("{kind} preset `{name}`"))
 }
 
+/// The randomization ranges of the task preset `task` (e.g. `randomized`).
+pub fn task_randomization(task: &str) -> anyhow::Result<sim::config::RandomizationConfig> {
+    let cfg: SimConfig = Value::Table(preset("tasks", task)?)
+        .try_into()
+        .with_context(|| format!("task preset `{task}`"))?;
+    Ok(cfg.task.randomization)
+}
+
 /// Recursively overlays `top` onto `base`.
 fn merge(base: &mut Table, top: Table) {
     for (k, v) in top {

@@ -45,6 +45,8 @@ pub struct G1Env {
     step_in_episode: u32,
     time_limit: u32,
     next_random_push: u32,
+    /// The episode step of the latest push of this episode (random, scheduled or evaluation).
+    last_push_step: Option<u32>,
     eval_pushes: Vec<PushEvent>,
     fifo: VecDeque<[f32; N_JOINTS]>,
     last_action: [f32; N_JOINTS],
@@ -149,6 +151,7 @@ impl G1Env {
             step_in_episode: 0,
             time_limit,
             next_random_push: u32::MAX,
+            last_push_step: None,
             eval_pushes: Vec::new(),
             fifo: VecDeque::with_capacity(MAX_DELAY_STEPS as usize + 1),
             last_action: [0.0; N_JOINTS],
@@ -191,6 +194,11 @@ impl G1Env {
         let yaw_rot = Rotation::from_rotation_z(yaw_of(&pose.rotation));
         let v = rotate_inv(&yaw_rot, self.world.base_linvel_world());
         (v[0] - self.command[0]).hypot(v[1] - self.command[1])
+    }
+
+    /// Control steps since the latest push of the current episode (None before its first).
+    pub fn steps_since_push(&self) -> Option<u32> {
+        self.last_push_step.map(|s| self.step_in_episode - s)
     }
 
     /// Control steps into the current episode.
@@ -295,6 +303,7 @@ impl G1Env {
         let pose = Pose::from_parts(Vector::new(0.0, 0.0, height), Rotation::from_rotation_z(yaw));
         self.world = G1World::build(&self.robot, &self.cfg.physics, &self.dynamics, &self.ground, pose, &q);
         self.step_in_episode = 0;
+        self.last_push_step = None;
         self.fifo.clear();
         self.last_action = [0.0; N_JOINTS];
         self.prev_qd = self.world.joint_velocities();
@@ -368,6 +377,7 @@ impl G1Env {
             let mag = if lo < hi { self.rng.random_range(lo..=hi) } else { lo };
             let dir = self.rng.random_range(0.0..std::f32::consts::TAU);
             self.world.push(Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
+            self.last_push_step = Some(step);
             if random_due {
                 self.schedule_random_push();
             }
@@ -375,6 +385,7 @@ impl G1Env {
         let evals: Vec<PushEvent> = self.eval_pushes.iter().filter(|e| e.step == step).copied().collect();
         for e in evals {
             self.world.push(Vector::new(e.dv[0], e.dv[1], 0.0));
+            self.last_push_step = Some(step);
         }
     }
 
