@@ -99,19 +99,25 @@ pub fn evaluate(
 ) -> anyhow::Result<serde_json::Value> {
     let cfg = in_distribution(task);
     let (eps, _) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
-    let n = eps.len() as f64;
-    let timeouts = eps.iter().filter(|e| !e.reason.is_termination()).count();
+    let (full, mean_return) = outcome_shares(&eps);
     let mean_track = mean_finite(eps.iter().map(|e| e.tracking_error_xy as f64));
     Ok(json!({
         "policy_version": driver.policy_version(),
         "episodes": eps.len(),
         "eval_seed": seed,
-        "timeout_fraction": timeouts as f64 / n,
-        "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / n,
-        "mean_return": eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n,
+        "timeout_fraction": full,
+        "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len() as f64,
+        "mean_return": mean_return,
         "tracking_error_xy": mean_track,
-        "walking": timeouts as f64 / n >= 0.95 && mean_track <= 0.15,
+        "walking": full >= 0.95 && mean_track <= 0.15,
     }))
+}
+
+/// The fraction of `eps` that reached the time limit, and their mean return.
+fn outcome_shares(eps: &[EpisodeSummary]) -> (f64, f64) {
+    let n = eps.len() as f64;
+    let full = eps.iter().filter(|e| !e.reason.is_termination()).count() as f64 / n;
+    (full, eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n)
 }
 
 /// The "walks under randomization" evaluation: the episodes of `evaluate` under the `randomized`
@@ -128,8 +134,7 @@ pub fn evaluate_under_randomization(
     for (name, pushes) in [("with_pushes", true), ("without_pushes", false)] {
         let cfg = under_randomization(task.clone(), pushes)?;
         let (eps, track) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
-        let n = eps.len() as f64;
-        let full = eps.iter().filter(|e| !e.reason.is_termination()).count() as f64 / n;
+        let (full, mean_return) = outcome_shares(&eps);
         let mean_track = mean_finite(track.into_iter());
         out.insert(
             name.into(),
@@ -137,7 +142,7 @@ pub fn evaluate_under_randomization(
                 "episodes": eps.len(),
                 "full_episode_fraction": full,
                 "diverged": eps.iter().filter(|e| e.reason == sim::EndReason::Diverged).count(),
-                "mean_return": eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n,
+                "mean_return": mean_return,
                 "tracking_error_xy_outside_pushes": mean_track,
                 "meets_criterion": full >= 0.8 && mean_track <= 0.25,
             }),

@@ -553,27 +553,21 @@ impl G1Env {
     /// any reward. A diverged episode ends as a fall would; without the penalty, diverging
     /// would be a way out of the fall's penalty that a policy could learn to use.
     fn divergence_penalty(&mut self) -> f32 {
-        let dt = self.cfg.control_dt_s();
-        let mut total = 0.0;
-        for (i, (term, weight)) in self.active_terms.iter().enumerate() {
-            if *term == RewardTerm::TerminationPenalty {
-                let r = weight * dt;
-                self.stats.terms[i] += r;
-                total += r;
-            }
-        }
-        if self.cfg.rewards.only_positive {
-            total = total.max(0.0);
-        }
-        self.stats.total += total;
-        total
+        self.book_rewards(|term| f32::from(u8::from(term == RewardTerm::TerminationPenalty)))
     }
 
     fn accumulate_rewards(&mut self, inputs: &RewardInputs) -> f32 {
+        let cfg = Arc::clone(&self.cfg);
+        self.book_rewards(|term| term.value(inputs, &cfg.rewards))
+    }
+
+    /// Books one step's reward: each active term's `value` times its weight and the control dt,
+    /// into the episode's per-term sums and total. Returns the step's reward.
+    fn book_rewards(&mut self, value: impl Fn(RewardTerm) -> f32) -> f32 {
         let dt = self.cfg.control_dt_s();
         let mut total = 0.0;
         for (i, (term, weight)) in self.active_terms.iter().enumerate() {
-            let r = term.value(inputs, &self.cfg.rewards) * weight * dt;
+            let r = value(*term) * weight * dt;
             self.stats.terms[i] += r;
             total += r;
         }

@@ -434,12 +434,7 @@ impl G1World {
     /// Pins the base in place (a robot hung on a stand): the multibody root becomes fixed.
     pub fn fix_base(&mut self) {
         self.world.bodies[self.base].set_body_type(RigidBodyType::Fixed, true);
-        let bodies = &self.world.bodies;
-        let mb = self
-            .world
-            .multibody_joints
-            .get_multibody_mut(self.multibody)
-            .expect("the robot's multibody exists");
+        let (bodies, mb) = self.bodies_and_multibody();
         mb.forward_kinematics(bodies, true);
         self.refresh_dof_indices();
     }
@@ -448,14 +443,19 @@ impl G1World {
     /// configuration: what joint `j`'s PD acts on with every other degree of freedom free. A
     /// contact or a pinned body can only add to it.
     pub fn effective_joint_inertias(&mut self) -> [f32; N_JOINTS] {
-        let bodies = &self.world.bodies;
+        let (bodies, mb) = self.bodies_and_multibody();
+        let inv = mb.dof_inverse_inertia(bodies);
+        std::array::from_fn(|j| 1.0 / inv[self.dof_idx[j]])
+    }
+
+    /// The rigid bodies (read) beside the multibody (written), for rapier calls that need both.
+    fn bodies_and_multibody(&mut self) -> (&RigidBodySet, &mut Multibody) {
         let mb = self
             .world
             .multibody_joints
             .get_multibody_mut(self.multibody)
             .expect("the robot's multibody exists");
-        let inv = mb.dof_inverse_inertia(bodies);
-        std::array::from_fn(|j| 1.0 / inv[self.dof_idx[j]])
+        (&self.world.bodies, mb)
     }
 
     fn multibody_mut(&mut self) -> &mut Multibody {
