@@ -293,7 +293,15 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
     let id_path = eval_dir.join("id.json");
     if !id_path.exists() {
         let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
-        let id = crate::eval::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
+        let mut id = crate::eval::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
+        id["under_randomization"] = crate::eval::evaluate_under_randomization(
+            &mut driver,
+            cfg.resolve()?,
+            p.id_episodes,
+            24,
+            p.eval_seed,
+            threads,
+        )?;
         learner::trainer::write_atomic(&id_path, &serde_json::to_vec_pretty(&id)?)?;
     }
     for suite in ["all", "representation"] {

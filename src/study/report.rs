@@ -79,6 +79,11 @@ fn mean_ci(x: &[f64]) -> serde_json::Value {
     }
 }
 
+/// Whether an `id.json` says the policy walks under randomization.
+fn walks_randomized(id: &serde_json::Value) -> bool {
+    id["under_randomization"]["walks_under_randomization"].as_bool() == Some(true)
+}
+
 /// (model, in-distribution return, severe-OOD return) of one seed.
 pub type ParetoPoint = (String, f64, f64);
 
@@ -94,6 +99,15 @@ fn id_summary(p: &Preset, task: &str) -> serde_json::Value {
                 "mean_return": mean_ci(&col("mean_return")), "timeout_fraction": mean_ci(&col("timeout_fraction")),
                 "tracking_error_xy": mean_ci(&col("tracking_error_xy")), "mean_length": mean_ci(&col("mean_length")),
                 "walking": ids.iter().filter(|v| v["walking"].as_bool() == Some(true)).count(),
+                // Evaluations from before the randomized criterion existed do not carry it.
+                "walking_under_randomization": ids
+                    .iter()
+                    .all(|v| v["under_randomization"].is_object())
+                    .then(|| ids.iter().filter(|v| walks_randomized(v)).count()),
+                "walking_both": ids
+                    .iter()
+                    .all(|v| v["under_randomization"].is_object())
+                    .then(|| ids.iter().filter(|v| v["walking"].as_bool() == Some(true) && walks_randomized(v)).count()),
             }),
         );
     }
@@ -326,21 +340,27 @@ fn study_markdown(task: &str, id: &serde_json::Value, rep: &serde_json::Value, s
          with its 95 % percentile bootstrap interval over seeds ({BOOTSTRAP_RESAMPLES} resamples). \
          Figures: `learning_curves`, `pareto`, `sweeps`, `push_recovery` (PNG and SVG).\n"
     );
-    let _ = writeln!(s, "## In-distribution evaluation (walking criterion)\n");
     let _ = writeln!(
         s,
-        "| model | mean return | return, bootstrap | time-out fraction | tracking error (m/s) | walking seeds |"
+        "## Walking: the in-distribution criterion (nominal dynamics) and walking under randomization\n"
     );
-    let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: |");
+    let _ = writeln!(
+        s,
+        "| model | mean return | return, bootstrap | time-out fraction | tracking error (m/s) | walking seeds | walking under randomization | both |"
+    );
+    let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let count = |v: &serde_json::Value| v.as_u64().map(|n| n.to_string()).unwrap_or_else(|| "-".into());
     for (model, v) in id.as_object().into_iter().flatten() {
         let _ = writeln!(
             s,
-            "| {model} | {} | {} | {} | {} | {} |",
+            "| {model} | {} | {} | {} | {} | {} | {} | {} |",
             fmt_ci(&v["mean_return"]),
             fmt_bootstrap(&v["mean_return"]),
             fmt_ci(&v["timeout_fraction"]),
             fmt_ci(&v["tracking_error_xy"]),
-            v["walking"]
+            v["walking"],
+            count(&v["walking_under_randomization"]),
+            count(&v["walking_both"])
         );
     }
     if rep.as_object().is_some_and(|o| !o.is_empty()) {
