@@ -116,25 +116,42 @@ pub fn markdown(report: &serde_json::Value) -> String {
         if let Some(t) = rep["targets"].as_array() {
             let _ = writeln!(
                 s,
+                "Each figure with its permutation null (factor values shuffled across episodes, {} \
+                 permutations): `observed (null 95th percentile, p)`; compare codes of different widths by \
+                 their distance to their own null.\n",
+                rep["permutations"]
+            );
+            let _ = writeln!(
+                s,
                 "| factor target | ridge R² (5 folds by episode) | KSG MI best dim (nats) | KSG MI joint (nats) |"
             );
             let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+            let with_null = |r: &serde_json::Value, key: &str| {
+                let n = &r["null"][key];
+                if n.is_object() {
+                    format!("{} ({}, p {})", f(&r[key], 3), f(&n["null_q95"], 3), f(&n["p"], 2))
+                } else {
+                    f(&r[key], 3)
+                }
+            };
             for r in t {
                 let _ = writeln!(
                     s,
                     "| {} | {} | {} | {} |",
                     r["target"].as_str().unwrap_or("?"),
-                    f(&r["ridge_r2"], 3),
-                    f(&r["ksg_mi_best_dim_nats"], 3),
-                    f(&r["ksg_mi_joint_nats"], 3)
+                    with_null(r, "ridge_r2"),
+                    with_null(r, "ksg_mi_best_dim_nats"),
+                    with_null(r, "ksg_mi_joint_nats")
                 );
             }
             let d = &rep["disentanglement"];
             let g = &rep["geometry"];
             let _ = writeln!(
                 s,
-                "\nMIG {} | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
+                "\nMIG {} (episode level; null 95th percentile {}, p {}) | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
                 f(&d["mig"], 3),
+                f(&d["mig_null"]["null_q95"], 3),
+                f(&d["mig_null"]["p"], 2),
                 f(&d["dci_disentanglement"], 3),
                 f(&d["dci_completeness"], 3),
                 f(&d["dci_informativeness"], 3),
@@ -265,7 +282,17 @@ pub fn run_suite(
         rcfg.task.observation.noise = false;
         rcfg.task.pushes.enabled = false;
         let collection = out.join("latents.safetensors");
-        report["representation"] = run_representation(driver, &rcfg, (32, 400, seed, threads), Some(&collection))?;
+        // 64 envs x 800 steps, reset every 100 steps (2 s): 512 episodes of independent factor
+        // draws for the episode-level figures.
+        let collect = representation::Collection {
+            envs: 64,
+            steps: 800,
+            window: 100,
+            permutations: 19,
+            seed,
+            threads,
+        };
+        report["representation"] = run_representation(driver, &rcfg, collect, Some(&collection))?;
         if report["representation"].get("samples").is_some() {
             report["representation"]["collection"] = json!("latents.safetensors");
         }

@@ -60,18 +60,77 @@ fn write_collection(path: &Path, z: &[f64], dim: usize, v: &[f64], groups: &[u64
     learner::trainer::write_atomic(path, &bytes)
 }
 
-/// Collects the policy's representation on `cfg` (domain randomization on) for `steps` control
-/// steps of `envs` envs — z (DynaMITE), pooled features (Transformer) or h (LSTM) — with the
-/// true factor values and episode ids, and analyses it: per factor target a ridge probe and an MLP probe (R²,
-/// 5 folds grouped by episode), its correlation with each dimension and the KSG mutual information at the episode level (per
-/// dimension: its best dimension; and joint), MIG / DCI / SAP over the varying targets (DCI and SAP fitted on even
-/// episodes, scored on odd ones), and the geometry of the representation.
+/// How the representation suite collects: `envs` envs for `steps` control steps, each env reset
+/// every `window` steps (a short episode of fresh factor draws, so that `envs * steps / window`
+/// independent episodes reach the episode-level analyses), and `permutations` permutation-null
+/// repetitions per figure.
+#[derive(Debug, Clone, Copy)]
+pub struct Collection {
+    /// Parallel envs.
+    pub envs: usize,
+    /// Control steps per env.
+    pub steps: usize,
+    /// Forced-reset period in control steps.
+    pub window: usize,
+    /// Permutations of the factor values across episodes behind each null.
+    pub permutations: usize,
+    /// Seed of the envs, the folds and the permutations.
+    pub seed: u64,
+    /// Simulation threads.
+    pub threads: usize,
+}
+
+/// A figure against its permutation null: the factor values shuffled across episodes (every
+/// sample of an episode keeps its episode's shuffled value) and the figure recomputed.
+fn against_null(observed: f64, null: &[f64]) -> serde_json::Value {
+    let mut sorted: Vec<f64> = null.iter().copied().filter(|x| x.is_finite()).collect();
+    sorted.sort_by(f64::total_cmp);
+    let q95 = sorted
+        .get(((sorted.len() as f64 * 0.95).ceil() as usize).saturating_sub(1))
+        .copied();
+    let above = sorted.iter().filter(|x| **x >= observed).count();
+    json!({
+        "observed": observed,
+        "null_mean": (!sorted.is_empty()).then(|| sorted.iter().sum::<f64>() / sorted.len() as f64),
+        "null_q95": q95,
+        // (1 + #null >= observed) / (1 + #null): never 0 with a finite null.
+        "p": (1 + above) as f64 / (1 + sorted.len()) as f64,
+    })
+}
+
+/// A permutation of `0..n` from `rng` (Fisher-Yates).
+fn permutation(n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
+    let mut p: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        p.swap(i, rng.random_range(0..=i));
+    }
+    p
+}
+
+/// Collects the policy's representation on `cfg` (domain randomization on) — z (DynaMITE),
+/// pooled features (Transformer) or h (LSTM) — with the true factor values and episode ids (see
+/// `Collection`), and analyses it: per factor target a ridge probe and an MLP probe (R², 5 folds
+/// grouped by episode), its correlation with each dimension and the KSG mutual information at
+/// the episode level (per dimension: its best dimension; and joint), MIG at the episode level and
+/// DCI / SAP over the varying targets (DCI and SAP fitted on even episodes, scored on odd ones),
+/// and the geometry of the representation. The ridge R², the KSG figures and MIG each come with
+/// a permutation null computed on the same code: codes of different widths (24 for DynaMITE's z,
+/// 128 for pooled features and LSTM states) are compared by how far each stands above its own
+/// null, not by raw values, which grow with the width for the MI and probe figures alike.
 pub fn run_representation(
     driver: &mut CheckpointDriver,
     cfg: &SimConfig,
-    (envs, steps, seed, threads): (usize, usize, u64, usize),
+    c: Collection,
     dump: Option<&Path>,
 ) -> anyhow::Result<serde_json::Value> {
+    let Collection {
+        envs,
+        steps,
+        window,
+        permutations,
+        seed,
+        threads,
+    } = c;
     use evaluator::{disentangle, geometry, mi, probe};
     let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
     driver.reset(envs);
@@ -90,12 +149,20 @@ pub fn run_representation(
         v.extend(targets.iter().map(|&x| f64::from(x)));
         groups.extend((0..envs).map(|e| e as u64 * EPISODE_ID_STRIDE + episode_of[e]));
         let step = venv.step(&acted.actions);
-        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        let mut ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        obs = step.obs;
+        for (e, env) in venv.envs_mut().iter_mut().enumerate() {
+            // The window is over: a new episode with fresh factor draws.
+            if !ended[e] && env.step_in_episode() as usize >= window {
+                env.reset();
+                obs[e * sim::OBS_DIM..(e + 1) * sim::OBS_DIM].copy_from_slice(env.obs());
+                ended[e] = true;
+            }
+        }
         for (e, done) in ended.iter().enumerate() {
             episode_of[e] += u64::from(*done);
         }
         driver.after_step(&acted.actions, &ended);
-        obs = step.obs;
     }
     let n = groups.len();
     let nt = sim::dynamics::N_TARGETS;
@@ -144,6 +211,20 @@ pub fn run_representation(
         .iter()
         .map(|&k| (0..dim).map(|j| pearson(&z, dim, j, &column(k))).collect())
         .collect();
+    // The episode of each sample, as an index into the episode list (for the permutations).
+    let episode_index: BTreeMap<u64, usize> = episodes.keys().enumerate().map(|(i, g)| (*g, i)).collect();
+    let row_episode: Vec<usize> = groups.iter().map(|g| episode_index[g]).collect();
+    let mut shuffler = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7065_726d);
+    let perms: Vec<Vec<usize>> = (0..permutations)
+        .map(|_| permutation(first_row.len(), &mut shuffler))
+        .collect();
+    let best_dim = |y_ep: &[f64]| -> f64 {
+        mi::per_dimension(&z_ep, dim, y_ep, 5)
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
     let mut per_target = Vec::new();
     for (vi, &k) in varying.iter().enumerate() {
         let y = column(k);
@@ -153,11 +234,24 @@ pub fn run_representation(
             .iter()
             .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
             .collect();
-        let per_dim = mi::per_dimension(&z_ep, dim, &y_ep, 5);
-        let best = per_dim.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+        let best = best_dim(&y_ep);
+        let joint = mi::ksg(&z_ep, dim, &y_ep, 1, 5);
+        let (mut null_r2, mut null_best, mut null_joint) = (Vec::new(), Vec::new(), Vec::new());
+        for perm in &perms {
+            let y_perm_ep: Vec<f64> = perm.iter().map(|&j| y_ep[j]).collect();
+            let y_perm: Vec<f64> = row_episode.iter().map(|&e| y[first_row[perm[e]]]).collect();
+            null_r2.push(probe::ridge_probe(&z, dim, &y_perm, &groups, 5, seed).0);
+            null_best.push(best_dim(&y_perm_ep));
+            null_joint.extend(mi::ksg(&z_ep, dim, &y_perm_ep, 1, 5));
+        }
         per_target.push(json!({
             "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas, "mlp_r2": mlp_r2[vi],
-            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": mi::ksg(&z_ep, dim, &y_ep, 1, 5),
+            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": joint,
+            "null": {
+                "ridge_r2": against_null(r2, &null_r2),
+                "ksg_mi_best_dim_nats": against_null(best, &null_best),
+                "ksg_mi_joint_nats": joint.map(|j| against_null(j, &null_joint)),
+            },
         }));
     }
     let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
@@ -176,11 +270,20 @@ pub fn run_representation(
         take(&train, &v, nt, Some(&varying)),
         take(&test, &v, nt, Some(&varying)),
     );
-    let v_all = take(&(0..n).collect::<Vec<_>>(), &v, nt, Some(&varying));
+    // MIG at the episode level: one code (the episode's mean) and one factor value per episode.
+    let v_ep = take(&first_row, &v, nt, Some(&varying));
     let disentanglement = if m > 0 && !train.is_empty() && !test.is_empty() {
         let dci = disentangle::dci(&z_tr, &z_te, dim, &v_tr, &v_te, m, 1.0);
+        let mig = disentangle::mig(&z_ep, dim, &v_ep, m, 20);
+        let null_mig: Vec<f64> = perms
+            .iter()
+            .map(|perm| {
+                let shuffled: Vec<f64> = perm.iter().flat_map(|&j| v_ep[j * m..(j + 1) * m].to_vec()).collect();
+                disentangle::mig(&z_ep, dim, &shuffled, m, 20)
+            })
+            .collect();
         json!({
-            "mig": disentangle::mig(&z, dim, &v_all, m, 20),
+            "mig": mig, "mig_episodes": first_row.len(), "mig_null": against_null(mig, &null_mig),
             "dci_disentanglement": dci.disentanglement, "dci_completeness": dci.completeness,
             "dci_informativeness": dci.informativeness,
             "sap": disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
@@ -191,6 +294,7 @@ pub fn run_representation(
     let g = geometry::geometry(&z, dim);
     Ok(json!({
         "samples": n, "episodes": groups.iter().collect::<std::collections::BTreeSet<_>>().len(), "dim": dim,
+        "window_steps": window, "permutations": permutations,
         "targets": per_target, "disentanglement": disentanglement,
         "latent_target_correlation": {
             "targets": varying.iter().map(|&k| sim::dynamics::TARGET_NAMES[k]).collect::<Vec<_>>(),
@@ -377,6 +481,22 @@ pub fn run_interventions(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_figure_is_read_against_its_permutation_null() {
+        let null: Vec<f64> = (0..19).map(|i| i as f64 * 0.01).collect();
+        let high = against_null(0.5, &null);
+        assert_eq!(high["p"], 0.05, "above every one of 19 nulls: p = 1/20");
+        assert!((high["null_q95"].as_f64().expect("q95") - 0.18).abs() < 1e-12);
+        assert_eq!(against_null(-1.0, &null)["p"], 1.0);
+        let mid = against_null(0.095, &null);
+        assert_eq!(mid["p"], 10.0 / 20.0, "9 of 19 nulls reach it: (1 + 9) / 20");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut p = permutation(50, &mut rng);
+        assert_ne!(p, (0..50).collect::<Vec<_>>());
+        p.sort_unstable();
+        assert_eq!(p, (0..50).collect::<Vec<_>>(), "a permutation of 0..50");
+    }
 
     #[test]
     fn the_collection_round_trips_with_episode_ids() {
