@@ -36,10 +36,20 @@ def series(rows, key):
 
 def main(path, prefix):
     rows = load(path)
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
-    for ax, (key, label) in zip(axes.flat, EPISODE_PANELS):
+    # Runs with a randomization curriculum also show its scale (a top-level key of each line).
+    curriculum = any("randomization_scale" in r for r in rows)
+    fig, axes = plt.subplots(2, 3 if curriculum else 2, figsize=(16 if curriculum else 11, 7))
+    panels = list(axes.flat)
+    for ax, (key, label) in zip(panels, EPISODE_PANELS):
         ax.plot(*series(rows, key), lw=1)
         ax.set_title(label, fontsize=10)
+    if curriculum:
+        xs = [r["env_steps"] / 1e6 for r in rows if "randomization_scale" in r]
+        panels[4].plot(xs, [r["randomization_scale"] for r in rows if "randomization_scale" in r], lw=1)
+        panels[4].set_title("randomization curriculum scale (1 = the task's full ranges)", fontsize=10)
+        panels[5].plot(*series(rows, "diverged"), lw=1)
+        panels[5].set_title("diverged episodes per iteration", fontsize=10)
+    for ax in panels:
         ax.set_xlabel("env steps (millions)")
         ax.grid(alpha=0.3)
     fig.tight_layout()
