@@ -459,10 +459,7 @@ impl G1World {
     }
 
     fn multibody_mut(&mut self) -> &mut Multibody {
-        self.world
-            .multibody_joints
-            .get_multibody_mut(self.multibody)
-            .expect("the robot's multibody exists")
+        self.bodies_and_multibody().1
     }
 
     /// The multibody's generalized velocity (the base's 6 degrees of freedom first, while the
