@@ -10,15 +10,16 @@ use std::time::Duration;
 
 use actor::CheckpointDriver;
 use anyhow::Context;
-use candle_core::Device;
-use policy::checkpoint::{ModelMeta, model_from_bytes};
 use prost::Message;
+use proto::counter::{Counter, Counters};
 use proto::validate::{Expect, decode_checkpoint, decode_for_run, decode_spec};
 use proto::{CheckpointAnnounce, Metrics, RunControl};
 use serde_json::json;
 
 use crate::config::RunConfig;
-use crate::net::{BusArgs, Counters, announce_ready, get_until, limits, stopping};
+use bus::{announce_ready, get_until};
+
+use crate::net::BusArgs;
 
 /// Arguments of `dynamite evaluator`.
 #[derive(Debug, clap::Args)]
@@ -52,10 +53,10 @@ pub struct EvaluatorArgs {
 
 /// Runs the evaluator until the learner finishes the run (and its final checkpoint is
 /// evaluated) or it is stopped.
-pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
+pub fn run(args: &EvaluatorArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let keys = args.bus.keys()?;
     let bus = args.bus.open()?;
-    let spec_bytes = get_until(&bus, &keys.spec(), Duration::from_secs_f64(args.wait_s))?
+    let spec_bytes = get_until(&bus, &keys.spec(), Duration::from_secs_f64(args.wait_s), shutdown)?
         .context("no learner answered with the run's configuration")?;
     let spec = decode_spec(&spec_bytes, &args.bus.run, &proto::Limits::default())?;
     let cfg = RunConfig::from_toml(&spec.config_toml)?;
@@ -63,7 +64,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
     let expect = Expect {
         run_id: args.bus.run.clone(),
         config_hash: header.config_hash,
-        limits: limits(&cfg),
+        limits: cfg.limits(),
     };
     let announces = bus.subscribe(&keys.ckpt_announce(), 256)?;
     let control = bus.subscribe(&keys.control(), 16)?;
@@ -78,7 +79,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
     let mut done_up_to = 0u64;
     let publish = |bus: &bus::Bus, version: u64, env_steps: u64, line: &serde_json::Value| -> anyhow::Result<()> {
         let mut scalars = std::collections::BTreeMap::new();
-        crate::learner_svc::flatten("", line, &mut scalars);
+        learner::metrics::scalars("", line, &mut scalars);
         let m = Metrics {
             header: Some(header.clone()),
             source: "evaluator".into(),
@@ -94,12 +95,12 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
     publish(&bus, 0, 0, &json!({ "ready": true }))?;
     announce_ready("evaluator", &args.bus.run);
     let mut env_steps_of = std::collections::BTreeMap::new();
-    while !stopping() {
+    while !shutdown.requested() {
         while let Some(m) = control.try_recv() {
             match decode_for_run::<RunControl>(&m.bytes, &expect) {
                 Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => final_version = Some(c.final_version),
                 Ok(_) => {}
-                Err(e) => counters.add(&format!("rejected_{}", e.kind()), 1),
+                Err(e) => counters.add(Counter::rejected(&e), 1),
             }
         }
         if let Some(m) = announces.recv_timeout(Duration::from_millis(200)) {
@@ -110,7 +111,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
                 }
                 Ok(_) => {}
                 Err(e) => {
-                    counters.add(&format!("rejected_{}", e.kind()), 1);
+                    counters.add(Counter::rejected(&e), 1);
                     tracing::warn!("rejected checkpoint announcement: {e}");
                 }
             }
@@ -141,7 +142,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
         let Some(&version) = waiting.iter().next_back() else {
             continue;
         };
-        counters.add("checkpoints_skipped", (waiting.len() - 1) as u64);
+        counters.add(Counter::CheckpointsSkipped, (waiting.len() - 1) as u64);
         waiting.clear();
         let wants_suite = args.suite != "id"
             && (final_version == Some(version) || (args.suite_every > 0 && version % args.suite_every == 0));
@@ -153,7 +154,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
         if wants_suite {
             suites_done.insert(version);
         }
-        let result = fetch_checkpoint(&bus, &keys, version).and_then(|bytes| {
+        let result = fetch_checkpoint(&bus, &keys, version, shutdown).and_then(|bytes| {
             let line = evaluate_version(
                 &bytes,
                 &expect,
@@ -169,7 +170,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
         });
         match result {
             Ok(mut line) => {
-                line["counters"] = json!(counters.0);
+                line["counters"] = json!(counters.by_name());
                 let path = out_dir.join(format!("v{version:06}.json"));
                 let tmp = path.with_extension("json.tmp");
                 std::fs::write(&tmp, serde_json::to_vec_pretty(&line)?)?;
@@ -188,7 +189,7 @@ pub fn run(args: &EvaluatorArgs) -> anyhow::Result<()> {
                 done_up_to = version;
             }
             Err(e) => {
-                counters.add("checkpoints_failed", 1);
+                counters.add(Counter::CheckpointsFailed, 1);
                 tracing::warn!("checkpoint v{version}: {e:#}");
                 done_up_to = done_up_to.max(version);
             }
@@ -206,8 +207,13 @@ struct SuiteRequest<'a> {
 }
 
 /// Fetches checkpoint `version`'s bytes over the bus.
-fn fetch_checkpoint(bus: &bus::Bus, keys: &proto::keys::Keys, version: u64) -> anyhow::Result<Vec<u8>> {
-    get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30))?
+fn fetch_checkpoint(
+    bus: &bus::Bus,
+    keys: &proto::keys::Keys,
+    version: u64,
+    shutdown: &bus::Shutdown,
+) -> anyhow::Result<Vec<u8>> {
+    get_until(bus, &keys.ckpt_bytes(version), Duration::from_secs(30), shutdown)?
         .with_context(|| format!("checkpoint v{version} not served"))
 }
 
@@ -224,21 +230,12 @@ fn evaluate_version(
     suite: Option<SuiteRequest>,
 ) -> anyhow::Result<serde_json::Value> {
     let ckpt = decode_checkpoint(bytes, expect)?;
-    let meta = ModelMeta::from_json(ckpt.meta_json.as_bytes())
-        .map_err(anyhow::Error::msg)
-        .context("checkpoint metadata")?;
-    if meta.policy_version != version {
-        anyhow::bail!("asked for v{version}, got v{}", meta.policy_version);
-    }
     let driver = || -> anyhow::Result<CheckpointDriver> {
-        let model = model_from_bytes(
-            &ckpt.safetensors,
-            &meta,
-            &actor::obs_layout(),
-            Some(sim_preset),
-            &Device::Cpu,
-        )?;
-        Ok(CheckpointDriver::new(model, meta.normalizer.clone(), version, 1))
+        let p = rollout::policy_from_checkpoint(&ckpt, &actor::obs_layout(), sim_preset)?;
+        if p.meta.policy_version != version {
+            anyhow::bail!("asked for v{version}, got v{}", p.meta.policy_version);
+        }
+        Ok(CheckpointDriver::new(p.model, p.meta.normalizer, version, 1))
     };
     let mut id_driver = driver()?;
     let t0 = std::time::Instant::now();

@@ -110,6 +110,7 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    let shutdown = bus::Shutdown::new();
     if matches!(
         cli.command,
         Command::Up(_)
@@ -119,19 +120,19 @@ fn main() -> ExitCode {
             | Command::Evaluator(_)
             | Command::Watch(_)
     ) {
-        net::install_stop_handler();
+        net::install_stop_handler(&shutdown);
     }
     let res = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::BenchPolicy(args) => bench_policy::run(&args),
-        Command::Up(args) => up::run(&args),
-        Command::Router(args) => router::run(&args),
-        Command::Learner(args) => learner_svc::run(&args),
-        Command::Actor(args) => actor_svc::run(&args),
-        Command::Evaluator(args) => evaluator_svc::run(&args),
-        Command::Watch(args) => watch::run(&args),
+        Command::Up(args) => up::run(&args, &shutdown),
+        Command::Router(args) => router::run(&args, &shutdown),
+        Command::Learner(args) => learner_svc::run(&args, &shutdown),
+        Command::Actor(args) => actor_svc::run(&args, &shutdown),
+        Command::Evaluator(args) => evaluator_svc::run(&args, &shutdown),
+        Command::Watch(args) => watch::run(&args, &shutdown),
         Command::BenchBus(args) => bench_bus::run(&args),
         Command::Report(args) => report::run(&args),
         Command::Study(args) => study::run(&args),

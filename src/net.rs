@@ -1,16 +1,12 @@
-//! What every service shares: the bus flags (`--connect`, `--listen`, `--mode`, `--run`),
-//! the run's keys and the receiver's expectations, the stop flag set by Ctrl-C / SIGTERM, and
-//! the readiness line tests and `up` wait for.
+//! What every service's command shares: the bus flags (`--connect`, `--listen`, `--mode`,
+//! `--run`) and the run's keys, and the Ctrl-C / SIGTERM handler behind the services'
+//! `Shutdown`.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
-use bus::{Bus, BusConfig, Mode};
+use bus::{Bus, BusConfig, Mode, Shutdown};
 use proto::keys::Keys;
-use proto::validate::{Expect, Limits};
-
-use crate::config::RunConfig;
 
 /// Bus flags shared by every service.
 #[derive(Debug, Clone, clap::Args)]
@@ -54,63 +50,10 @@ impl BusArgs {
     }
 }
 
-/// What a service of this run accepts.
-pub fn expect(run: &str, cfg: &RunConfig) -> anyhow::Result<Expect> {
-    Ok(Expect {
-        run_id: run.to_string(),
-        config_hash: cfg.config_hash()?,
-        limits: limits(cfg),
-    })
-}
-
-/// The run's message size limit.
-pub fn limits(cfg: &RunConfig) -> Limits {
-    Limits {
-        max_message_bytes: (cfg.dist.max_message_mib * 1024.0 * 1024.0) as usize,
-    }
-}
-
-static STOP: AtomicBool = AtomicBool::new(false);
-
-/// Installs the Ctrl-C / SIGTERM handler that asks the service to stop cleanly.
-pub fn install_stop_handler() {
-    if let Err(e) = ctrlc::set_handler(|| STOP.store(true, Ordering::SeqCst)) {
+/// Installs the Ctrl-C / SIGTERM handler that asks the services holding `shutdown` to stop.
+pub fn install_stop_handler(shutdown: &Shutdown) {
+    let shutdown = shutdown.clone();
+    if let Err(e) = ctrlc::set_handler(move || shutdown.request()) {
         tracing::warn!("cannot install the Ctrl-C handler: {e}");
-    }
-}
-
-/// Whether a stop was asked for.
-pub fn stopping() -> bool {
-    STOP.load(Ordering::SeqCst)
-}
-
-/// Prints the line `ready <role> <detail>` on stdout (what `up` and the tests wait for).
-pub fn announce_ready(role: &str, detail: &str) {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "ready {role} {detail}");
-    let _ = out.flush();
-}
-
-/// Asks `key` until a reply arrives, the stop flag is set or `patience` passes.
-pub fn get_until(bus: &Bus, key: &str, patience: Duration) -> anyhow::Result<Option<Vec<u8>>> {
-    let start = Instant::now();
-    while !stopping() && start.elapsed() < patience {
-        if let Some(bytes) = bus.get(key, Duration::from_secs(2))? {
-            return Ok(Some(bytes));
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    Ok(None)
-}
-
-/// Monotonic counters with names, reported in metrics.
-#[derive(Debug, Default, Clone)]
-pub struct Counters(pub std::collections::BTreeMap<String, u64>);
-
-impl Counters {
-    /// Adds `n` to `name`.
-    pub fn add(&mut self, name: &str, n: u64) {
-        *self.0.entry(name.to_string()).or_default() += n;
     }
 }

@@ -1,7 +1,9 @@
 //! `dynamite router`: a zenoh router (zenoh's own router mode) that every service of a run
 //! connects to.
 
-use crate::net::{BusArgs, announce_ready, stopping};
+use bus::announce_ready;
+
+use crate::net::BusArgs;
 
 /// Arguments of `dynamite router`.
 #[derive(Debug, clap::Args)]
@@ -18,7 +20,7 @@ pub struct RouterArgs {
 }
 
 /// Runs the router until Ctrl-C / SIGTERM.
-pub fn run(args: &RouterArgs) -> anyhow::Result<()> {
+pub fn run(args: &RouterArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let bus = BusArgs {
         run: "router".into(),
         connect: args.connect.clone(),
@@ -29,7 +31,7 @@ pub fn run(args: &RouterArgs) -> anyhow::Result<()> {
     }
     .open()?;
     announce_ready("router", &args.listen.join(","));
-    while !stopping() {
+    while !shutdown.requested() {
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     bus.close()?;

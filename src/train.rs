@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use actor::Collector;
 use anyhow::Context;
+use learner::metrics::{EpisodeAgg, metrics_line};
 use learner::{Trainer, TrainerSetup, latest_checkpoint};
 use serde_json::json;
 use sim::EpisodeSummary;
@@ -40,114 +41,19 @@ impl TrainArgs {
 
 /// The simulation identity stored in checkpoints.
 pub fn sim_identity(args: &ConfigArgs) -> String {
-    format!("{}/{}/{}", args.task, args.gains, args.rewards)
+    args.layers().sim_identity()
 }
 
-/// Episode statistics of one iteration.
-#[derive(Debug, Default)]
-pub struct EpisodeAgg {
-    n: usize,
-    ret: f64,
-    len: f64,
-    timeouts: usize,
-    diverged: usize,
-    track_xy: f64,
-    track_n: usize,
-    terms: std::collections::BTreeMap<String, f64>,
-}
-
-impl EpisodeAgg {
-    /// Adds one episode.
-    pub fn add(&mut self, ep: &EpisodeSummary) {
-        self.add_parts(
-            ep.total_reward,
-            ep.length,
-            ep.reason.is_termination(),
-            ep.reason == sim::EndReason::Diverged,
-            ep.tracking_error_xy,
-            ep.terms.iter().map(|(k, v)| (k.as_str(), *v)),
-        );
-    }
-
-    /// Adds one episode from its parts (as carried in trajectory chunks).
-    pub fn add_parts<'a>(
-        &mut self,
-        total_reward: f32,
-        length: u32,
-        terminated: bool,
-        diverged: bool,
-        tracking_error_xy: f32,
-        terms: impl Iterator<Item = (&'a str, f32)>,
-    ) {
-        self.n += 1;
-        self.ret += total_reward as f64;
-        self.len += length as f64;
-        self.timeouts += usize::from(!terminated);
-        self.diverged += usize::from(diverged);
-        if tracking_error_xy.is_finite() {
-            self.track_xy += tracking_error_xy as f64;
-            self.track_n += 1;
-        }
-        for (name, v) in terms {
-            *self.terms.entry(name.to_string()).or_default() += v as f64;
-        }
-    }
-
-    /// Mean length in control steps of the episodes added (None when none ended).
-    pub fn mean_length(&self) -> Option<f32> {
-        (self.n > 0).then(|| (self.len / self.n as f64) as f32)
-    }
-
-    /// Mean tracking error of the episodes long enough to measure it (None when there are none).
-    pub fn mean_tracking_error(&self) -> Option<f32> {
-        (self.track_n > 0).then(|| (self.track_xy / self.track_n as f64) as f32)
-    }
-
-    /// Means over the episodes added (nulls when none ended).
-    pub fn to_json(&self) -> serde_json::Value {
-        let n = self.n.max(1) as f64;
-        let terms: serde_json::Map<String, serde_json::Value> =
-            self.terms.iter().map(|(k, v)| (k.clone(), json!(v / n))).collect();
-        json!({
-            "episodes": self.n,
-            "return": if self.n > 0 { json!(self.ret / n) } else { json!(null) },
-            "length": if self.n > 0 { json!(self.len / n) } else { json!(null) },
-            "timeout_fraction": if self.n > 0 { json!(self.timeouts as f64 / n) } else { json!(null) },
-            "diverged": self.diverged,
-            "tracking_error_xy": if self.track_n > 0 { json!(self.track_xy / self.track_n as f64) } else { json!(null) },
-            "terms": terms,
-        })
-    }
-}
-
-/// The trainer's setup for a run.
-pub fn trainer_setup(cfg: &RunConfig, sim_id: &str) -> TrainerSetup {
-    TrainerSetup {
-        model: cfg.model.clone(),
-        ppo: cfg.ppo.clone(),
-        seed: cfg.train.seed,
-        sim_preset: sim_id.to_string(),
-        obs_layout: actor::obs_layout(),
-    }
-}
-
-/// Checks that a resumed run's resolved configuration equals the one it was started with
-/// (budgets aside: a resumed run may be given more iterations or minutes).
-pub fn check_resume_config(cfg: &RunConfig, dir: &Path) -> anyhow::Result<()> {
-    let saved = std::fs::read_to_string(dir.join("config.toml")).context("reading the run's config.toml")?;
-    let mut budget_free = cfg.clone();
-    let saved_cfg: toml::Table = saved.parse().context("parsing the run's config.toml")?;
-    if let Some(train) = saved_cfg.get("train").and_then(|t| t.as_table()) {
-        budget_free.train.iterations = train.get("iterations").and_then(|v| v.as_integer()).unwrap_or(0) as u64;
-        budget_free.train.minutes = train.get("minutes").and_then(|v| v.as_float()).unwrap_or(0.0);
-    }
-    if saved != budget_free.to_toml()? {
-        anyhow::bail!(
-            "the resolved configuration differs from {}/config.toml; pass the run's flags",
-            dir.display()
-        );
-    }
-    Ok(())
+/// Adds an episode that ended in this process's envs to the iteration's statistics.
+pub fn add_episode(agg: &mut EpisodeAgg, ep: &EpisodeSummary) {
+    agg.add_parts(
+        ep.total_reward,
+        ep.length,
+        ep.reason.is_termination(),
+        ep.reason == sim::EndReason::Diverged,
+        ep.tracking_error_xy,
+        ep.terms.iter().map(|(k, v)| (k.as_str(), *v)),
+    );
 }
 
 /// The file beside checkpoint `stem` that holds the collector's (envs') state for exact resume.
@@ -175,7 +81,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
     let dir = PathBuf::from("runs").join(&args.run);
     let sim_id = sim_identity(&args.config);
-    let setup = trainer_setup(&cfg, &sim_id);
+    let setup = TrainerSetup::for_run(&cfg, &sim_id);
     let mut collector = Collector::new(
         cfg.sim.clone(),
         &cfg.model,
@@ -187,7 +93,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     )?;
     let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
     let trainer = if args.resume {
-        check_resume_config(&cfg, &dir)?;
+        cfg.check_resume(&dir)?;
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
@@ -215,27 +121,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         Trainer::new(setup)?
     };
     train(&cfg, &dir, trainer, collector, randomization_scale)
-}
-
-/// The metrics line of one iteration.
-pub fn metrics_line(
-    trainer: &Trainer,
-    report: &learner::UpdateReport,
-    episodes: &EpisodeAgg,
-    timing: (f64, f64, f64),
-    wall_s: f64,
-    diverged_total: u64,
-) -> serde_json::Value {
-    let (t_sim, t_inf, t_iter) = timing;
-    json!({
-        "iteration": trainer.iteration(), "env_steps": trainer.env_steps(), "wall_s": wall_s,
-        "build": env!("DYNAMITE_BUILD"),
-        "env_steps_per_s": report.env_steps as f64 / t_iter.max(1e-9), "batch_env_steps": report.env_steps,
-        "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": report.seconds,
-        "episode": episodes.to_json(), "loss": report.stats, "aux_targets": sim::dynamics::TARGET_NAMES,
-        "gradient_flow": report.gradient_flow, "action_std": report.action_std,
-        "diverged_total": diverged_total,
-    })
 }
 
 /// A progress bar over iterations.
@@ -329,7 +214,7 @@ fn train(
         let rollout = collector.collect(trainer.model(), &frozen)?;
         let mut agg = EpisodeAgg::default();
         for (_, ep) in &rollout.episodes {
-            agg.add(ep);
+            add_episode(&mut agg, ep);
         }
         let report = trainer.update(&rollout.storage, &rollout.last_values)?;
         let mut line = metrics_line(
@@ -343,6 +228,7 @@ fn train(
             ),
             start.elapsed().as_secs_f64(),
             collector.n_diverged(),
+            env!("DYNAMITE_BUILD"),
         );
         line["randomization_scale"] = json!(randomization_scale);
         randomization_scale = curriculum.next_scale(

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use crate::config::ConfigArgs;
-use crate::net::{BusArgs, stopping};
+use crate::net::BusArgs;
 use crate::watch::LiveView;
 
 /// Arguments of `dynamite up`.
@@ -87,6 +87,7 @@ fn wait_ready(
     service: &mut Service,
     lines: &std::sync::mpsc::Receiver<String>,
     patience: Duration,
+    stop: &bus::Shutdown,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
     while start.elapsed() < patience {
@@ -101,7 +102,7 @@ fn wait_ready(
                 service.name
             );
         }
-        if stopping() {
+        if stop.requested() {
             anyhow::bail!("stopped");
         }
     }
@@ -153,7 +154,7 @@ fn config_flags(c: &ConfigArgs) -> Vec<String> {
 }
 
 /// Runs the experiment.
-pub fn run(args: &UpArgs) -> anyhow::Result<()> {
+pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
     if args.actors == 0 {
         anyhow::bail!("--actors must be >= 1");
     }
@@ -196,13 +197,13 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
     let mut services: Vec<Service> = Vec::new();
     let result = (|| -> anyhow::Result<()> {
         let (mut router, rx) = spawn("router", &["router".into(), "--listen".into(), endpoint.clone()], &logs)?;
-        wait_ready(&mut router, &rx, Duration::from_secs(30))?;
+        wait_ready(&mut router, &rx, Duration::from_secs(30), stop)?;
         services.push(router);
         let mut learner_args = common("learner");
         learner_args.extend(["--runs-dir".into(), runs_dir.clone()]);
         learner_args.extend(config_flags(&config));
         let (mut learner, rx) = spawn("learner", &learner_args, &logs)?;
-        wait_ready(&mut learner, &rx, Duration::from_secs(120))?;
+        wait_ready(&mut learner, &rx, Duration::from_secs(120), stop)?;
         services.push(learner);
         for i in 0..args.actors {
             let mut a = common("actor");
@@ -210,7 +211,7 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
             let (s, rx) = spawn(&format!("actor{i}"), &a, &logs)?;
             services.push(s);
             let k = services.len() - 1;
-            wait_ready(&mut services[k], &rx, Duration::from_secs(120))?;
+            wait_ready(&mut services[k], &rx, Duration::from_secs(120), stop)?;
         }
         if !args.no_evaluator {
             let mut e = common("evaluator");
@@ -224,7 +225,7 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
             let (s, rx) = spawn("evaluator", &e, &logs)?;
             services.push(s);
             let k = services.len() - 1;
-            wait_ready(&mut services[k], &rx, Duration::from_secs(120))?;
+            wait_ready(&mut services[k], &rx, Duration::from_secs(120), stop)?;
         }
         println!(
             "up: router {endpoint}, learner, {} actors{}; logs in {}",
@@ -232,7 +233,7 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
             if args.no_evaluator { "" } else { ", evaluator" },
             logs.display()
         );
-        follow(args, &endpoint, &mut services)
+        follow(args, &endpoint, &mut services, stop)
     })();
     shutdown(&mut services);
     result?;
@@ -246,7 +247,7 @@ pub fn run(args: &UpArgs) -> anyhow::Result<()> {
 }
 
 /// Shows the live view until the learner exits or Ctrl-C.
-fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service]) -> anyhow::Result<()> {
+fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service], stop: &bus::Shutdown) -> anyhow::Result<()> {
     let bus_args = BusArgs {
         run: args.run.clone(),
         connect: vec![endpoint.to_string()],
@@ -286,7 +287,7 @@ fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service]) -> anyhow::Re
             println!("{}", view.render(&args.run));
             return Ok(());
         }
-        if stopping() {
+        if stop.requested() {
             println!("stopping: waiting for the learner's final checkpoint");
             return Ok(());
         }

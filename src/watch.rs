@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use prost::Message as _;
 use proto::{Heartbeat, Metrics};
 
-use crate::net::{BusArgs, stopping};
+use crate::net::BusArgs;
 
 /// Arguments of `dynamite watch`.
 #[derive(Debug, clap::Args)]
@@ -184,7 +184,7 @@ fn format_value(v: f64) -> String {
 }
 
 /// Runs the view until Ctrl-C.
-pub fn run(args: &WatchArgs) -> anyhow::Result<()> {
+pub fn run(args: &WatchArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let keys = args.bus.keys()?;
     let bus = args.bus.open()?;
     let metrics = bus.subscribe(&keys.metrics_all(), 1024)?;
@@ -192,7 +192,7 @@ pub fn run(args: &WatchArgs) -> anyhow::Result<()> {
     let mut view = LiveView::default();
     let mut last_draw = Instant::now();
     let mut last_iteration = u64::MAX;
-    while !stopping() {
+    while !shutdown.requested() {
         while let Some(m) = heartbeats.try_recv() {
             view.ingest(&m);
         }

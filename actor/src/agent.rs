@@ -3,12 +3,11 @@
 //! feed the model exactly the same inputs.
 
 use candle_core::{Device, Tensor};
-use learner::history::{TokenStream, window};
-use learner::history_input;
 use policy::gaussian::log_prob;
 use policy::{ActorCritic, ObsNormalizer, PolicyInput};
 use rand::Rng;
 use rand_distr::StandardNormal;
+use rollout::{TokenStream, history_input, window};
 
 /// What the policy did for a batch.
 #[derive(Debug, Clone)]
@@ -385,9 +384,15 @@ impl HistoryTracker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use learner::{PpoConfig, RolloutStorage};
     use policy::PolicyConfig;
     use rand::SeedableRng;
+    use rollout::RolloutStorage;
+
+    /// The stored actions as the update's `[S, act]` tensor.
+    fn stored_actions(storage: &RolloutStorage) -> candle_core::Result<Tensor> {
+        let rows = storage.t * storage.n;
+        Tensor::from_vec(storage.actions.clone(), (rows, storage.act_dim()), &Device::Cpu)
+    }
 
     /// The alignment invariant: the log-prob the update recomputes from stored raw observations
     /// equals the one recorded at act time, so the ratio is exactly 1 before the first step.
@@ -410,11 +415,10 @@ mod tests {
                 storage.set_outcome(i, 0.0, i % 7 == 0, false, 0.0);
             }
         }
-        let log_std: Vec<f32> = model.log_std().to_vec1()?;
-        let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
-        let out = model.forward_input(&batch.input)?;
-        let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
-        let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+        let out = model.forward_input(&storage.inputs(&normalizer)?)?;
+        let actions = stored_actions(&storage)?;
+        let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &actions)?.to_vec1()?;
+        let recorded = storage.log_probs.clone();
         let worst = recomputed
             .iter()
             .zip(&recorded)
@@ -438,7 +442,7 @@ mod tests {
     /// prefix carried over from the previous chunk.
     #[test]
     fn history_model_log_probs_are_aligned_across_episode_boundaries_and_chunks() -> anyhow::Result<()> {
-        use learner::HistoryStore;
+        use rollout::HistoryStore;
         let cfg = PolicyConfig {
             kind: policy::ModelKind::Dynamite,
             ..Default::default()
@@ -464,11 +468,10 @@ mod tests {
                 }
                 tracker.after_step(&acted.actions, &ended);
             }
-            let log_std: Vec<f32> = model.log_std().to_vec1()?;
-            let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
-            let out = model.forward_input(&batch.input)?;
-            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
-            let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+            let out = model.forward_input(&storage.inputs(&normalizer)?)?;
+            let actions = stored_actions(&storage)?;
+            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &actions)?.to_vec1()?;
+            let recorded = storage.log_probs.clone();
             let worst = recomputed
                 .iter()
                 .zip(&recorded)
@@ -490,7 +493,7 @@ mod tests {
     /// studied code, feeds a_{t-1}, never the action being scored).
     #[test]
     fn lstm_log_probs_are_aligned_with_truncated_bptt_from_the_stored_state() -> anyhow::Result<()> {
-        use learner::RecurrentStore;
+        use rollout::RecurrentStore;
         let cfg = PolicyConfig {
             kind: policy::ModelKind::Lstm,
             ..Default::default()
@@ -523,11 +526,10 @@ mod tests {
                 tracker.after_step(&acted.actions, &ended);
             }
             storage.recurrent = Some(store);
-            let log_std: Vec<f32> = model.log_std().to_vec1()?;
-            let batch = storage.to_batch(&normalizer, &vec![0.0; n], &log_std, &PpoConfig::default())?;
-            let out = model.forward_input(&batch.input)?;
-            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &batch.actions)?.to_vec1()?;
-            let recorded: Vec<f32> = batch.old_log_prob.to_vec1()?;
+            let out = model.forward_input(&storage.inputs(&normalizer)?)?;
+            let actions = stored_actions(&storage)?;
+            let recomputed: Vec<f32> = log_prob(&out.mean, model.log_std(), &actions)?.to_vec1()?;
+            let recorded = storage.log_probs.clone();
             let worst = recomputed
                 .iter()
                 .zip(&recorded)

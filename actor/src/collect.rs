@@ -9,11 +9,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use learner::history::TokenStream;
-use learner::{HistoryStore, RecurrentStore, RolloutStorage};
 use policy::{ActorCritic, ModelKind, ObsNormalizer, PolicyConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rollout::{HistoryStore, RecurrentStore, RolloutStorage, TokenStream};
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 
 use crate::agent::{HistoryTracker, RecurrentTracker, Sampling, act, obs_input, values};

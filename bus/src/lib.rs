@@ -5,6 +5,8 @@
 //! The payloads are opaque bytes here; `proto` gives them meaning. Zenoh's types stay inside
 //! this crate so the services read as message handling, not transport plumbing.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use zenoh::Wait;
@@ -266,8 +268,61 @@ pub fn free_local_port() -> std::io::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
+/// Asks `key` until a reply arrives, a stop is requested or `patience` passes.
+pub fn get_until(bus: &Bus, key: &str, patience: Duration, shutdown: &Shutdown) -> Result<Option<Vec<u8>>, BusError> {
+    let start = std::time::Instant::now();
+    while !shutdown.requested() && start.elapsed() < patience {
+        if let Some(bytes) = bus.get(key, Duration::from_secs(2))? {
+            return Ok(Some(bytes));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Ok(None)
+}
+
+/// Prints the line `ready <role> <detail>` on stdout (what `up` and the tests wait for).
+pub fn announce_ready(role: &str, detail: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "ready {role} {detail}");
+    let _ = out.flush();
+}
+
+/// A stop request shared by a service's loops and threads. The binary sets it from Ctrl-C /
+/// SIGTERM; a caller that runs a service in-process (a test, a composing command) sets it
+/// directly. Loops poll [`Shutdown::requested`] and wind down cleanly (final checkpoint, last
+/// messages) instead of being killed.
+#[derive(Debug, Clone, Default)]
+pub struct Shutdown(Arc<AtomicBool>);
+
+impl Shutdown {
+    /// A handle nobody has asked to stop yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Asks every holder of this handle (and its clones) to stop.
+    pub fn request(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a stop was asked for.
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_stop_requested_on_one_handle_is_seen_by_its_clones() {
+        let a = super::Shutdown::new();
+        let b = a.clone();
+        assert!(!b.requested());
+        a.request();
+        assert!(b.requested());
+    }
+
     use super::*;
 
     #[test]

@@ -6,8 +6,8 @@
 
 use proto::TrajectoryChunk;
 
-use crate::history::TokenStream;
-use crate::storage::{HistoryStore, RecurrentStore, RolloutStorage};
+use rollout::TokenStream;
+use rollout::{HistoryStore, RecurrentStore, RolloutStorage};
 
 /// A batch assembled from chunks.
 #[derive(Debug, Clone)]

@@ -1,21 +1,27 @@
-//! The learner's algorithms: rollout storage, GAE, PPO with clipped surrogate and value losses,
-//! the adaptive learning rate, and an Adam whose state can be checkpointed.
+//! The learner's algorithms: GAE and the PPO batch of a rollout, PPO with clipped surrogate and
+//! value losses, the adaptive learning rate, an Adam whose state can be checkpointed, the
+//! assembly of bus chunks into one rollout, and the admission rules that decide which chunks
+//! make an iteration, and the learner service that runs them on the bus (`service`) with its
+//! metrics lines (`metrics`). The rollout's layout itself is the `rollout` crate's, shared with actors.
 //!
-//! This crate links candle (through `policy`) but never the simulator: it sees observations,
+//! This crate links candle (through `policy`) but never calls the simulator: it sees observations,
 //! actions and rewards as plain arrays.
 
 pub mod adam;
+pub mod admission;
+pub mod batch;
 pub mod gae;
-pub mod history;
 pub mod ingest;
+pub mod metrics;
 pub mod ppo;
-pub mod storage;
+pub mod service;
 pub mod trainer;
 
 pub use adam::{Adam, AdamParams};
+pub use admission::{AdmissionRules, Event, IterationGate, Step};
+pub use batch::to_batch;
 pub use ppo::{
     GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update, shard_minibatch,
     sharded_gradients,
 };
-pub use storage::{HistoryStore, RecurrentStore, RolloutStorage, history_input};
 pub use trainer::{Trainer, TrainerSetup, UpdateReport, latest_checkpoint};

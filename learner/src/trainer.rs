@@ -15,7 +15,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::ppo::{GradientFlow, PpoConfig, UpdateStats, gradient_flow, ppo_update, select};
-use crate::{Adam, AdamParams, RolloutStorage};
+use rollout::RolloutStorage;
+
+use crate::{Adam, AdamParams};
 
 /// What a trainer is built from.
 #[derive(Debug, Clone)]
@@ -30,6 +32,19 @@ pub struct TrainerSetup {
     pub sim_preset: String,
     /// Observation layout stored in checkpoints.
     pub obs_layout: Vec<String>,
+}
+
+impl TrainerSetup {
+    /// The setup of run `cfg` whose checkpoints carry simulation identity `sim_identity`.
+    pub fn for_run(cfg: &spec::RunConfig, sim_identity: &str) -> Self {
+        Self {
+            model: cfg.model.clone(),
+            ppo: cfg.ppo.clone(),
+            seed: cfg.train.seed,
+            sim_preset: sim_identity.to_string(),
+            obs_layout: spec::obs_layout(),
+        }
+    }
 }
 
 /// The training-state sidecar written next to every model file.
@@ -208,7 +223,7 @@ impl Trainer {
         let t0 = Instant::now();
         let ppo = &self.setup.ppo;
         let log_std: Vec<f32> = self.model.log_std().to_vec1()?;
-        let batch = storage.to_batch(&self.normalizer, last_values, &log_std, ppo)?;
+        let batch = crate::to_batch(storage, &self.normalizer, last_values, &log_std, ppo)?;
         let iteration = self.iteration + 1;
         let want_flow = self.setup.model.kind == ModelKind::Dynamite
             && ppo.grad_flow_every > 0

@@ -6,12 +6,13 @@
 //! while treating time-outs as terminal would teach ~4 (the mean truncated return).
 #![allow(clippy::needless_range_loop)] // index loops over parallel arrays read clearer here
 use candle_core::{Device, Tensor};
-use learner::{Adam, AdamParams, PpoConfig, RolloutStorage, ppo_update};
+use learner::{Adam, AdamParams, PpoConfig, ppo_update, to_batch};
 use policy::gaussian::log_prob;
 use policy::{ActorCritic, ObsNormalizer, PolicyConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use rollout::RolloutStorage;
 
 const N: usize = 64;
 /// Episode length (steps).
@@ -133,7 +134,7 @@ fn ppo_learns_to_drive_a_point_mass_to_the_origin_and_bootstraps_time_outs() {
         }
         let last = forward(&model, &p.obs()).1;
         let log_std: Vec<f32> = model.log_std().to_vec1().expect("log std");
-        let batch = storage.to_batch(&identity, &last, &log_std, &cfg).expect("batch");
+        let batch = to_batch(&storage, &identity, &last, &log_std, &cfg).expect("batch");
         lr = ppo_update(&model, &mut adam, &batch, &cfg, lr, &mut rng)
             .expect("update")
             .learning_rate;

@@ -718,6 +718,9 @@ pub struct RandomizationCurriculum {
     pub min_length_fraction: f32,
     /// Mean tracking error (m/s) an iteration must stay within.
     pub max_tracking_error: f32,
+    /// Whether the push magnitudes grow with the same scale (pushes of `scale` × the task's
+    /// magnitude range; none at scale 0). Off: full-size pushes from the first iteration.
+    pub scale_pushes: bool,
 }
 
 impl Default for RandomizationCurriculum {
@@ -728,6 +731,7 @@ impl Default for RandomizationCurriculum {
             step: 0.05,
             min_length_fraction: 0.8,
             max_tracking_error: 0.4,
+            scale_pushes: false,
         }
     }
 }

@@ -367,6 +367,16 @@ impl G1Env {
         };
     }
 
+    /// The factor on training push magnitudes: the randomization scale when the curriculum
+    /// scales pushes, else 1.
+    fn push_scale(&self) -> f32 {
+        if self.cfg.task.randomization_curriculum.scale_pushes {
+            self.randomization_scale
+        } else {
+            1.0
+        }
+    }
+
     fn apply_pushes(&mut self) {
         let step = self.step_in_episode;
         let p = &self.cfg.task.pushes;
@@ -374,10 +384,14 @@ impl G1Env {
         let scheduled = p.enabled && p.scheduled_steps.contains(&step);
         if random_due || scheduled {
             let [lo, hi] = p.magnitude;
-            let mag = if lo < hi { self.rng.random_range(lo..=hi) } else { lo };
+            let mag = if lo < hi { self.rng.random_range(lo..=hi) } else { lo } * self.push_scale();
             let dir = self.rng.random_range(0.0..std::f32::consts::TAU);
-            self.world.push(Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
-            self.last_push_step = Some(step);
+            // A curriculum at scale 0 draws the push (the random stream stays the same) but
+            // gives none: the episode has not been pushed.
+            if mag > 0.0 {
+                self.world.push(Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
+                self.last_push_step = Some(step);
+            }
             if random_due {
                 self.schedule_random_push();
             }

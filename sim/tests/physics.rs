@@ -487,3 +487,36 @@ fn the_randomization_scale_decides_the_sampled_dynamics() {
         "friction over the full range [0.3, 2.0]: {lo}..{hi}"
     );
 }
+
+/// Horizontal base speed at the end of the first control step that pushed, with random pushes
+/// of exactly 1 m/s every 0.1 s under a curriculum that scales pushes, at `scale`.
+fn speed_after_first_push(scale: f32) -> Option<f32> {
+    let mut cfg = config(HOLD);
+    cfg.task.pushes.enabled = true;
+    cfg.task.pushes.magnitude = [1.0, 1.0];
+    cfg.task.pushes.interval_s = [0.1, 0.1];
+    cfg.task.pushes.scheduled_steps = vec![];
+    cfg.task.randomization_curriculum.enabled = true;
+    cfg.task.randomization_curriculum.scale_pushes = true;
+    let mut env = env_with(cfg, DynamicsPins::default());
+    env.set_randomization_scale(scale);
+    env.reset();
+    for _ in 0..30 {
+        env.step(&[0.0; 12]);
+        if env.steps_since_push().is_some() {
+            let v = env.world().base_linvel_world();
+            return Some((v.x * v.x + v.y * v.y).sqrt());
+        }
+    }
+    None
+}
+
+/// A curriculum that scales pushes gives none at scale 0 and pushes in proportion above it.
+#[test]
+fn a_push_scaling_curriculum_gives_no_push_at_zero_and_half_pushes_at_half_scale() {
+    assert_eq!(speed_after_first_push(0.0), None, "no push at scale 0");
+    let half = speed_after_first_push(0.5).expect("a push at scale 0.5");
+    let full = speed_after_first_push(1.0).expect("a push at scale 1");
+    assert!(full > 0.5, "a 1 m/s push moves the base: {full}");
+    assert!((half / full - 0.5).abs() < 0.1, "half {half} vs full {full}");
+}

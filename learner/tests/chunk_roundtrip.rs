@@ -98,10 +98,8 @@ fn roundtrip(model_cfg: PolicyConfig) -> anyhow::Result<()> {
         let assembled = learner::ingest::assemble(&[&single], history_len, sim::OBS_DIM, sim::ACT_DIM);
         let log_std: Vec<f32> = model.log_std().to_vec1()?;
         let cfg = PpoConfig::default();
-        let direct = r.storage.to_batch(&norm, &r.last_values, &log_std, &cfg)?;
-        let via_bus = assembled
-            .storage
-            .to_batch(&norm, &assembled.last_values, &log_std, &cfg)?;
+        let direct = learner::to_batch(&r.storage, &norm, &r.last_values, &log_std, &cfg)?;
+        let via_bus = learner::to_batch(&assembled.storage, &norm, &assembled.last_values, &log_std, &cfg)?;
         assert!(input_bits(&direct.input) == input_bits(&via_bus.input), "inputs differ");
         for (name, a, b) in [
             ("actions", &direct.actions, &via_bus.actions),

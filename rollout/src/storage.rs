@@ -1,12 +1,10 @@
-//! Rollout storage for feed-forward policies: `T` steps of `N` envs, time-major
-//! (`index = t * N + env`), turned into a PPO batch with GAE.
+//! Rollout storage: `T` steps of `N` envs, time-major (`index = t * N + env`), and the model
+//! inputs rebuilt from it as they were at act time (the learner turns it into a PPO batch).
 
 use candle_core::{Device, Result, Tensor};
 use policy::{ObsNormalizer, PolicyInput};
 
-use crate::gae::gae;
 use crate::history::{TokenStream, window};
-use crate::ppo::{PpoBatch, PpoConfig};
 
 /// One iteration's samples.
 #[derive(Debug, Clone)]
@@ -108,6 +106,16 @@ impl RolloutStorage {
         }
     }
 
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Action width.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// Steps stored so far.
     pub fn len(&self) -> usize {
         self.len
@@ -138,77 +146,9 @@ impl RolloutStorage {
         self.timeout_values[i] = if truncated && !terminated { timeout_value } else { 0.0 };
     }
 
-    /// GAE per env column (bootstrapping the last step from `last_values`), advantages
-    /// normalized over the batch, and tensors for the update.
-    pub fn to_batch(
-        &self,
-        normalizer: &ObsNormalizer,
-        last_values: &[f32],
-        log_std: &[f32],
-        cfg: &PpoConfig,
-    ) -> Result<PpoBatch> {
-        let (t_len, n) = (self.t, self.n);
-        let s = t_len * n;
-        let mut adv = vec![0.0f32; s];
-        let mut ret = vec![0.0f32; s];
-        for env in 0..n {
-            let col = |v: &[f32]| (0..t_len).map(|t| v[t * n + env]).collect::<Vec<f32>>();
-            let colb = |v: &[bool]| (0..t_len).map(|t| v[t * n + env]).collect::<Vec<bool>>();
-            let values = col(&self.values);
-            let end = colb(&self.episode_end);
-            let next_values: Vec<f32> = (0..t_len)
-                .map(|t| {
-                    if end[t] {
-                        self.timeout_values[t * n + env]
-                    } else if t + 1 < t_len {
-                        values[t + 1]
-                    } else {
-                        last_values[env]
-                    }
-                })
-                .collect();
-            let (a, r) = gae(
-                &col(&self.rewards),
-                &values,
-                &next_values,
-                &colb(&self.terminated),
-                &end,
-                cfg.gamma,
-                cfg.lambda,
-            );
-            for t in 0..t_len {
-                adv[t * n + env] = a[t];
-                ret[t * n + env] = r[t];
-            }
-        }
-        let mean = adv.iter().sum::<f32>() / s as f32;
-        let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (s as f32 - 1.0).max(1.0)).sqrt();
-        adv.iter_mut().for_each(|a| *a = (*a - mean) / (std + 1e-8));
-        let dev = Device::Cpu;
-        let input = self.inputs(normalizer)?;
-        let targets = match &self.targets {
-            Some((t, m)) => Some((
-                Tensor::from_vec(t.clone(), (s, m.len()), &dev)?,
-                Tensor::from_vec(m.clone(), m.len(), &dev)?,
-            )),
-            None => None,
-        };
-        Ok(PpoBatch {
-            input,
-            targets,
-            actions: Tensor::from_vec(self.actions.clone(), (s, self.act_dim), &dev)?,
-            old_log_prob: Tensor::from_vec(self.log_probs.clone(), s, &dev)?,
-            old_values: Tensor::from_vec(self.values.clone(), s, &dev)?,
-            old_mean: Tensor::from_vec(self.means.clone(), (s, self.act_dim), &dev)?,
-            old_log_std: Tensor::from_vec(log_std.to_vec(), self.act_dim, &dev)?,
-            advantages: Tensor::from_vec(adv, s, &dev)?,
-            returns: Tensor::from_vec(ret, s, &dev)?,
-        })
-    }
-
     /// Model inputs for every sample, time-major: normalized observations, or the history
     /// window of each (step, env) rebuilt from the env's stream exactly as at act time.
-    fn inputs(&self, normalizer: &ObsNormalizer) -> Result<PolicyInput> {
+    pub fn inputs(&self, normalizer: &ObsNormalizer) -> Result<PolicyInput> {
         let (s, dev) = (self.t * self.n, Device::Cpu);
         if let Some(r) = &self.recurrent {
             return self.sequence_input(r, normalizer);

@@ -1,0 +1,361 @@
+//! The actor service (`dynamite actor`): fetches the run's configuration and the latest weights from the learner,
+//! steps its batch of envs with them, publishes trajectory chunks and heartbeats, and follows
+//! new weights without restarting. In synchronous mode it collects one chunk per weights
+//! version (and round); in asynchronous mode it keeps collecting with the newest it has.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use bus::{Bus, Shutdown, announce_ready, get_until};
+use policy::{ActorCritic, ObsNormalizer};
+use prost::Message;
+use proto::counter::{Counter, Counters};
+use proto::validate::{Expect, decode_for_run, decode_spec, decode_weights};
+use proto::{Header, Heartbeat, RunControl, Weights};
+
+use proto::keys::Keys;
+use spec::RunConfig;
+
+use crate::Collector;
+use crate::chunk::{ChunkOrigin, to_chunk};
+
+/// Who an actor is and how it starts (its configuration comes from the learner).
+#[derive(Debug, Clone)]
+pub struct ActorRun {
+    /// The run id.
+    pub run: String,
+    /// This actor's index: its id is `a<index>` and its env columns start at `index * envs`
+    /// (env seeds derive from the column), so indices must be distinct.
+    pub index: usize,
+    /// Envs to simulate (default: the run's `dist.actor_envs`).
+    pub envs: Option<usize>,
+    /// Simulation threads (default: the run's `train.sim_threads`).
+    pub sim_threads: Option<usize>,
+    /// How long to wait for the learner's configuration and weights.
+    pub wait: Duration,
+}
+
+/// The weights an actor acts with.
+struct Policy {
+    model: ActorCritic,
+    normalizer: ObsNormalizer,
+    version: u64,
+    /// (learner epoch, version, round): a change means "collect again".
+    identity: (u64, u64, u32),
+    /// When the learner published it (Unix ns).
+    sent_unix_ns: u64,
+}
+
+fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
+    let received = rollout::policy_from_weights(w, &crate::obs_layout(), sim_preset)?;
+    Ok(Policy {
+        model: received.model,
+        normalizer: received.meta.normalizer,
+        version: w.version,
+        identity: (w.learner_epoch, w.version, w.round),
+        sent_unix_ns: w.sent_unix_ns,
+    })
+}
+
+/// Shared with the heartbeat thread.
+#[derive(Debug, Default)]
+struct Status {
+    version: AtomicU64,
+    newest_seen: AtomicU64,
+    chunks_sent: AtomicU64,
+    steps_per_s_milli: AtomicU64,
+    weights_latency_us: AtomicU64,
+}
+
+/// Runs the actor until the learner finishes the run or it is stopped.
+pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow::Result<()> {
+    let bus = Arc::new(bus);
+    let wait = args.wait;
+    let spec_bytes =
+        get_until(&bus, &keys.spec(), wait, shutdown)?.context("no learner answered with the run's configuration")?;
+    let spec = decode_spec(&spec_bytes, &args.run, &proto::Limits::default())?;
+    let cfg = RunConfig::from_toml(&spec.config_toml).context("the learner's configuration")?;
+    let header = spec.header.clone().context("spec without header")?;
+    if cfg.config_hash()? != header.config_hash {
+        anyhow::bail!("the learner's configuration does not match its hash");
+    }
+    let expect = Expect {
+        run_id: args.run.clone(),
+        config_hash: header.config_hash,
+        limits: cfg.limits(),
+    };
+    let n_envs = args.envs.unwrap_or_else(|| cfg.dist.envs_per_actor(cfg.ppo.n_envs));
+    let env_offset = args.index * n_envs;
+    let actor_id = format!("a{}", args.index);
+    let threads = args.sim_threads.unwrap_or(cfg.train.sim_threads);
+    let mut collector = Collector::new(
+        cfg.sim.clone(),
+        &cfg.model,
+        n_envs,
+        cfg.ppo.rollout_len,
+        cfg.train.seed,
+        env_offset,
+        threads,
+    )?;
+    let weights_sub = bus.subscribe(&keys.weights(), 64)?;
+    let control_sub = bus.subscribe(&keys.control(), 16)?;
+    let mut counters = Counters::default();
+    let latest = get_until(&bus, &keys.weights_latest(), wait, shutdown)?.context("no weights from the learner")?;
+    let mut policy = policy_from(&decode_weights(&latest, &expect)?, &spec.sim_preset)?;
+    let status = Arc::new(Status::default());
+    status.version.store(policy.version, Ordering::SeqCst);
+    status.newest_seen.store(policy.version, Ordering::SeqCst);
+    let heartbeat = spawn_heartbeat(
+        bus.clone(),
+        keys.heartbeat(&actor_id),
+        header.clone(),
+        actor_id.clone(),
+        n_envs,
+        status.clone(),
+        Duration::from_secs_f64(cfg.dist.heartbeat_s),
+    );
+    announce_ready("actor", &format!("{actor_id} envs {n_envs} offset {env_offset}"));
+    let sync = cfg.dist.max_policy_lag == 0;
+    let mut last_collected: Option<(u64, u64, u32)> = None;
+    let mut seq = 0u64;
+    let mut last_query = Instant::now();
+    let mut waited: Option<Vec<u8>> = None;
+    let finished = |counters: &mut Counters| -> bool {
+        while let Some(m) = control_sub.try_recv() {
+            match decode_for_run::<RunControl>(&m.bytes, &expect) {
+                Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => return true,
+                Ok(_) => {}
+                Err(e) => {
+                    counters.add(Counter::rejected(&e), 1);
+                    tracing::warn!("rejected control message: {e}");
+                }
+            }
+        }
+        false
+    };
+    while !shutdown.requested() {
+        if finished(&mut counters) {
+            break;
+        }
+        // Follow the newest weights on the bus (and the one a wait below may have received).
+        let mut received: Vec<Vec<u8>> = waited.take().into_iter().collect();
+        while let Some(m) = weights_sub.try_recv() {
+            received.push(m.bytes);
+        }
+        if received.is_empty()
+            && sync
+            && last_collected == Some(policy.identity)
+            && last_query.elapsed() > Duration::from_secs(5)
+        {
+            // A broadcast may have been lost (router restart): ask for the latest.
+            last_query = Instant::now();
+            received.extend(bus.get(&keys.weights_latest(), Duration::from_secs(2))?);
+        }
+        let mut newest: Option<Weights> = None;
+        for bytes in received {
+            match decode_weights(&bytes, &expect) {
+                Ok(w) => newest = Some(w),
+                Err(e) => {
+                    counters.add(Counter::rejected(&e), 1);
+                    tracing::warn!("rejected weights: {e}");
+                }
+            }
+        }
+        if let Some(w) = newest
+            && (w.learner_epoch, w.version, w.round) != policy.identity
+        {
+            status.newest_seen.store(w.version, Ordering::SeqCst);
+            match policy_from(&w, &spec.sim_preset) {
+                Ok(p) => policy = p,
+                Err(e) => {
+                    counters.add(Counter::RejectedWeights, 1);
+                    tracing::warn!("weights version {} unusable: {e:#}", w.version);
+                }
+            }
+            status.version.store(policy.version, Ordering::SeqCst);
+        }
+        if sync && last_collected == Some(policy.identity) {
+            // Synchronous PPO: this version's chunk is sent; wait for the next weights.
+            waited = weights_sub.recv_timeout(Duration::from_millis(50)).map(|m| m.bytes);
+            continue;
+        }
+        if last_collected.map(|(e, v, _)| (e, v)) != Some((policy.identity.0, policy.identity.1)) {
+            // First use of these weights: publication-to-acting latency.
+            let latency_ns = rollout::unix_ns().saturating_sub(policy.sent_unix_ns);
+            status.weights_latency_us.store(latency_ns / 1000, Ordering::SeqCst);
+        }
+        let t0 = Instant::now();
+        let rollout = collector.collect(&policy.model, &policy.normalizer)?;
+        let origin = ChunkOrigin {
+            header: &header,
+            actor_id: &actor_id,
+            seq,
+            policy_version: policy.version,
+            env_offset,
+            diverged_total: collector.n_diverged(),
+        };
+        let history_len = if cfg.model.uses_history() {
+            cfg.model.history_len
+        } else {
+            0
+        };
+        let chunk = to_chunk(&rollout, &origin, history_len);
+        bus.put(&keys.traj(&actor_id), chunk.encode_to_vec())?;
+        seq += 1;
+        last_collected = Some(policy.identity);
+        let rate = (rollout.storage.t * rollout.storage.n) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        status.steps_per_s_milli.store((rate * 1000.0) as u64, Ordering::SeqCst);
+        status.chunks_sent.store(seq, Ordering::SeqCst);
+    }
+    heartbeat.stop();
+    println!("finished actor {actor_id} chunks {seq}");
+    Ok(())
+}
+
+/// The heartbeat thread; stops when dropped or asked.
+struct HeartbeatThread {
+    stop: Arc<Mutex<bool>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl HeartbeatThread {
+    fn stop(mut self) {
+        if let Ok(mut s) = self.stop.lock() {
+            *s = true;
+        }
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn spawn_heartbeat(
+    bus: Arc<bus::Bus>,
+    key: String,
+    header: Header,
+    actor_id: String,
+    n_envs: usize,
+    status: Arc<Status>,
+    period: Duration,
+) -> HeartbeatThread {
+    let stop = Arc::new(Mutex::new(false));
+    let stop2 = stop.clone();
+    let handle = std::thread::spawn(move || {
+        loop {
+            if stop2.lock().map(|s| *s).unwrap_or(true) {
+                break;
+            }
+            let version = status.version.load(Ordering::SeqCst);
+            let hb = Heartbeat {
+                header: Some(header.clone()),
+                actor_id: actor_id.clone(),
+                n_envs: n_envs as u32,
+                env_steps_per_s: status.steps_per_s_milli.load(Ordering::SeqCst) as f64 / 1000.0,
+                policy_version: version,
+                lag: status.newest_seen.load(Ordering::SeqCst).saturating_sub(version),
+                chunks_sent: status.chunks_sent.load(Ordering::SeqCst),
+                pid: std::process::id(),
+                weights_latency_ms: status.weights_latency_us.load(Ordering::SeqCst) as f64 / 1000.0,
+            };
+            if let Err(e) = bus.put(&key, hb.encode_to_vec()) {
+                tracing::warn!("heartbeat: {e}");
+            }
+            std::thread::sleep(period);
+        }
+    });
+    HeartbeatThread {
+        stop,
+        handle: Some(handle),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The weights contract: what an actor rebuilds from a `Weights` message acts exactly like
+    /// the learner's model, with the learner's normalizer for that version.
+    #[test]
+    fn an_actor_acts_exactly_like_the_learner_from_a_weights_message() -> anyhow::Result<()> {
+        for kind in [
+            policy::ModelKind::Mlp,
+            policy::ModelKind::Dynamite,
+            policy::ModelKind::Lstm,
+        ] {
+            let cfg = policy::PolicyConfig {
+                kind,
+                ..policy::PolicyConfig::default()
+            };
+            let model = ActorCritic::new(&cfg, 11, &Device::Cpu)?;
+            let mut normalizer = ObsNormalizer::new(sim::OBS_DIM);
+            let batch: Vec<f32> = (0..64 * sim::OBS_DIM)
+                .map(|i| ((i * 37) % 101) as f32 / 17.0 - 3.0)
+                .collect();
+            normalizer.update(&batch);
+            let header = Header::new("r", 5);
+            let w = rollout::weights_message(&model, &normalizer, 42, &header, (7, 1))?;
+            let expect = Expect {
+                run_id: "r".into(),
+                config_hash: 5,
+                limits: proto::Limits::default(),
+            };
+            let w = decode_weights(&w.encode_to_vec(), &expect)?;
+            let p = policy_from(&w, "flat/train/isaaclab")?;
+            assert_eq!((p.version, p.identity), (42, (7, 42, 1)));
+            assert_eq!(p.normalizer.count, normalizer.count);
+            assert_eq!(p.normalizer.mean, normalizer.mean);
+            assert_eq!(p.normalizer.variance(), normalizer.variance());
+            let input = crate::obs_input(&batch[..8 * sim::OBS_DIM], &normalizer)?;
+            let input = match (kind, input) {
+                (policy::ModelKind::Mlp, i) => i,
+                (_, policy::PolicyInput::Obs(o)) => {
+                    // History and recurrent models: a one-token window / one step from zero state.
+                    if kind == policy::ModelKind::Lstm {
+                        policy::PolicyInput::Sequence {
+                            obs: o.unsqueeze(1)?,
+                            prev_act: candle_core::Tensor::zeros(
+                                (8, 1, sim::ACT_DIM),
+                                candle_core::DType::F32,
+                                &Device::Cpu,
+                            )?,
+                            first: candle_core::Tensor::ones((8, 1), candle_core::DType::F32, &Device::Cpu)?,
+                            h0: candle_core::Tensor::zeros((8, cfg.d_model), candle_core::DType::F32, &Device::Cpu)?,
+                            c0: candle_core::Tensor::zeros((8, cfg.d_model), candle_core::DType::F32, &Device::Cpu)?,
+                        }
+                    } else {
+                        let l = cfg.history_len;
+                        let pad = candle_core::Tensor::zeros(
+                            (8, l - 1, sim::OBS_DIM),
+                            candle_core::DType::F32,
+                            &Device::Cpu,
+                        )?;
+                        let mut mask = vec![0f32; 8 * l];
+                        for r in 0..8 {
+                            mask[r * l + l - 1] = 1.0;
+                        }
+                        policy::PolicyInput::History {
+                            obs: candle_core::Tensor::cat(&[pad, o.unsqueeze(1)?], 1)?,
+                            prev_act: candle_core::Tensor::zeros(
+                                (8, l, sim::ACT_DIM),
+                                candle_core::DType::F32,
+                                &Device::Cpu,
+                            )?,
+                            mask: candle_core::Tensor::from_vec(mask, (8, l), &Device::Cpu)?,
+                        }
+                    }
+                }
+                (_, other) => other,
+            };
+            let a: Vec<f32> = model.forward_input(&input)?.mean.flatten_all()?.to_vec1()?;
+            let b: Vec<f32> = p.model.forward_input(&input)?.mean.flatten_all()?.to_vec1()?;
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{kind:?} actions differ"
+            );
+        }
+        Ok(())
+    }
+}

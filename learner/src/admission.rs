@@ -1,0 +1,494 @@
+//! Which chunks make up an iteration: the learner's admission rules as a pure state machine.
+//!
+//! The service turns bus traffic into [`Event`]s and feeds them to an [`IterationGate`] with the
+//! time they happened; the gate answers with a [`Step`]: wait, re-send the weights, or go ahead
+//! with the batch. Nothing here reads a clock or a socket, so every rule is tested on made-up
+//! chunks and instants (`tests` below); the process tests (`tests/distributed.rs`) check the
+//! same rules end to end.
+//!
+//! The rules, in the order they are applied:
+//! - A chunk claiming a version the learner has not reached is refused (`rejected_future_version`).
+//! - Per actor, a gap in sequence numbers counts the missing chunks (`chunks_lost`); a number
+//!   at or below the last one means the actor restarted (`actor_restarts`).
+//! - A chunk more than `max_policy_lag` versions old is stale (`chunks_stale`).
+//! - A chunk for env columns the iteration already holds is surplus (`chunks_surplus`) in
+//!   synchronous mode, or carried to the next iteration (`chunks_carried`) when lag is allowed;
+//!   carried chunks still stale then are dropped.
+//! - The batch is ready when it holds `target_envs` columns; or, when some actor is lost (no
+//!   heartbeat or chunk within `actor_timeout`) and every live actor has contributed
+//!   (`iterations_short`); or after `iteration_timeout` with at least one chunk
+//!   (`iterations_timed_out`).
+//! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`).
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use proto::counter::{Counter, Counters};
+use proto::{Heartbeat, TrajectoryChunk};
+
+/// The admission parameters (from the run's `dist` and `ppo` sections).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdmissionRules {
+    /// Env columns per iteration (`ppo.n_envs`).
+    pub target_envs: usize,
+    /// Versions a chunk may lag the learner (`dist.max_policy_lag`; 0 = synchronous).
+    pub max_policy_lag: u64,
+    /// Silence after which an actor is lost (`dist.heartbeat_s × dist.missed_heartbeats`).
+    pub actor_timeout: Duration,
+    /// Wait after which an iteration goes ahead with what arrived (`dist.iteration_timeout_s`).
+    pub iteration_timeout: Duration,
+    /// Wait between re-sends of the weights (`dist.resend_after_s`).
+    pub resend_after: Duration,
+}
+
+/// What the learner knows of one actor.
+#[derive(Debug, Clone)]
+pub struct ActorRecord {
+    /// When a heartbeat or chunk of it last arrived.
+    pub last_heard: Instant,
+    /// Its latest heartbeat (default until one arrives).
+    pub heartbeat: Heartbeat,
+    /// The sequence number of its latest chunk.
+    pub last_seq: Option<u64>,
+    /// Whether it is dropped from iterations until heard from again.
+    pub lost: bool,
+}
+
+impl ActorRecord {
+    fn heard(now: Instant) -> Self {
+        Self {
+            last_heard: now,
+            heartbeat: Heartbeat::default(),
+            last_seq: None,
+            lost: false,
+        }
+    }
+}
+
+/// An input to the gate. Messages arrive validated and attributed (the key matches the actor
+/// id): decoding and the key check are the service's.
+#[derive(Debug, Clone)]
+pub enum Event {
+    /// A trajectory chunk (boxed: a chunk is ~1 kB of header before its arrays).
+    Chunk(Box<TrajectoryChunk>),
+    /// An actor's heartbeat.
+    Heartbeat(Heartbeat),
+    /// Time passed (liveness and timers are checked).
+    Tick,
+    /// The service is asked to stop.
+    Stop,
+}
+
+/// What a chunk offered to the gate became.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admission {
+    /// Part of this iteration's batch.
+    Pending,
+    /// Kept for the next iteration.
+    Carried,
+    /// Dropped: its columns are already in the batch.
+    Surplus,
+    /// Dropped: older than the allowed lag.
+    Stale,
+    /// Dropped: a version the learner has not reached.
+    FutureVersion,
+}
+
+/// Why a batch is ready.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Completion {
+    /// Every column arrived.
+    Full,
+    /// An actor is lost and every live one contributed.
+    Short,
+    /// The iteration timed out with some columns.
+    TimedOut,
+}
+
+/// The gate's answer to an event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    /// Keep waiting.
+    Wait,
+    /// Publish the weights again, as re-send `round`.
+    Resend {
+        /// Re-send number within the iteration (1, 2, ...).
+        round: u32,
+    },
+    /// The batch is ready: take it with [`IterationGate::take_batch`].
+    Ready(Completion),
+    /// Stopped before the batch was ready.
+    Stopped,
+}
+
+/// One learner's admission state across iterations.
+#[derive(Debug)]
+pub struct IterationGate {
+    rules: AdmissionRules,
+    version: u64,
+    started: Instant,
+    round: u32,
+    actors: BTreeMap<String, ActorRecord>,
+    pending: Vec<TrajectoryChunk>,
+    carried: Vec<TrajectoryChunk>,
+    counters: Counters,
+}
+
+impl IterationGate {
+    /// A gate that has heard from no actor yet.
+    pub fn new(rules: AdmissionRules, now: Instant) -> Self {
+        Self {
+            rules,
+            version: 0,
+            started: now,
+            round: 0,
+            actors: BTreeMap::new(),
+            pending: Vec::new(),
+            carried: Vec::new(),
+            counters: Counters::default(),
+        }
+    }
+
+    /// Starts gathering the iteration that updates policy `version` (the weights of `version`
+    /// are being published): chunks carried from the last one are offered first.
+    pub fn begin(&mut self, version: u64, now: Instant) {
+        self.version = version;
+        self.started = now;
+        self.round = 0;
+        self.pending.clear();
+        let lag = self.rules.max_policy_lag;
+        self.pending = std::mem::take(&mut self.carried)
+            .into_iter()
+            .filter(|c| version.saturating_sub(c.policy_version) <= lag)
+            .collect();
+    }
+
+    /// Feeds one event that happened at `now`.
+    pub fn on(&mut self, event: Event, now: Instant) -> Step {
+        match event {
+            Event::Chunk(c) => {
+                self.offer(*c, now);
+            }
+            Event::Heartbeat(hb) => self.heartbeat(hb, now),
+            Event::Tick => {
+                self.mark_lost(now);
+            }
+            Event::Stop => return Step::Stopped,
+        }
+        self.decide(now)
+    }
+
+    /// Offers a chunk; returns what became of it.
+    pub fn offer(&mut self, c: TrajectoryChunk, now: Instant) -> Admission {
+        if c.policy_version > self.version {
+            self.counters.add(Counter::RejectedFutureVersion, 1);
+            return Admission::FutureVersion;
+        }
+        let a = self
+            .actors
+            .entry(c.actor_id.clone())
+            .or_insert_with(|| ActorRecord::heard(now));
+        a.last_heard = now;
+        match a.last_seq {
+            Some(last) if c.seq > last + 1 => self.counters.add(Counter::ChunksLost, c.seq - last - 1),
+            Some(last) if c.seq <= last => self.counters.add(Counter::ActorRestarts, 1),
+            _ => {}
+        }
+        a.last_seq = Some(c.seq);
+        if self.version - c.policy_version > self.rules.max_policy_lag {
+            self.counters.add(Counter::ChunksStale, 1);
+            return Admission::Stale;
+        }
+        let columns_taken = self
+            .pending
+            .iter()
+            .any(|p| p.env_offset < c.env_offset + c.n_envs && c.env_offset < p.env_offset + p.n_envs);
+        if !columns_taken {
+            self.pending.push(c);
+            Admission::Pending
+        } else if self.rules.max_policy_lag > 0 {
+            self.carried.push(c);
+            self.counters.add(Counter::ChunksCarried, 1);
+            Admission::Carried
+        } else {
+            self.counters.add(Counter::ChunksSurplus, 1);
+            Admission::Surplus
+        }
+    }
+
+    /// Records a heartbeat: a new actor joins, a lost one is back.
+    pub fn heartbeat(&mut self, hb: Heartbeat, now: Instant) {
+        match self.actors.get_mut(&hb.actor_id) {
+            Some(a) => {
+                if a.lost {
+                    a.lost = false;
+                    self.counters.add(Counter::ActorsRejoined, 1);
+                }
+                a.last_heard = now;
+                a.heartbeat = hb;
+            }
+            None => {
+                self.counters.add(Counter::ActorsJoined, 1);
+                let mut a = ActorRecord::heard(now);
+                a.heartbeat = hb.clone();
+                self.actors.insert(hb.actor_id, a);
+            }
+        }
+    }
+
+    /// Marks the actors silent for longer than `actor_timeout` as lost; returns their ids.
+    pub fn mark_lost(&mut self, now: Instant) -> Vec<String> {
+        let mut newly_lost = Vec::new();
+        for (id, a) in &mut self.actors {
+            if !a.lost && now.saturating_duration_since(a.last_heard) > self.rules.actor_timeout {
+                a.lost = true;
+                newly_lost.push(id.clone());
+            }
+        }
+        self.counters.add(Counter::ActorsLost, newly_lost.len() as u64);
+        newly_lost
+    }
+
+    /// Whether the batch is ready, the weights are due again, or neither.
+    pub fn decide(&mut self, now: Instant) -> Step {
+        if self.pending_envs() >= self.rules.target_envs {
+            return Step::Ready(Completion::Full);
+        }
+        let mut live = self.actors.iter().filter(|(_, a)| !a.lost).map(|(id, _)| id);
+        let someone_lost = self.actors.values().any(|a| a.lost);
+        let all_live_in =
+            self.actors.values().any(|a| !a.lost) && live.all(|id| self.pending.iter().any(|c| &c.actor_id == id));
+        if !self.pending.is_empty() && someone_lost && all_live_in {
+            self.counters.add(Counter::IterationsShort, 1);
+            return Step::Ready(Completion::Short);
+        }
+        let waited = now.saturating_duration_since(self.started);
+        if !self.pending.is_empty() && waited > self.rules.iteration_timeout {
+            self.counters.add(Counter::IterationsTimedOut, 1);
+            return Step::Ready(Completion::TimedOut);
+        }
+        if waited > self.rules.resend_after * (self.round + 1) {
+            self.round += 1;
+            self.counters.add(Counter::WeightsResent, 1);
+            return Step::Resend { round: self.round };
+        }
+        Step::Wait
+    }
+
+    /// The iteration's chunks (the gate is empty until the next [`begin`](Self::begin)).
+    pub fn take_batch(&mut self) -> Vec<TrajectoryChunk> {
+        std::mem::take(&mut self.pending)
+    }
+
+    /// Env columns gathered so far.
+    pub fn pending_envs(&self) -> usize {
+        self.pending.iter().map(|c| c.n_envs as usize).sum()
+    }
+
+    /// The actors heard from, by id.
+    pub fn actors(&self) -> &BTreeMap<String, ActorRecord> {
+        &self.actors
+    }
+
+    /// The admission counters (the service adds its own, e.g. rejected messages).
+    pub fn counters_mut(&mut self) -> &mut Counters {
+        &mut self.counters
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rules(target_envs: usize, max_policy_lag: u64) -> AdmissionRules {
+        AdmissionRules {
+            target_envs,
+            max_policy_lag,
+            actor_timeout: Duration::from_secs(3),
+            iteration_timeout: Duration::from_secs(60),
+            resend_after: Duration::from_secs(10),
+        }
+    }
+
+    fn chunk(actor: &str, seq: u64, version: u64, env_offset: u32, n_envs: u32) -> TrajectoryChunk {
+        TrajectoryChunk {
+            actor_id: actor.into(),
+            seq,
+            policy_version: version,
+            env_offset,
+            n_envs,
+            ..TrajectoryChunk::default()
+        }
+    }
+
+    fn heartbeat(actor: &str) -> Heartbeat {
+        Heartbeat {
+            actor_id: actor.into(),
+            n_envs: 4,
+            ..Heartbeat::default()
+        }
+    }
+
+    fn secs(t0: Instant, s: f64) -> Instant {
+        t0 + Duration::from_secs_f64(s)
+    }
+
+    /// A gate at version `v` that has heard both actors `a` and `b`.
+    fn gate_with_two_actors(r: AdmissionRules, v: u64, t0: Instant) -> IterationGate {
+        let mut g = IterationGate::new(r, t0);
+        g.begin(v, t0);
+        g.on(Event::Heartbeat(heartbeat("a")), t0);
+        g.on(Event::Heartbeat(heartbeat("b")), t0);
+        g
+    }
+
+    #[test]
+    fn the_batch_is_ready_when_every_column_arrived() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
+        assert_eq!(g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), t0), Step::Wait);
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("b", 0, 3, 4, 4))), t0),
+            Step::Ready(Completion::Full)
+        );
+        let batch = g.take_batch();
+        assert_eq!(batch.len(), 2);
+        assert_eq!(g.pending_envs(), 0);
+        assert_eq!(g.counters().get(Counter::ActorsJoined), 2);
+    }
+
+    #[test]
+    fn a_chunk_from_a_future_version_is_refused() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
+        assert_eq!(g.offer(chunk("a", 0, 4, 0, 4), t0), Admission::FutureVersion);
+        assert_eq!(g.counters().get(Counter::RejectedFutureVersion), 1);
+        assert_eq!(g.pending_envs(), 0);
+    }
+
+    #[test]
+    fn stale_chunks_are_dropped_and_lag_allows_older_ones() {
+        let t0 = Instant::now();
+        let mut sync = gate_with_two_actors(rules(8, 0), 3, t0);
+        assert_eq!(sync.offer(chunk("a", 0, 2, 0, 4), t0), Admission::Stale);
+        assert_eq!(sync.counters().get(Counter::ChunksStale), 1);
+        let mut lagged = gate_with_two_actors(rules(8, 1), 3, t0);
+        assert_eq!(lagged.offer(chunk("a", 0, 2, 0, 4), t0), Admission::Pending);
+        assert_eq!(lagged.offer(chunk("b", 0, 1, 4, 4), t0), Admission::Stale);
+    }
+
+    #[test]
+    fn columns_already_held_are_surplus_when_synchronous_and_carried_when_lag_is_allowed() {
+        let t0 = Instant::now();
+        let mut sync = gate_with_two_actors(rules(8, 0), 3, t0);
+        sync.offer(chunk("a", 0, 3, 0, 4), t0);
+        // Overlapping columns 2..6 with 0..4.
+        assert_eq!(sync.offer(chunk("b", 0, 3, 2, 4), t0), Admission::Surplus);
+        assert_eq!(sync.counters().get(Counter::ChunksSurplus), 1);
+
+        let mut lagged = gate_with_two_actors(rules(8, 1), 3, t0);
+        lagged.offer(chunk("a", 0, 3, 0, 4), t0);
+        assert_eq!(lagged.offer(chunk("a", 1, 3, 0, 4), t0), Admission::Carried);
+        assert_eq!(lagged.counters().get(Counter::ChunksCarried), 1);
+        lagged.take_batch();
+        // The carried chunk opens the next iteration (one version later, within the lag)...
+        lagged.begin(4, t0);
+        assert_eq!(lagged.pending_envs(), 4);
+        // ...but not the one after, where it would be two versions old.
+        lagged.offer(chunk("a", 2, 4, 0, 4), t0);
+        lagged.offer(chunk("a", 3, 4, 0, 4), t0);
+        lagged.take_batch();
+        lagged.begin(6, t0);
+        assert_eq!(lagged.pending_envs(), 0, "a carried chunk that went stale is dropped");
+    }
+
+    #[test]
+    fn gaps_in_sequence_numbers_count_lost_chunks_and_a_reset_counts_a_restart() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(64, 1), 3, t0);
+        g.offer(chunk("a", 0, 3, 0, 4), t0);
+        g.offer(chunk("a", 3, 3, 4, 4), t0);
+        assert_eq!(g.counters().get(Counter::ChunksLost), 2, "seq 1 and 2 never came");
+        g.offer(chunk("a", 0, 3, 8, 4), t0);
+        assert_eq!(g.counters().get(Counter::ActorRestarts), 1);
+        assert_eq!(g.counters().get(Counter::ChunksLost), 2);
+    }
+
+    #[test]
+    fn a_silent_actor_is_lost_and_the_iteration_goes_ahead_with_the_live_ones() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 1.0)),
+            Step::Wait
+        );
+        // b is silent; a keeps beating.
+        g.on(Event::Heartbeat(heartbeat("a")), secs(t0, 2.5));
+        assert_eq!(g.on(Event::Tick, secs(t0, 2.9)), Step::Wait, "3 s have not passed");
+        assert_eq!(g.on(Event::Tick, secs(t0, 3.1)), Step::Ready(Completion::Short));
+        assert!(g.actors()["b"].lost && !g.actors()["a"].lost);
+        assert_eq!(g.counters().get(Counter::ActorsLost), 1);
+        assert_eq!(g.counters().get(Counter::IterationsShort), 1);
+        // b is back with its heartbeat.
+        g.take_batch();
+        g.begin(4, secs(t0, 4.0));
+        g.on(Event::Heartbeat(heartbeat("b")), secs(t0, 4.0));
+        assert!(!g.actors()["b"].lost);
+        assert_eq!(g.counters().get(Counter::ActorsRejoined), 1);
+    }
+
+    #[test]
+    fn a_lost_actor_does_not_end_an_iteration_before_every_live_one_contributed() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(12, 0), 3, t0);
+        g.on(Event::Heartbeat(heartbeat("c")), t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 0.5));
+        for (id, t) in [("a", 2.0), ("b", 2.0), ("a", 4.0), ("b", 4.0)] {
+            g.on(Event::Heartbeat(heartbeat(id)), secs(t0, t));
+        }
+        assert_eq!(
+            g.on(Event::Tick, secs(t0, 4.5)),
+            Step::Wait,
+            "c lost, but b has not sent"
+        );
+        assert!(g.actors()["c"].lost);
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("b", 0, 3, 4, 4))), secs(t0, 4.6)),
+            Step::Ready(Completion::Short)
+        );
+    }
+
+    #[test]
+    fn an_iteration_times_out_only_with_some_columns_and_resends_the_weights_while_waiting() {
+        let t0 = Instant::now();
+        let mut g = IterationGate::new(rules(8, 0), t0);
+        g.begin(0, t0);
+        assert_eq!(g.on(Event::Tick, secs(t0, 9.0)), Step::Wait);
+        assert_eq!(g.on(Event::Tick, secs(t0, 10.5)), Step::Resend { round: 1 });
+        assert_eq!(g.on(Event::Tick, secs(t0, 11.0)), Step::Wait);
+        assert_eq!(g.on(Event::Tick, secs(t0, 20.5)), Step::Resend { round: 2 });
+        assert_eq!(g.counters().get(Counter::WeightsResent), 2);
+        // Past the timeout with nothing: keep waiting (and re-sending).
+        assert_eq!(g.on(Event::Tick, secs(t0, 61.0)), Step::Resend { round: 3 });
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("a", 0, 0, 0, 4))), secs(t0, 61.5)),
+            Step::Ready(Completion::TimedOut),
+            "the first chunk after the timeout ends the wait"
+        );
+        assert_eq!(g.counters().get(Counter::IterationsTimedOut), 1);
+        assert_eq!(g.take_batch().len(), 1);
+    }
+
+    #[test]
+    fn stop_ends_the_wait() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 0, t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 0, 0, 0, 4))), t0);
+        assert_eq!(g.on(Event::Stop, t0), Step::Stopped);
+    }
+}

@@ -1,0 +1,602 @@
+//! The learner service (`dynamite learner`): collects trajectory chunks from the bus until the batch target is met,
+//! runs the PPO + aux update, broadcasts weights (and answers `weights/latest`), serves the
+//! run's configuration, writes and announces checkpoints, and publishes metrics.
+//!
+//! Synchronous mode (`dist.max_policy_lag = 0`, the default) waits for `ppo.n_envs` env columns
+//! produced by the current weights; an actor that misses `dist.missed_heartbeats` heartbeats is
+//! dropped from the iteration, and after `dist.iteration_timeout_s` the iteration proceeds with
+//! what arrived. Every rejected, stale, surplus or lost chunk is counted.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use prost::Message;
+use proto::counter::Counter;
+use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
+use proto::{CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, TrajectoryChunk};
+use serde_json::json;
+
+use bus::{Bus, Shutdown, announce_ready};
+use proto::keys::Keys;
+use spec::RunConfig;
+
+use crate::admission::{Admission, AdmissionRules, Completion, Event, IterationGate, Step};
+use crate::metrics::{EpisodeAgg, metrics_line, scalars};
+use crate::{Trainer, TrainerSetup, latest_checkpoint};
+
+/// Where and how a learner runs (its configuration aside).
+#[derive(Debug, Clone)]
+pub struct LearnerRun {
+    /// The run id.
+    pub run: String,
+    /// The run's directory: `config.toml`, `metrics.jsonl`, `ckpt/`.
+    pub dir: PathBuf,
+    /// Continue from the newest complete checkpoint (weights, normalizer, optimizer moments,
+    /// learning rate, iteration, env steps, shuffling stream).
+    pub resume: bool,
+    /// The simulation identity checkpoints carry (`task/gains/rewards`).
+    pub sim_identity: String,
+    /// Whether to watch the link to the router (clients have one; peers may not).
+    pub watch_router: bool,
+    /// The build that writes the metrics (`build` in each line).
+    pub build: String,
+}
+
+/// The chunk shape the run's configuration implies.
+pub fn chunk_shape(cfg: &RunConfig) -> ChunkShape {
+    ChunkShape {
+        obs_dim: cfg.model.obs_dim,
+        act_dim: cfg.model.act_dim,
+        n_targets: if cfg.model.kind == policy::ModelKind::Dynamite {
+            cfg.model.factor_target_dims.iter().sum()
+        } else {
+            0
+        },
+        history_len: if cfg.model.uses_history() {
+            cfg.model.history_len
+        } else {
+            0
+        },
+        hidden: if cfg.model.is_recurrent() { cfg.model.d_model } else { 0 },
+        steps: cfg.ppo.rollout_len,
+        max_envs: cfg.ppo.n_envs,
+    }
+}
+
+/// The admission rules of the run's configuration.
+fn admission_rules(cfg: &RunConfig) -> AdmissionRules {
+    let d = &cfg.dist;
+    AdmissionRules {
+        target_envs: cfg.ppo.n_envs,
+        max_policy_lag: d.max_policy_lag,
+        actor_timeout: Duration::from_secs_f64(d.heartbeat_s * f64::from(d.missed_heartbeats)),
+        iteration_timeout: Duration::from_secs_f64(d.iteration_timeout_s),
+        resend_after: Duration::from_secs_f64(d.resend_after_s),
+    }
+}
+
+/// The learner service.
+struct Learner {
+    cfg: RunConfig,
+    bus: Bus,
+    keys: Keys,
+    header: Header,
+    expect: Expect,
+    shape: ChunkShape,
+    trainer: Trainer,
+    dir: PathBuf,
+    epoch: u64,
+    latest_weights: Arc<Mutex<Vec<u8>>>,
+    /// Which chunks make each iteration (the admission rules, with the actors and counters).
+    gate: IterationGate,
+    /// Set when the service is asked to stop.
+    shutdown: bus::Shutdown,
+    metrics: std::io::BufWriter<std::fs::File>,
+    /// The router link as of the last check.
+    router_link: RouterLink,
+    /// Clients watch their link to the router (peers may have none).
+    watch_router: bool,
+    /// When the actors' heartbeats and the router link were last checked. Kept across
+    /// iterations: iterations shorter than the check period must not postpone the checks.
+    last_liveness_check: Instant,
+    /// This iteration's chunk decoding: (seconds, bytes, messages).
+    ingest: (f64, u64, u64),
+    /// The build, for the metrics lines.
+    build: String,
+}
+
+/// Runs the learner of `cfg` on `bus` until its budget is spent or `shutdown` is requested.
+pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shutdown) -> anyhow::Result<()> {
+    if cfg.sim.task.randomization_curriculum.enabled {
+        // The actors sample the dynamics; they would need the scale with every weights message.
+        anyhow::bail!(
+            "invalid config `task.randomization_curriculum.enabled` = true: the distributed learner \
+             does not broadcast the curriculum's scale yet; allowed here: false (use `dynamite train`)"
+        );
+    }
+    let dir = at.dir.clone();
+    let sim_id = at.sim_identity.clone();
+    let setup = TrainerSetup::for_run(&cfg, &sim_id);
+    let trainer = if at.resume {
+        cfg.check_resume(&dir)?;
+        let stem = latest_checkpoint(&dir.join("ckpt"))?
+            .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
+        Trainer::resume(setup, &stem)?.0
+    } else {
+        std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
+        Trainer::new(setup)?
+    };
+    let header = Header::new(&at.run, cfg.config_hash()?);
+    let spec = RunSpec {
+        header: Some(header.clone()),
+        config_toml: cfg.to_toml()?,
+        sim_preset: sim_id,
+        obs_dim: cfg.model.obs_dim as u32,
+        act_dim: cfg.model.act_dim as u32,
+        n_envs: cfg.ppo.n_envs as u32,
+        rollout_len: cfg.ppo.rollout_len as u32,
+        max_policy_lag: cfg.dist.max_policy_lag as u32,
+    }
+    .encode_to_vec();
+    let _spec_served = bus.serve(&keys.spec(), move |_| Some(spec.clone()))?;
+    let latest_weights = Arc::new(Mutex::new(Vec::new()));
+    let lw = latest_weights.clone();
+    let _weights_served = bus.serve(&keys.weights_latest(), move |_| {
+        lw.lock().ok().map(|w| w.clone()).filter(|w| !w.is_empty())
+    })?;
+    let (ckpt_dir, ckpt_header) = (dir.join("ckpt"), header.clone());
+    let _ckpt_served = bus.serve(&keys.ckpt_bytes_all(), move |key| {
+        let version: u64 = key.rsplit('/').next()?.parse().ok()?;
+        checkpoint_bytes(&ckpt_dir, version, &ckpt_header)
+    })?;
+    // A resumed run appends to the metrics of the iterations before it.
+    let metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(at.resume)
+        .write(true)
+        .truncate(!at.resume)
+        .open(dir.join("metrics.jsonl"))?;
+    let epoch = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(1);
+    // The routers reached at start-up: a router lost before the first link check is a loss.
+    let router_link = RouterLink::starting_with(bus.router_ids());
+    let gate = IterationGate::new(admission_rules(&cfg), Instant::now());
+    let mut learner = Learner {
+        expect: cfg.expect(&at.run)?,
+        shape: chunk_shape(&cfg),
+        cfg,
+        bus,
+        keys,
+        header,
+        trainer,
+        dir,
+        epoch,
+        latest_weights,
+        gate,
+        shutdown: shutdown.clone(),
+        metrics: std::io::BufWriter::new(metrics_file),
+        router_link,
+        watch_router: at.watch_router,
+        build: at.build,
+        last_liveness_check: Instant::now(),
+        ingest: (0.0, 0, 0),
+    };
+    learner.run_loop()
+}
+
+/// A checkpoint's files as a `CheckpointBytes` message.
+fn checkpoint_bytes(ckpt_dir: &std::path::Path, version: u64, header: &Header) -> Option<Vec<u8>> {
+    let (weights, sidecar) = policy::checkpoint::model_paths(&ckpt_dir.join(format!("v{version:06}")));
+    let safetensors = std::fs::read(weights).ok()?;
+    let meta_json = std::fs::read_to_string(sidecar).ok()?;
+    Some(
+        CheckpointBytes {
+            header: Some(header.clone()),
+            version,
+            checksum: proto::fnv1a64(&safetensors),
+            safetensors,
+            meta_json,
+        }
+        .encode_to_vec(),
+    )
+}
+
+impl Learner {
+    fn run_loop(&mut self) -> anyhow::Result<()> {
+        let chunks = self.bus.subscribe(&self.keys.traj_all(), 4096)?;
+        let heartbeats = self.bus.subscribe(&self.keys.heartbeat_all(), 4096)?;
+        let evaluator = self.bus.subscribe(&self.keys.metrics("evaluator"), 256)?;
+        announce_ready("learner", &format!("iteration {}", self.trainer.iteration()));
+        let start = Instant::now();
+        let mut evaluated = 0u64;
+        let mut evaluator_seen = false;
+        let mut last_saved = self.trainer.iteration();
+        while self.trainer.iteration() < self.cfg.train.iterations && !self.shutdown.requested() {
+            if self.cfg.train.minutes > 0.0 && start.elapsed().as_secs_f64() > self.cfg.train.minutes * 60.0 {
+                break;
+            }
+            let t_iter = Instant::now();
+            let Some(batch) = self.gather(&chunks, &heartbeats)? else {
+                break;
+            };
+            while let Some(m) = evaluator.try_recv() {
+                evaluator_seen = true;
+                if let Ok(m) = decode_for_run::<Metrics>(&m.bytes, &self.expect) {
+                    evaluated = evaluated.max(m.iteration);
+                }
+            }
+            self.update(&batch, t_iter, start)?;
+            let it = self.trainer.iteration();
+            if it.is_multiple_of(self.cfg.train.checkpoint_every) {
+                self.checkpoint()?;
+                last_saved = it;
+            }
+        }
+        if last_saved != self.trainer.iteration() || self.trainer.iteration() == 0 {
+            self.checkpoint()?;
+        }
+        let final_version = self.trainer.iteration();
+        let control = RunControl {
+            header: Some(self.header.clone()),
+            kind: proto::run_control::Kind::Finished as i32,
+            final_version,
+        };
+        self.bus.put(&self.keys.control(), control.encode_to_vec())?;
+        tracing::info!("finished at iteration {final_version}");
+        // Keep serving checkpoints until the evaluator has reported the final version.
+        let linger = Instant::now();
+        while evaluator_seen && evaluated < final_version && linger.elapsed().as_secs_f64() < self.cfg.dist.linger_s {
+            if self.shutdown.requested() && linger.elapsed().as_secs_f64() > 5.0 {
+                break;
+            }
+            if let Some(m) = evaluator.recv_timeout(Duration::from_millis(200))
+                && let Ok(m) = decode_for_run::<Metrics>(&m.bytes, &self.expect)
+            {
+                evaluated = evaluated.max(m.iteration);
+            }
+        }
+        println!("finished learner iteration {final_version}");
+        Ok(())
+    }
+
+    fn weights_message(&self, round: u32) -> anyhow::Result<Vec<u8>> {
+        let w = rollout::weights_message(
+            self.trainer.model(),
+            self.trainer.normalizer(),
+            self.trainer.iteration(),
+            &self.header,
+            (self.epoch, round),
+        )?;
+        Ok(w.encode_to_vec())
+    }
+
+    fn publish_weights(&mut self, round: u32) -> anyhow::Result<()> {
+        let bytes = self.weights_message(round)?;
+        if let Ok(mut w) = self.latest_weights.lock() {
+            *w = bytes.clone();
+        }
+        self.bus.put(&self.keys.weights(), bytes)?;
+        Ok(())
+    }
+
+    fn reject(&mut self, what: &str, err: &proto::DecodeError) {
+        self.gate.counters_mut().add(Counter::rejected(err), 1);
+        tracing::warn!("rejected {what}: {err}");
+    }
+
+    fn on_heartbeat(&mut self, msg: &bus::Message) {
+        let hb = match decode_for_run::<Heartbeat>(&msg.bytes, &self.expect) {
+            Ok(hb) => hb,
+            Err(e) => return self.reject("heartbeat", &e),
+        };
+        if !proto::keys::valid_id(&hb.actor_id) || !msg.key.ends_with(&format!("/{}", hb.actor_id)) {
+            self.gate.counters_mut().add(Counter::Rejected("invalid"), 1);
+            tracing::warn!("rejected heartbeat: actor id {:?} on {}", hb.actor_id, msg.key);
+            return;
+        }
+        let known = self.gate.actors().get(&hb.actor_id).map(|a| a.lost);
+        match known {
+            Some(true) => tracing::info!("actor {} is back", hb.actor_id),
+            None => tracing::info!("actor {} joined ({} envs)", hb.actor_id, hb.n_envs),
+            Some(false) => {}
+        }
+        self.gate.heartbeat(hb, Instant::now());
+    }
+
+    /// Marks silent actors lost (logged; the gate counts them).
+    fn mark_lost_actors(&mut self) {
+        for id in self.gate.mark_lost(Instant::now()) {
+            tracing::warn!(
+                "actor {id} missed {} heartbeats: dropped from the iteration",
+                self.cfg.dist.missed_heartbeats
+            );
+        }
+    }
+
+    /// Counts router links lost and regained (see [`RouterLink`]).
+    fn check_connection(&mut self) {
+        if !self.watch_router {
+            return;
+        }
+        let change = self.router_link.update(self.bus.router_ids());
+        if change.lost {
+            self.gate.counters_mut().add(Counter::BusDisconnects, 1);
+            tracing::warn!("lost the router");
+        }
+        if change.regained {
+            self.gate.counters_mut().add(Counter::BusReconnects, 1);
+            tracing::info!("router reconnected");
+        }
+    }
+
+    /// Offers a decoded chunk to the gate, logging what is unusual about it.
+    fn offer(&mut self, c: TrajectoryChunk) -> Step {
+        let (actor, seq, version) = (c.actor_id.clone(), c.seq, c.policy_version);
+        let last_seq = self.gate.actors().get(&actor).and_then(|a| a.last_seq);
+        let now = Instant::now();
+        if self.gate.offer(c, now) == Admission::FutureVersion {
+            let current = self.trainer.iteration();
+            tracing::warn!("chunk {seq} from {actor} claims version {version} > {current}");
+        } else {
+            match last_seq {
+                Some(last) if seq > last + 1 => {
+                    tracing::warn!("{} chunks of {actor} lost (seq {seq} after {last})", seq - last - 1);
+                }
+                Some(last) if seq <= last => tracing::info!("actor {actor} restarted (seq {seq} after {last})"),
+                _ => {}
+            }
+        }
+        self.gate.decide(now)
+    }
+
+    /// Turns the next bus message (or its absence within 20 ms) into an event for the gate;
+    /// messages that fail validation are counted and dropped here.
+    fn next_chunk_step(&mut self, chunks: &bus::Subscription) -> Step {
+        let Some(m) = chunks.recv_timeout(Duration::from_millis(20)) else {
+            return self.gate.on(Event::Tick, Instant::now());
+        };
+        let t_decode = Instant::now();
+        let decoded = decode_chunk(&m.bytes, &self.expect, &self.shape);
+        self.ingest.0 += t_decode.elapsed().as_secs_f64();
+        self.ingest.1 += m.bytes.len() as u64;
+        self.ingest.2 += 1;
+        match decoded {
+            Err(e) => {
+                self.reject("chunk", &e);
+                self.gate.on(Event::Tick, Instant::now())
+            }
+            Ok(c) if !m.key.ends_with(&format!("/{}", c.actor_id)) => {
+                self.gate.counters_mut().add(Counter::Rejected("invalid"), 1);
+                tracing::warn!("rejected chunk: actor id {:?} published on {}", c.actor_id, m.key);
+                self.gate.on(Event::Tick, Instant::now())
+            }
+            Ok(c) => self.offer(c),
+        }
+    }
+
+    /// Waits for one iteration's chunks; `None` if stopped before the batch was ready.
+    fn gather(
+        &mut self,
+        chunks: &bus::Subscription,
+        heartbeats: &bus::Subscription,
+    ) -> anyhow::Result<Option<Vec<TrajectoryChunk>>> {
+        self.publish_weights(0)?;
+        self.gate.begin(self.trainer.iteration(), Instant::now());
+        loop {
+            while let Some(m) = heartbeats.try_recv() {
+                self.on_heartbeat(&m);
+            }
+            if self.last_liveness_check.elapsed() > Duration::from_millis(500) {
+                self.mark_lost_actors();
+                self.check_connection();
+                self.last_liveness_check = Instant::now();
+            }
+            let step = if self.shutdown.requested() {
+                self.gate.on(Event::Stop, Instant::now())
+            } else {
+                self.next_chunk_step(chunks)
+            };
+            match step {
+                Step::Wait => {}
+                Step::Resend { round } => self.publish_weights(round)?,
+                Step::Ready(completion) => {
+                    if completion == Completion::TimedOut {
+                        tracing::warn!(
+                            "iteration proceeds after its timeout with {} of {} env columns",
+                            self.gate.pending_envs(),
+                            self.cfg.ppo.n_envs
+                        );
+                    }
+                    return Ok(Some(self.gate.take_batch()));
+                }
+                Step::Stopped => return Ok(None),
+            }
+        }
+    }
+
+    fn update(&mut self, batch: &[TrajectoryChunk], t_iter: Instant, start: Instant) -> anyhow::Result<()> {
+        let refs: Vec<&TrajectoryChunk> = batch.iter().collect();
+        let history_len = self.shape.history_len;
+        let assembled = crate::ingest::assemble(&refs, history_len, self.cfg.model.obs_dim, self.cfg.model.act_dim);
+        let t_wait = t_iter.elapsed().as_secs_f64();
+        let report = self.trainer.update(&assembled.storage, &assembled.last_values)?;
+        let mut agg = EpisodeAgg::default();
+        for c in batch {
+            for ep in &c.episodes {
+                agg.add_parts(
+                    ep.total_reward,
+                    ep.length,
+                    ep.terminated,
+                    ep.diverged,
+                    ep.tracking_error_xy,
+                    ep.terms.iter().map(|(k, v)| (k.as_str(), *v)),
+                );
+            }
+        }
+        let (sim_s, inf_s): (f64, f64) = batch
+            .iter()
+            .map(|c| (c.sim_seconds, c.inference_seconds))
+            .fold((0.0, 0.0), |a, b| (a.0.max(b.0), a.1.max(b.1)));
+        let contributors: Vec<&str> = batch.iter().map(|c| c.actor_id.as_str()).collect();
+        let mut line = metrics_line(
+            &self.trainer,
+            &report,
+            &agg,
+            (sim_s, inf_s, t_iter.elapsed().as_secs_f64()),
+            start.elapsed().as_secs_f64(),
+            batch.iter().map(|c| c.diverged_total).sum(),
+            &self.build,
+        );
+        line["time_waiting_s"] = json!(t_wait);
+        let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
+        line["ingest"] = json!({
+            "messages": msgs, "bytes": bytes, "decode_s": secs,
+            "mb_per_s": if secs > 0.0 { bytes as f64 / secs / 1e6 } else { 0.0 },
+        });
+        let actors: serde_json::Map<String, serde_json::Value> = self
+            .gate
+            .actors()
+            .iter()
+            .map(|(id, a)| {
+                (
+                    id.clone(),
+                    json!({
+                        "envs": a.heartbeat.n_envs, "env_steps_per_s": a.heartbeat.env_steps_per_s,
+                        "version": a.heartbeat.policy_version, "lag": a.heartbeat.lag, "lost": a.lost,
+                        "weights_latency_ms": a.heartbeat.weights_latency_ms,
+                    }),
+                )
+            })
+            .collect();
+        line["bus"] = json!({
+            "contributors": contributors, "actors": actors, "counters": self.gate.counters().by_name(),
+            "actors_live": self.gate.actors().values().filter(|a| !a.lost).count(),
+        });
+        writeln!(self.metrics, "{line}")?;
+        self.metrics.flush()?;
+        self.publish_metrics(&line)?;
+        Ok(())
+    }
+
+    fn publish_metrics(&self, line: &serde_json::Value) -> anyhow::Result<()> {
+        let mut flat = BTreeMap::new();
+        scalars("", line, &mut flat);
+        let msg = Metrics {
+            header: Some(self.header.clone()),
+            source: "learner".into(),
+            iteration: self.trainer.iteration(),
+            env_steps: self.trainer.env_steps(),
+            scalars: flat.into_iter().collect(),
+            json: line.to_string(),
+        };
+        self.bus.put(&self.keys.metrics("learner"), msg.encode_to_vec())?;
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> anyhow::Result<()> {
+        let stem = self.trainer.save(&self.dir.join("ckpt"), serde_json::Value::Null)?;
+        let bytes = std::fs::read(policy::checkpoint::model_paths(&stem).0)?;
+        let announce = CheckpointAnnounce {
+            header: Some(self.header.clone()),
+            version: self.trainer.iteration(),
+            env_steps: self.trainer.env_steps(),
+            checksum: proto::fnv1a64(&bytes),
+            size_bytes: bytes.len() as u64,
+        };
+        self.bus.put(&self.keys.ckpt_announce(), announce.encode_to_vec())?;
+        Ok(())
+    }
+}
+
+/// The routers a client was linked to at its last check, by identity. Comparing identities
+/// rather than only "is one up" matters: a router restarted within one check period (loopback
+/// reconnects take milliseconds) is a lost link and a new one, though a router is up at both
+/// checks.
+#[derive(Debug, Default)]
+struct RouterLink {
+    routers: Vec<String>,
+    /// A link was lost and no new one has come up since.
+    awaiting_reconnect: bool,
+}
+
+/// What one check saw.
+#[derive(Debug, PartialEq, Eq)]
+struct LinkChange {
+    lost: bool,
+    regained: bool,
+}
+
+impl RouterLink {
+    /// The link as first seen.
+    fn starting_with(routers: Vec<String>) -> Self {
+        Self {
+            routers,
+            awaiting_reconnect: false,
+        }
+    }
+
+    /// Records the routers seen now (see [`bus::Bus::router_ids`]).
+    fn update(&mut self, now: Vec<String>) -> LinkChange {
+        let lost = self.routers.iter().any(|r| !now.contains(r));
+        let gained = now.iter().any(|r| !self.routers.contains(r));
+        self.awaiting_reconnect |= lost;
+        let regained = gained && self.awaiting_reconnect;
+        if regained {
+            self.awaiting_reconnect = false;
+        }
+        self.routers = now;
+        LinkChange { lost, regained }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn change(lost: bool, regained: bool) -> LinkChange {
+        LinkChange { lost, regained }
+    }
+
+    #[test]
+    fn the_first_link_is_not_a_reconnect() {
+        let mut link = RouterLink::default();
+        assert_eq!(link.update(ids(&[])), change(false, false));
+        assert_eq!(link.update(ids(&["a"])), change(false, false));
+        assert_eq!(link.update(ids(&["a"])), change(false, false));
+    }
+
+    #[test]
+    fn a_router_gone_then_back_is_one_loss_and_one_reconnect() {
+        let mut link = RouterLink::default();
+        link.update(ids(&["a"]));
+        assert_eq!(link.update(ids(&[])), change(true, false));
+        assert_eq!(link.update(ids(&[])), change(false, false));
+        assert_eq!(link.update(ids(&["b"])), change(false, true));
+        assert_eq!(link.update(ids(&["b"])), change(false, false));
+    }
+
+    #[test]
+    fn a_router_lost_before_the_first_check_is_counted() {
+        let mut link = RouterLink::starting_with(ids(&["a"]));
+        assert_eq!(link.update(ids(&[])), change(true, false));
+        assert_eq!(link.update(ids(&["b"])), change(false, true));
+    }
+
+    #[test]
+    fn a_restart_between_two_checks_is_still_counted() {
+        let mut link = RouterLink::default();
+        link.update(ids(&["a"]));
+        assert_eq!(link.update(ids(&["b"])), change(true, true));
+    }
+}

@@ -1,0 +1,119 @@
+//! The services' counters: every message dropped, every actor lost or back, every iteration cut
+//! short. One closed set of names, so a metrics reader and a test can only ask for counters that
+//! exist; they appear in metrics as `bus.counters.<name>`.
+
+use std::collections::BTreeMap;
+
+use crate::DecodeError;
+
+/// One counter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Counter {
+    /// A message that failed validation, by reason (`rejected_<kind>`, see [`DecodeError::kind`]).
+    Rejected(&'static str),
+    /// A chunk claiming a policy version the learner has not reached.
+    RejectedFutureVersion,
+    /// A weights message an actor could not rebuild a policy from.
+    RejectedWeights,
+    /// A new actor was heard from.
+    ActorsJoined,
+    /// An actor marked lost was heard from again.
+    ActorsRejoined,
+    /// An actor missed its heartbeats and was dropped from the iteration.
+    ActorsLost,
+    /// Chunks missing from an actor's sequence.
+    ChunksLost,
+    /// An actor's sequence numbers restarted (a new process).
+    ActorRestarts,
+    /// A chunk older than the allowed policy lag.
+    ChunksStale,
+    /// A chunk for columns already filled, kept for the next iteration (asynchronous mode).
+    ChunksCarried,
+    /// A chunk for columns already filled, dropped (synchronous mode).
+    ChunksSurplus,
+    /// An iteration that went ahead without a lost actor's columns.
+    IterationsShort,
+    /// An iteration that went ahead at its timeout with the columns that had arrived.
+    IterationsTimedOut,
+    /// Weights published again for an iteration still waiting.
+    WeightsResent,
+    /// The router link was lost.
+    BusDisconnects,
+    /// The router link came back.
+    BusReconnects,
+    /// Announced checkpoints the evaluator skipped for a newer one.
+    CheckpointsSkipped,
+    /// Checkpoints the evaluator could not evaluate.
+    CheckpointsFailed,
+}
+
+impl Counter {
+    /// The counter for a message dropped with `err`.
+    pub fn rejected(err: &DecodeError) -> Self {
+        Self::Rejected(err.kind())
+    }
+
+    /// The name in metrics.
+    pub fn name(&self) -> String {
+        let fixed = match self {
+            Self::Rejected(kind) => return format!("rejected_{kind}"),
+            Self::RejectedFutureVersion => "rejected_future_version",
+            Self::RejectedWeights => "rejected_weights",
+            Self::ActorsJoined => "actors_joined",
+            Self::ActorsRejoined => "actors_rejoined",
+            Self::ActorsLost => "actors_lost",
+            Self::ChunksLost => "chunks_lost",
+            Self::ActorRestarts => "actor_restarts",
+            Self::ChunksStale => "chunks_stale",
+            Self::ChunksCarried => "chunks_carried",
+            Self::ChunksSurplus => "chunks_surplus",
+            Self::IterationsShort => "iterations_short",
+            Self::IterationsTimedOut => "iterations_timed_out",
+            Self::WeightsResent => "weights_resent",
+            Self::BusDisconnects => "bus_disconnects",
+            Self::BusReconnects => "bus_reconnects",
+            Self::CheckpointsSkipped => "checkpoints_skipped",
+            Self::CheckpointsFailed => "checkpoints_failed",
+        };
+        fixed.to_string()
+    }
+}
+
+/// Monotonic counters, reported in metrics by name.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Counters(BTreeMap<Counter, u64>);
+
+impl Counters {
+    /// Adds `n` to `counter`.
+    pub fn add(&mut self, counter: Counter, n: u64) {
+        *self.0.entry(counter).or_default() += n;
+    }
+
+    /// The count of `counter` (0 if it never happened).
+    pub fn get(&self, counter: Counter) -> u64 {
+        self.0.get(&counter).copied().unwrap_or(0)
+    }
+
+    /// Name → count, for metrics.
+    pub fn by_name(&self) -> BTreeMap<String, u64> {
+        self.0.iter().map(|(c, n)| (c.name(), *n)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_add_up_and_keep_the_metric_names() {
+        let mut c = Counters::default();
+        c.add(Counter::ChunksStale, 2);
+        c.add(Counter::ChunksStale, 1);
+        c.add(Counter::Rejected("foreign_run"), 1);
+        assert_eq!(c.get(Counter::ChunksStale), 3);
+        assert_eq!(c.get(Counter::ChunksLost), 0);
+        let names = c.by_name();
+        assert_eq!(names["chunks_stale"], 3);
+        assert_eq!(names["rejected_foreign_run"], 1);
+    }
+}

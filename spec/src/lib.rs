@@ -1,0 +1,498 @@
+//! A run's specification: the project's one configuration system, TOML presets layered over the defaults, then an
+//! optional file, then `--set key=value` overrides, validated once at start-up.
+//! Every role reads its sections of the same [`RunConfig`]: the simulation (`sim`), the model
+//! (`policy`), PPO ([`PpoConfig`], here so that actors can read a run's configuration without
+//! linking the learner), the training loop and the distributed services.
+//!
+//! Layer order: defaults, gains preset, rewards preset (replaces the whole `[rewards]` table,
+//! since presets differ in which terms exist), task preset, `--config FILE`, `--set`. An
+//! override of a key that does not exist is an error naming the keys that do.
+
+use anyhow::{Context, bail};
+use policy::PolicyConfig;
+use serde::{Deserialize, Serialize};
+use sim::SimConfig;
+use toml::{Table, Value};
+
+mod ppo;
+
+pub use ppo::PpoConfig;
+
+/// The factor targets' names, in the order of DynaMITE's aux heads (the simulator's factor
+/// contract, which `model.factor_target_dims` is checked against).
+pub const FACTOR_TARGETS: [&str; sim::dynamics::N_TARGETS] = sim::dynamics::TARGET_NAMES;
+
+/// The observation layout's slice names, as checkpoints record them.
+pub fn obs_layout() -> Vec<String> {
+    sim::obs::OBS_LAYOUT.iter().map(|(n, _)| n.to_string()).collect()
+}
+
+/// Training-loop settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Run seed (envs, policy initialization, sampling, minibatch order).
+    pub seed: u64,
+    /// PPO iterations (the run stops at this or at `minutes`, whichever comes first).
+    pub iterations: u64,
+    /// Wall-clock budget in minutes (0: none).
+    pub minutes: f64,
+    /// Threads stepping the simulation.
+    pub sim_threads: usize,
+    /// Save a checkpoint every this many iterations.
+    pub checkpoint_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            iterations: 1500,
+            minutes: 0.0,
+            sim_threads: 2,
+            checkpoint_every: 50,
+        }
+    }
+}
+
+/// Settings of the distributed services (`learner`, `actor`, `evaluator`, `up`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistConfig {
+    /// Envs per actor process (0: `ppo.n_envs`, one actor fills the batch).
+    pub actor_envs: usize,
+    /// 0: synchronous PPO (every sample of an update from the current weights); k >= 1: chunks
+    /// up to k versions old are used (the ratio uses their stored behaviour log-probs).
+    pub max_policy_lag: u64,
+    /// An iteration proceeds with what arrived after this many seconds (counted).
+    pub iteration_timeout_s: f64,
+    /// Actor heartbeat period.
+    pub heartbeat_s: f64,
+    /// An actor that misses this many heartbeats is dropped from the iteration (counted).
+    pub missed_heartbeats: u32,
+    /// If chunks are missing after this many seconds, the weights are re-sent with a new round
+    /// number so actors whose chunk was lost collect again.
+    pub resend_after_s: f64,
+    /// Largest message accepted, MiB.
+    pub max_message_mib: f64,
+    /// After the last iteration, how long the learner keeps serving checkpoints to an
+    /// evaluator that has not reported the final version yet.
+    pub linger_s: f64,
+    /// Episodes per checkpoint in the evaluator's in-distribution evaluation.
+    pub eval_episodes: usize,
+    /// Threads of the evaluator's env batch.
+    pub eval_threads: usize,
+}
+
+impl Default for DistConfig {
+    fn default() -> Self {
+        Self {
+            actor_envs: 0,
+            max_policy_lag: 0,
+            iteration_timeout_s: 120.0,
+            heartbeat_s: 1.0,
+            missed_heartbeats: 5,
+            resend_after_s: 30.0,
+            max_message_mib: 256.0,
+            linger_s: 600.0,
+            eval_episodes: 16,
+            eval_threads: 1,
+        }
+    }
+}
+
+impl DistConfig {
+    fn validate(&self, n_envs: usize) -> anyhow::Result<()> {
+        if self.actor_envs > n_envs {
+            bail!(
+                "invalid config `dist.actor_envs` = {}: allowed 0..={n_envs} (ppo.n_envs)",
+                self.actor_envs
+            );
+        }
+        for (name, v) in [
+            ("iteration_timeout_s", self.iteration_timeout_s),
+            ("heartbeat_s", self.heartbeat_s),
+            ("resend_after_s", self.resend_after_s),
+            ("max_message_mib", self.max_message_mib),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("invalid config `dist.{name}` = {v}: allowed > 0");
+            }
+        }
+        if self.missed_heartbeats == 0 || self.eval_episodes == 0 || self.eval_threads == 0 {
+            bail!(
+                "invalid config: `dist.missed_heartbeats`, `dist.eval_episodes` and `dist.eval_threads` must be >= 1"
+            );
+        }
+        Ok(())
+    }
+
+    /// Envs each actor runs.
+    pub fn envs_per_actor(&self, n_envs: usize) -> usize {
+        if self.actor_envs == 0 { n_envs } else { self.actor_envs }
+    }
+}
+
+/// A run's whole configuration: the simulation, the model, PPO and the training loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    /// Simulation.
+    pub sim: SimConfig,
+    /// Model.
+    pub model: PolicyConfig,
+    /// PPO.
+    pub ppo: PpoConfig,
+    /// Training loop.
+    pub train: TrainConfig,
+    /// Distributed services.
+    pub dist: DistConfig,
+}
+
+impl RunConfig {
+    /// The whole config as one TOML document (what `config.toml` in a run directory holds).
+    pub fn to_toml(&self) -> anyhow::Result<String> {
+        let mut table = Table::try_from(&self.sim)?;
+        table.insert("model".into(), Value::try_from(&self.model)?);
+        table.insert("ppo".into(), Value::try_from(&self.ppo)?);
+        table.insert("train".into(), Value::try_from(&self.train)?);
+        table.insert("dist".into(), Value::try_from(&self.dist)?);
+        Ok(toml::to_string_pretty(&table)?)
+    }
+
+    /// What defines the experiment's data (simulation, model, PPO) as TOML; its hash is the
+    /// config hash every bus message carries. Budgets and service settings are left out so a
+    /// learner resumed with a longer budget still accepts the running actors.
+    pub fn identity_toml(&self) -> anyhow::Result<String> {
+        let mut table = Table::try_from(&self.sim)?;
+        table.insert("model".into(), Value::try_from(&self.model)?);
+        table.insert("ppo".into(), Value::try_from(&self.ppo)?);
+        Ok(toml::to_string_pretty(&table)?)
+    }
+
+    /// The config hash carried by every bus message of this run.
+    pub fn config_hash(&self) -> anyhow::Result<u64> {
+        Ok(proto::fnv1a64(self.identity_toml()?.as_bytes()))
+    }
+
+    /// What a service of run `run_id` accepts: its id, this config's hash, its size limit.
+    pub fn expect(&self, run_id: &str) -> anyhow::Result<proto::validate::Expect> {
+        Ok(proto::validate::Expect {
+            run_id: run_id.to_string(),
+            config_hash: self.config_hash()?,
+            limits: self.limits(),
+        })
+    }
+
+    /// The run's message size limit.
+    pub fn limits(&self) -> proto::Limits {
+        proto::Limits {
+            max_message_bytes: (self.dist.max_message_mib * 1024.0 * 1024.0) as usize,
+        }
+    }
+
+    /// Checks that a resumed run's resolved configuration equals the one it was started with,
+    /// `dir/config.toml` (budgets aside: a resumed run may be given more iterations or minutes).
+    pub fn check_resume(&self, dir: &std::path::Path) -> anyhow::Result<()> {
+        let saved = std::fs::read_to_string(dir.join("config.toml")).context("reading the run's config.toml")?;
+        let mut budget_free = self.clone();
+        let saved_cfg: Table = saved.parse().context("parsing the run's config.toml")?;
+        if let Some(train) = saved_cfg.get("train").and_then(|t| t.as_table()) {
+            budget_free.train.iterations = train.get("iterations").and_then(|v| v.as_integer()).unwrap_or(0) as u64;
+            budget_free.train.minutes = train.get("minutes").and_then(|v| v.as_float()).unwrap_or(0.0);
+        }
+        if saved != budget_free.to_toml()? {
+            bail!(
+                "the resolved configuration differs from {}/config.toml; pass the run's flags",
+                dir.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// Parses and validates a resolved configuration document (a run's `config.toml`, or the
+    /// one an actor receives from the learner).
+    pub fn from_toml(text: &str) -> anyhow::Result<Self> {
+        Self::from_table(text.parse::<Table>().context("parsing the configuration")?)
+    }
+
+    fn from_table(mut table: Table) -> anyhow::Result<Self> {
+        let take = |table: &mut Table, key: &str| table.remove(key).unwrap_or(Value::Table(Table::new()));
+        let mut model: PolicyConfig = take(&mut table, "model")
+            .try_into()
+            .context("invalid configuration [model]")?;
+        model.validate().map_err(|e| anyhow::anyhow!("invalid config {e}"))?;
+        if model.uses_history() {
+            // Recorded resolved, so that a run's config and checkpoints say what the heads read.
+            model.heads = Some(model.head_input());
+        }
+        let ppo: PpoConfig = take(&mut table, "ppo")
+            .try_into()
+            .context("invalid configuration [ppo]")?;
+        let train: TrainConfig = take(&mut table, "train")
+            .try_into()
+            .context("invalid configuration [train]")?;
+        let dist: DistConfig = take(&mut table, "dist")
+            .try_into()
+            .context("invalid configuration [dist]")?;
+        let sim: SimConfig = Value::Table(table).try_into().context("invalid configuration")?;
+        sim.validate()?;
+        ppo.validate().map_err(anyhow::Error::msg)?;
+        dist.validate(ppo.n_envs)?;
+        if train.sim_threads == 0 {
+            bail!("invalid config `train.sim_threads` = 0: allowed >= 1");
+        }
+        if model.obs_dim != sim::OBS_DIM || model.act_dim != sim::ACT_DIM {
+            bail!(
+                "invalid config `model.obs_dim`/`model.act_dim`: allowed {}/{}",
+                sim::OBS_DIM,
+                sim::ACT_DIM
+            );
+        }
+        let contract: Vec<usize> = sim::dynamics::Factor::ALL.iter().map(|f| f.targets().len()).collect();
+        if model.factor_target_dims != contract {
+            bail!(
+                "invalid config `model.factor_target_dims` = {:?}: allowed {contract:?} (the simulator's factor contract)",
+                model.factor_target_dims
+            );
+        }
+        Ok(RunConfig {
+            sim,
+            model,
+            ppo,
+            train,
+            dist,
+        })
+    }
+}
+
+/// Embedded preset files: (kind, name, text).
+const PRESETS: &[(&str, &str, &str)] = &[
+    ("gains", "train", include_str!("../../presets/gains/train.toml")),
+    ("gains", "hold", include_str!("../../presets/gains/hold.toml")),
+    (
+        "rewards",
+        "isaaclab",
+        include_str!("../../presets/rewards/isaaclab.toml"),
+    ),
+    ("rewards", "unitree", include_str!("../../presets/rewards/unitree.toml")),
+    ("tasks", "flat", include_str!("../../presets/tasks/flat.toml")),
+    ("tasks", "push", include_str!("../../presets/tasks/push.toml")),
+    (
+        "tasks",
+        "randomized",
+        include_str!("../../presets/tasks/randomized.toml"),
+    ),
+    ("tasks", "terrain", include_str!("../../presets/tasks/terrain.toml")),
+    ("models", "mlp", include_str!("../../presets/models/mlp.toml")),
+    ("models", "lstm", include_str!("../../presets/models/lstm.toml")),
+    (
+        "models",
+        "transformer",
+        include_str!("../../presets/models/transformer.toml"),
+    ),
+    ("models", "dynamite", include_str!("../../presets/models/dynamite.toml")),
+    ("models", "no_aux", include_str!("../../presets/models/no_aux.toml")),
+    (
+        "models",
+        "no_latent",
+        include_str!("../../presets/models/no_latent.toml"),
+    ),
+    (
+        "models",
+        "single_latent",
+        include_str!("../../presets/models/single_latent.toml"),
+    ),
+    ("models", "aux_only", include_str!("../../presets/models/aux_only.toml")),
+    ("models", "depth_1", include_str!("../../presets/models/depth_1.toml")),
+    ("models", "depth_4", include_str!("../../presets/models/depth_4.toml")),
+    (
+        "models",
+        "seq_len_4",
+        include_str!("../../presets/models/seq_len_4.toml"),
+    ),
+    (
+        "models",
+        "seq_len_16",
+        include_str!("../../presets/models/seq_len_16.toml"),
+    ),
+];
+
+/// Which presets and overrides make up a run's configuration, in the order they are layered.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Layers {
+    /// Task preset (`flat`, `push`, `randomized`, `terrain`).
+    pub task: String,
+    /// Actuation preset (`train`, `hold`).
+    pub gains: String,
+    /// Reward preset (`isaaclab`, `unitree`).
+    pub rewards: String,
+    /// Model preset (an encoder or an ablation).
+    pub model: String,
+    /// A TOML file applied after the presets.
+    pub config: Option<std::path::PathBuf>,
+    /// `key=value` overrides, applied last.
+    pub overrides: Vec<String>,
+}
+
+fn preset(kind: &str, name: &str) -> anyhow::Result<Table> {
+    let text = PRESETS
+        .iter()
+        .find(|(k, n, _)| *k == kind && *n == name)
+        .map(|(_, _, t)| *t)
+        .with_context(|| format!("no {kind} preset `{name}`"))?;
+    text.parse::<Table>().with_context(|| format!("{kind} preset `{name}`"))
+}
+
+/// The randomization ranges of the task preset `task` (e.g. `randomized`).
+pub fn task_randomization(task: &str) -> anyhow::Result<sim::config::RandomizationConfig> {
+    let cfg: SimConfig = Value::Table(preset("tasks", task)?)
+        .try_into()
+        .with_context(|| format!("task preset `{task}`"))?;
+    Ok(cfg.task.randomization)
+}
+
+/// Recursively overlays `top` onto `base`.
+fn merge(base: &mut Table, top: Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(Value::Table(b)), Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Sets `path` (dotted) to `raw` (a TOML value, or a bare string) in `table`.
+fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
+    let value = match format!("v = {raw}").parse::<Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or(Value::String(raw.into())),
+        Err(_) => Value::String(raw.into()),
+    };
+    let keys: Vec<&str> = path.split('.').collect();
+    let mut node = table;
+    for (i, key) in keys.iter().enumerate() {
+        let last = i + 1 == keys.len();
+        // Reward weights are a map: new terms may be added; everywhere else the key must exist.
+        let open_map = keys.get(i.wrapping_sub(1)) == Some(&"weights");
+        if !node.contains_key(*key) && !open_map {
+            let allowed: Vec<&String> = node.keys().collect();
+            bail!("unknown config key `{path}`: `{key}` is not one of {allowed:?}");
+        }
+        if last {
+            node.insert((*key).to_string(), value);
+            return Ok(());
+        }
+        node = match node.get_mut(*key) {
+            Some(Value::Table(t)) => t,
+            _ => bail!("config key `{path}`: `{key}` is a value, not a table"),
+        };
+    }
+    Ok(())
+}
+
+impl Layers {
+    /// The simulation identity checkpoints carry: `task/gains/rewards`, e.g. `flat/train/isaaclab`.
+    pub fn sim_identity(&self) -> String {
+        format!("{}/{}/{}", self.task, self.gains, self.rewards)
+    }
+
+    /// Builds, validates and returns the resolved simulation configuration.
+    pub fn resolve(&self) -> anyhow::Result<SimConfig> {
+        Ok(self.resolve_run()?.sim)
+    }
+
+    /// Builds, validates and returns the resolved run configuration.
+    pub fn resolve_run(&self) -> anyhow::Result<RunConfig> {
+        let defaults = RunConfig {
+            sim: SimConfig::default(),
+            model: PolicyConfig::default(),
+            ppo: PpoConfig::default(),
+            train: TrainConfig::default(),
+            dist: DistConfig::default(),
+        };
+        let mut table: Table = defaults.to_toml()?.parse().context("serializing defaults")?;
+        merge(&mut table, preset("gains", &self.gains)?);
+        let mut rewards = preset("rewards", &self.rewards)?;
+        if let Some(r) = rewards.remove("rewards") {
+            table.insert("rewards".into(), r);
+        }
+        merge(&mut table, preset("tasks", &self.task)?);
+        merge(&mut table, preset("models", &self.model)?);
+        if let Some(path) = &self.config {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            merge(
+                &mut table,
+                text.parse::<Table>()
+                    .with_context(|| format!("parsing {}", path.display()))?,
+            );
+        }
+        for o in &self.overrides {
+            let (k, v) = o
+                .split_once('=')
+                .with_context(|| format!("`--set {o}`: expected KEY=VALUE"))?;
+            set_path(&mut table, k.trim(), v.trim())?;
+        }
+        RunConfig::from_table(table)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(task: &str, overrides: &[&str]) -> Layers {
+        Layers {
+            task: task.into(),
+            gains: "train".into(),
+            rewards: "unitree".into(),
+            model: "mlp".into(),
+            config: None,
+            overrides: overrides.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+
+    #[test]
+    fn presets_and_overrides_layer_in_order() {
+        let cfg = args(
+            "randomized",
+            &["task.randomization.friction=[0.2, 0.9]", "physics.solver_iterations=2"],
+        )
+        .resolve()
+        .expect("valid");
+        assert_eq!(cfg.task.randomization.friction, [0.2, 0.9]);
+        assert_eq!(cfg.task.randomization.delay_steps, [0, 3]);
+        assert_eq!(cfg.physics.solver_iterations, 2);
+        assert_eq!(cfg.rewards.preset, "unitree");
+        assert!(
+            !cfg.rewards.weights.contains_key(&sim::reward::RewardTerm::FeetAirTime),
+            "rewards replace whole"
+        );
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_named() {
+        let err = args("flat", &["task.pushes.enabld=true"]).resolve().expect_err("typo");
+        assert!(format!("{err:#}").contains("enabled"), "{err:#}");
+        let err = args("flat", &["physics.solver_iterations=0"])
+            .resolve()
+            .expect_err("range");
+        assert!(format!("{err:#}").contains("physics.solver_iterations") && format!("{err:#}").contains("1..=16"));
+        let err = args("flat", &["task.name=\"moon\""]).resolve().expect_err("enum");
+        assert!(format!("{err:#}").contains("flat"), "{err:#}");
+    }
+
+    #[test]
+    fn every_preset_resolves() {
+        for (kind, name, _) in PRESETS {
+            let mut a = args("flat", &[]);
+            match *kind {
+                "gains" => a.gains = name.to_string(),
+                "rewards" => a.rewards = name.to_string(),
+                "models" => a.model = name.to_string(),
+                _ => a.task = name.to_string(),
+            }
+            a.resolve().unwrap_or_else(|e| panic!("{kind}/{name}: {e:#}"));
+        }
+    }
+}

@@ -1,0 +1,112 @@
+//! PPO's hyperparameters, the `[ppo]` section (the algorithm is the learner's).
+
+use serde::{Deserialize, Serialize};
+
+/// PPO hyperparameters (rsl_rl's defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Initial learning rate.
+    pub learning_rate: f64,
+    /// Adapt the learning rate to the KL (`false`: constant).
+    pub adaptive_lr: bool,
+    /// KL target of the adaptive schedule.
+    pub desired_kl: f64,
+    /// Learning-rate bounds of the adaptive schedule.
+    pub lr_bounds: [f64; 2],
+    /// Ratio clip.
+    pub clip: f32,
+    /// Clip the value loss around the behaviour values.
+    pub clip_value: bool,
+    /// Value loss coefficient.
+    pub value_coef: f32,
+    /// Entropy coefficient.
+    pub entropy_coef: f32,
+    /// Epochs per update.
+    pub epochs: usize,
+    /// Minibatches per epoch.
+    pub minibatches: usize,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub lambda: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Control steps per env per iteration.
+    pub rollout_len: usize,
+    /// Envs.
+    pub n_envs: usize,
+    /// Weight of the auxiliary factor loss (models with a factor latent).
+    pub aux_weight: f32,
+    /// Gradient-flow diagnostics every this many iterations (0: never).
+    pub grad_flow_every: u64,
+    /// Each minibatch is split into this many shards whose gradients are computed on their own
+    /// threads and averaged (weighted by shard size): the same loss as one pass, up to float
+    /// rounding, on several cores. Part of the configuration because the rounding differs.
+    pub grad_shards: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 1e-3,
+            adaptive_lr: true,
+            desired_kl: 0.01,
+            lr_bounds: [1e-5, 1e-2],
+            clip: 0.2,
+            clip_value: true,
+            value_coef: 1.0,
+            entropy_coef: 0.01,
+            epochs: 5,
+            minibatches: 4,
+            gamma: 0.99,
+            lambda: 0.95,
+            max_grad_norm: 1.0,
+            rollout_len: 24,
+            n_envs: 512,
+            aux_weight: 0.1,
+            grad_flow_every: 10,
+            grad_shards: 2,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks the values, naming the field that is wrong.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let bad = |f: &str, allowed: &str| Err(format!("invalid config `ppo.{f}`: allowed {allowed}"));
+        if self.learning_rate.is_nan() || self.learning_rate <= 0.0 {
+            return bad("learning_rate", "> 0");
+        }
+        let [lo, hi] = self.lr_bounds;
+        if self.adaptive_lr {
+            if lo.is_nan() || hi.is_nan() || lo <= 0.0 || lo > hi {
+                return bad("lr_bounds", "[lo, hi] with 0 < lo <= hi");
+            }
+            // The schedule applies a bound only when it moves the rate, so a start outside the
+            // bounds would stay there for as long as the KL stays in its band.
+            if !(lo..=hi).contains(&self.learning_rate) {
+                return bad("learning_rate", &format!("within ppo.lr_bounds [{lo:e}, {hi:e}]"));
+            }
+        }
+        if self.clip.is_nan() || self.clip <= 0.0 || self.clip >= 1.0 {
+            return bad("clip", "(0, 1)");
+        }
+        if self.epochs == 0 {
+            return bad("epochs", ">= 1");
+        }
+        if self.minibatches == 0 || self.minibatches > self.rollout_len * self.n_envs {
+            return bad("minibatches", "1..=rollout_len * n_envs");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.lambda) {
+            return bad("gamma/lambda", "[0, 1]");
+        }
+        if self.grad_shards == 0 || self.grad_shards > 64 {
+            return bad("grad_shards", "1..=64");
+        }
+        if self.rollout_len == 0 || self.n_envs == 0 {
+            return bad("rollout_len/n_envs", ">= 1");
+        }
+        Ok(())
+    }
+}
