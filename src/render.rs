@@ -6,7 +6,7 @@ use plotters::prelude::*;
 use rapier3d::prelude::{Pose, Vector};
 use sim::VecEnv;
 
-use crate::sim_cmd::{RolloutArgs, rollout};
+use crate::sim_rollout::{RolloutArgs, rollout};
 
 /// One drawable primitive in world coordinates.
 #[derive(Debug, Clone)]

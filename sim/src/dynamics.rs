@@ -269,6 +269,35 @@ impl DynamicsPins {
     }
 }
 
+/// The curriculum's view of the ranges (here, beside the nominal point they grow from).
+impl RandomizationConfig {
+    /// The ranges widened from the nominal point by `scale` in [0, 1]: each bound moves to
+    /// `nominal + scale (bound - nominal)`, so 0 pins every factor at its nominal value and 1 is
+    /// the configured range (delay bounds are rounded to whole steps).
+    pub fn scaled(&self, scale: f32) -> Self {
+        if scale >= 1.0 {
+            return self.clone();
+        }
+        let s = scale.max(0.0);
+        let n = DynamicsParams::nominal();
+        let widen = |r: Range, nominal: f32| r.map(|b| nominal + s * (b - nominal));
+        let delay = self
+            .delay_steps
+            .map(|b| (n.delay_steps as f32 + s * (b as f32 - n.delay_steps as f32)).round() as u32);
+        Self {
+            friction: widen(self.friction, n.friction),
+            added_mass: widen(self.added_mass, n.added_mass),
+            com_offset: widen(self.com_offset, n.com_offset[0]),
+            motor_strength: widen(self.motor_strength, n.motor_strength),
+            kp_scale: widen(self.kp_scale, n.kp_scale),
+            kd_scale: widen(self.kd_scale, n.kd_scale),
+            restitution: widen(self.restitution, n.restitution),
+            contact_stiffness_hz: widen(self.contact_stiffness_hz, n.contact_stiffness_hz),
+            delay_steps: delay,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,6 +19,7 @@ pub mod env;
 pub mod episode;
 pub mod obs;
 pub mod reward;
+pub mod reward_term;
 pub mod robot;
 pub mod terrain;
 pub mod vec_env;

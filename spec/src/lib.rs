@@ -265,6 +265,20 @@ impl RunConfig {
     }
 }
 
+/// The study's four encoders (model presets).
+pub const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
+/// The study's ablations (model presets).
+pub const ABLATIONS: [&str; 8] = [
+    "no_aux",
+    "no_latent",
+    "single_latent",
+    "aux_only",
+    "depth_1",
+    "depth_4",
+    "seq_len_4",
+    "seq_len_16",
+];
+
 /// Embedded preset files: (kind, name, text).
 const PRESETS: &[(&str, &str, &str)] = &[
     ("gains", "train", include_str!("../../presets/gains/train.toml")),

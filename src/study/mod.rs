@@ -17,7 +17,7 @@ use anyhow::Context;
 use crate::config::ConfigArgs;
 
 mod report;
-pub use report::{Curves, write_report};
+pub use report::write_report;
 
 /// Arguments of `dynamite study`.
 #[derive(Debug, clap::Args)]
@@ -80,19 +80,7 @@ impl Cell {
     }
 }
 
-/// The study's four encoders.
-pub const MAIN_MODELS: [&str; 4] = ["mlp", "lstm", "transformer", "dynamite"];
-/// The study's ablations.
-pub const ABLATIONS: [&str; 8] = [
-    "no_aux",
-    "no_latent",
-    "single_latent",
-    "aux_only",
-    "depth_1",
-    "depth_4",
-    "seq_len_4",
-    "seq_len_16",
-];
+pub use spec::{ABLATIONS, MAIN_MODELS};
 
 /// The named preset.
 pub fn preset(name: &str) -> anyhow::Result<Preset> {

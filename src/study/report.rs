@@ -40,8 +40,7 @@ fn by_model(runs: Vec<(Cell, serde_json::Value)>) -> BTreeMap<String, Vec<serde_
     out
 }
 
-/// Per model: one curve per seed of (env steps, mean episode return) from `metrics.jsonl`.
-pub type Curves = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
+pub use crate::suite::figures::Curves;
 
 fn learning_curves(p: &Preset, task: &str) -> Curves {
     let mut curves = Curves::new();

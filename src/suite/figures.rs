@@ -4,11 +4,15 @@
 //! curves of every model with their confidence intervals over seeds, and the latent-factor
 //! heatmap.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
+
+/// Per model: one curve per seed of (env steps, mean episode return) from `metrics.jsonl`.
+pub type Curves = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
 
 /// Registers the embedded font with the plotting backend (once).
 fn register_font() {
@@ -62,7 +66,7 @@ fn color(model: &str) -> RGBColor {
         RGBColor(0, 0, 128),
         RGBColor(128, 0, 0),
     ];
-    let i = (crate::study::MAIN_MODELS.iter().chain(&crate::study::ABLATIONS))
+    let i = (spec::MAIN_MODELS.iter().chain(&spec::ABLATIONS))
         .position(|m| *m == model)
         .unwrap_or(model.len());
     COLORS[i % COLORS.len()]
@@ -123,7 +127,7 @@ where
     Ok(())
 }
 
-struct LearningCurves<'a>(&'a crate::study::Curves);
+struct LearningCurves<'a>(&'a Curves);
 
 impl Figure for LearningCurves<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
@@ -171,7 +175,7 @@ impl Figure for LearningCurves<'_> {
 }
 
 /// Learning curves, one line per seed, one colour per model.
-pub fn learning_curves(curves: &crate::study::Curves, stem: &Path) -> anyhow::Result<()> {
+pub fn learning_curves(curves: &Curves, stem: &Path) -> anyhow::Result<()> {
     save(&LearningCurves(curves), stem, (1000, 600))
 }
 
@@ -480,7 +484,7 @@ mod tests {
     fn figures_are_written_as_png_and_svg() {
         let dir = std::env::temp_dir().join(format!("dynamite-figures-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("dir");
-        let mut curves = crate::study::Curves::new();
+        let mut curves = Curves::new();
         curves.insert(
             "mlp".into(),
             vec![vec![(0.0, -1.0), (1e5, 2.0)], vec![(0.0, -0.5), (1e5, 1.0)]],

@@ -250,7 +250,7 @@ pub fn run_suite(
     checkpoint: &str,
     out: &Path,
 ) -> anyhow::Result<serde_json::Value> {
-    let cfg = crate::eval::in_distribution(task.clone());
+    let cfg = crate::protocol::in_distribution(task.clone());
     std::fs::create_dir_all(out)?;
     let t0 = Instant::now();
     let mut report = json!({
