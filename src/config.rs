@@ -2,7 +2,7 @@
 //! `--config`, `--set`), shared by every command. The configuration system itself (layering,
 //! presets, validation, `RunConfig`) is the `spec` crate.
 
-pub use spec::{RunConfig, task_randomization};
+pub use spec::RunConfig;
 
 /// Which presets and overrides make up a run's configuration.
 #[derive(Debug, Clone, clap::Args)]

@@ -2,8 +2,6 @@
 //! episodes that ended, the update's losses and timings, the counters. Written by
 //! `dynamite train` and the learner service alike.
 
-use std::collections::BTreeMap;
-
 use serde_json::json;
 
 use crate::{Trainer, UpdateReport};
@@ -93,29 +91,4 @@ pub fn metrics_line(
         "gradient_flow": report.gradient_flow, "action_std": report.action_std,
         "diverged_total": diverged_total,
     })
-}
-
-/// Numeric leaves of a JSON value as `a/b/c` keys.
-pub fn scalars(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, f64>) {
-    match v {
-        serde_json::Value::Number(n) => {
-            if let Some(x) = n.as_f64() {
-                out.insert(prefix.to_string(), x);
-            }
-        }
-        serde_json::Value::Bool(b) => {
-            out.insert(prefix.to_string(), f64::from(u8::from(*b)));
-        }
-        serde_json::Value::Object(m) => {
-            for (k, v) in m {
-                let key = if prefix.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{prefix}/{k}")
-                };
-                scalars(&key, v, out);
-            }
-        }
-        _ => {}
-    }
 }

@@ -25,8 +25,9 @@ use proto::keys::Keys;
 use spec::RunConfig;
 
 use crate::admission::{Admission, AdmissionRules, Completion, Event, IterationGate, Step};
-use crate::metrics::{EpisodeAgg, metrics_line, scalars};
+use crate::metrics::{EpisodeAgg, metrics_line};
 use crate::{Trainer, TrainerSetup, latest_checkpoint};
+use proto::scalars::scalars;
 
 /// Where and how a learner runs (its configuration aside).
 #[derive(Debug, Clone)]

@@ -99,13 +99,9 @@ fn train_state_paths(stem: &Path) -> (PathBuf, PathBuf) {
     )
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename, so a reader sees the old file
-/// or the new one, never a part.
+/// Writes `bytes` to `path` atomically ([`policy::checkpoint::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+    Ok(policy::checkpoint::write_atomic(path, bytes)?)
 }
 
 /// The newest checkpoint stem in `ckpt_dir` whose model and training state are both complete.

@@ -97,7 +97,10 @@ fn migrate_v1(value: &mut serde_json::Value) -> Result<(), String> {
     Ok(())
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+/// Writes `bytes` to `path` through a temporary file beside it (`<name>.<ext>.tmp`) and a rename,
+/// so a reader sees the old file or the new one, never a part. Every file a run writes that a
+/// later process reads goes through here.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let tmp = path.with_extension(format!(
         "{}.tmp",
         path.extension().and_then(|e| e.to_str()).unwrap_or("")

@@ -8,6 +8,7 @@
 
 pub mod counter;
 pub mod keys;
+pub mod scalars;
 pub mod tensor;
 pub mod validate;
 

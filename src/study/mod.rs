@@ -281,8 +281,9 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
     let id_path = eval_dir.join("id.json");
     if !id_path.exists() {
         let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
-        let mut id = crate::eval::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
-        id["under_randomization"] = crate::eval::evaluate_under_randomization(
+        let mut id =
+            evaluator::walking::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
+        id["under_randomization"] = evaluator::walking::evaluate_under_randomization(
             &mut driver,
             cfg.resolve()?,
             p.id_episodes,
@@ -299,7 +300,7 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
         }
         let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
         let t0 = Instant::now();
-        crate::suite::run_suite(
+        evaluator::suite::run_suite(
             &mut driver,
             cfg.resolve()?,
             suite,

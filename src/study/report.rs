@@ -40,7 +40,7 @@ fn by_model(runs: Vec<(Cell, serde_json::Value)>) -> BTreeMap<String, Vec<serde_
     out
 }
 
-pub use crate::suite::figures::Curves;
+pub use evaluator::suite::figures::Curves;
 
 fn learning_curves(p: &Preset, task: &str) -> Curves {
     let mut curves = Curves::new();
@@ -311,7 +311,7 @@ fn representation_summary(p: &Preset, task: &str) -> serde_json::Value {
 }
 
 fn fmt_num(x: &serde_json::Value) -> String {
-    crate::suite::fmt_fixed(x, 3)
+    evaluator::suite::fmt_fixed(x, 3)
 }
 
 /// `mean [t-interval]` of a `mean_ci` value.
@@ -458,7 +458,7 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         let sweeps_md = if push.as_object().is_some_and(|o| !o.is_empty()) {
             let stem = out.join("push_recovery");
             let figure = if any_pushed(&push) {
-                crate::suite::figures::push_curves(&push, &stem)?;
+                evaluator::suite::figures::push_curves(&push, &stem)?;
                 String::new()
             } else {
                 // An empty figure would read as "recovered 0 %": no file at all, and a line.
@@ -472,10 +472,10 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
             sweeps_md
         };
         let curves = learning_curves(p, task);
-        crate::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
-        crate::suite::figures::pareto(&pareto, &out.join("pareto"))?;
+        evaluator::suite::figures::learning_curves(&curves, &out.join("learning_curves"))?;
+        evaluator::suite::figures::pareto(&pareto, &out.join("pareto"))?;
         if let Some(r) = &sweeps {
-            crate::suite::figures::sweep_curves(r, &out.join("sweeps"))?;
+            evaluator::suite::figures::sweep_curves(r, &out.join("sweeps"))?;
         }
         let study = json!({
             "preset": p.name, "task": task, "runs": p.cells().iter().filter(|c| c.task == task).count(),

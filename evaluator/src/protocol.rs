@@ -27,7 +27,7 @@ pub fn in_distribution(mut cfg: SimConfig) -> SimConfig {
 /// every 5-10 s.
 pub fn under_randomization(task: SimConfig, pushes: bool) -> anyhow::Result<SimConfig> {
     let mut cfg = in_distribution(task);
-    cfg.task.randomization = crate::config::task_randomization("randomized")?;
+    cfg.task.randomization = spec::task_randomization("randomized")?;
     cfg.task.randomization_curriculum.enabled = false;
     let p = &mut cfg.task.pushes;
     p.enabled = pushes;

@@ -1,7 +1,7 @@
 //! The OOD sweeps: levels pinned in the physics, one full episode per env, derived metrics.
 
+use crate::stats::summarize;
 use actor::CheckpointDriver;
-use evaluator::stats::summarize;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 use sim::dynamics::DynamicsPins;

@@ -57,7 +57,7 @@ fn write_collection(path: &Path, z: &[f64], dim: usize, v: &[f64], groups: &[u64
         serde_json::to_string(&sim::dynamics::TARGET_NAMES)?,
     )]);
     let bytes = safetensors::serialize(views, Some(meta))?;
-    learner::trainer::write_atomic(path, &bytes)
+    Ok(policy::checkpoint::write_atomic(path, &bytes)?)
 }
 
 /// How the representation suite collects: `envs` envs for `steps` control steps, each env reset
@@ -131,7 +131,7 @@ pub fn run_representation(
         seed,
         threads,
     } = c;
-    use evaluator::{disentangle, geometry, mi, probe};
+    use crate::{disentangle, geometry, mi, probe};
     let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
     driver.reset(envs);
     let (mut z, mut v, mut groups) = (Vec::new(), Vec::new(), Vec::new());
@@ -198,15 +198,15 @@ pub fn run_representation(
     let v_varying: Vec<f64> = (0..n)
         .flat_map(|i| varying.iter().map(|&k| v[i * nt + k]).collect::<Vec<_>>())
         .collect();
-    let mlp_cfg = evaluator::mlp_probe::MlpProbeConfig::default();
-    let samples = evaluator::mlp_probe::Samples {
+    let mlp_cfg = crate::mlp_probe::MlpProbeConfig::default();
+    let samples = crate::mlp_probe::Samples {
         x: &z,
         d: dim,
         y: &v_varying,
         t: varying.len(),
         groups: &groups,
     };
-    let mlp_r2 = evaluator::mlp_probe::mlp_probe(&samples, 5, &mlp_cfg, seed);
+    let mlp_r2 = crate::mlp_probe::mlp_probe(&samples, 5, &mlp_cfg, seed);
     let correlation: Vec<Vec<f64>> = varying
         .iter()
         .map(|&k| (0..dim).map(|j| pearson(&z, dim, j, &column(k))).collect())

@@ -18,7 +18,7 @@ pub type Curves = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
 fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
-        let bytes: &'static [u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+        let bytes: &'static [u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
         if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_err() {
             tracing::warn!("the embedded font could not be loaded: plots will have no text");
         }
