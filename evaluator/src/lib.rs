@@ -1,7 +1,8 @@
 //! Evaluation. The protocols: the walking criterion and "walks under randomization"
 //! ([`walking`], on the settings of [`protocol`]), the suite of OOD sweeps, push recovery and
 //! representation analyses ([`suite`], with its figures), and the evaluator service that runs
-//! them on every announced checkpoint ([`service`]).
+//! them on every announced checkpoint ([`service`]); the aggregation of suites over models and
+//! seeds into tables, seed-paired tests and the 2×2 factorial ([`report`]).
 //!
 //! The analyses they use, usable on their own: statistics for paired seed comparisons
 //! ([`stats`]), the KSG mutual-information estimator ([`mi`]), linear probes with episode-grouped
@@ -16,6 +17,7 @@ pub mod mi;
 pub mod mlp_probe;
 pub mod probe;
 pub mod protocol;
+pub mod report;
 pub mod service;
 pub mod stats;
 pub mod suite;

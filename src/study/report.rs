@@ -10,7 +10,7 @@ use anyhow::Context;
 use serde_json::json;
 
 use super::{Cell, Preset};
-use crate::report::Input;
+use evaluator::report::Input;
 
 fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
     serde_json::from_slice(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?)
@@ -440,13 +440,13 @@ pub fn write_report(p: &Preset) -> anyhow::Result<PathBuf> {
         };
         inputs.retain(|i| seeds_done.contains(&i.seed));
         let sweeps = if seeds_done.len() >= 2 {
-            Some(crate::report::aggregate(&inputs)?)
+            Some(evaluator::report::aggregate(&inputs)?)
         } else {
             None
         };
         let progress = format!("{evaluated} of {total} runs evaluated; seeds with every model: {seeds_done:?}");
         let sweeps_md = match &sweeps {
-            Some(r) => format!("{progress}\n\n{}", crate::report::markdown(r)),
+            Some(r) => format!("{progress}\n\n{}", evaluator::report::markdown(r)),
             None => format!("{progress}. Sweep tables and paired tests need two such seeds."),
         };
         let fact = factorial(p, &returns);
