@@ -451,3 +451,58 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
         "push recovery at every magnitude: {suite}"
     );
 }
+
+/// The randomization curriculum over the bus: the learner widens the scale after qualifying
+/// iterations (a gate every iteration with an ended episode passes here), logs it per iteration
+/// and broadcasts it with the weights the actors collect with.
+#[test]
+fn the_curriculum_scale_widens_and_travels_with_the_weights() {
+    let c = Cluster::new("curriculum");
+    let _router = c.router();
+    let bus = c.client();
+    let keys = c.keys();
+    let weights = bus.subscribe(&keys.weights(), 4096).expect("subscribe to weights");
+    let mut metrics = LearnerMetrics::new(&bus, &keys);
+    let _learner = c.learner(
+        "learner",
+        &[
+            "--set",
+            "task.randomization_curriculum.enabled=true",
+            "--set",
+            "task.randomization_curriculum.step=0.25",
+            "--set",
+            "task.randomization_curriculum.min_length_fraction=0.0",
+            "--set",
+            "task.randomization_curriculum.max_tracking_error=100.0",
+        ],
+    );
+    let _a0 = c.actor(0);
+    let _a1 = c.actor(1);
+    let (_, first) = metrics.wait("the first iteration", |_, _| true);
+    assert_eq!(
+        first.get("randomization_scale").copied(),
+        Some(0.0),
+        "starts at the nominal point"
+    );
+    let (it, m) = metrics.wait("the scale to widen", |_, m| {
+        m.get("randomization_scale").copied().unwrap_or(0.0) >= 0.5
+    });
+    let scale = m["randomization_scale"];
+    assert!(
+        (scale * 4.0 - (scale * 4.0).round()).abs() < 1e-6,
+        "in steps of 0.25: {scale}"
+    );
+    // The weights of the next iterations carry a scale at least as wide.
+    let start = Instant::now();
+    let mut seen = None;
+    while start.elapsed() < PATIENCE && seen.is_none() {
+        if let Some(msg) = weights.recv_timeout(Duration::from_millis(100)) {
+            let w = proto::Weights::decode(msg.bytes.as_slice()).expect("weights decode");
+            if w.version > it {
+                seen = Some(w.randomization_scale);
+            }
+        }
+    }
+    let sent = seen.expect("weights after the widened iteration");
+    assert!(f64::from(sent) >= scale - 1e-6, "broadcast {sent} < logged {scale}");
+}

@@ -46,6 +46,8 @@ struct Policy {
     identity: (u64, u64, u32),
     /// When the learner published it (Unix ns).
     sent_unix_ns: u64,
+    /// The randomization curriculum's scale to collect with.
+    randomization_scale: f32,
 }
 
 fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
@@ -56,6 +58,7 @@ fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
         version: w.version,
         identity: (w.learner_epoch, w.version, w.round),
         sent_unix_ns: w.sent_unix_ns,
+        randomization_scale: w.randomization_scale,
     })
 }
 
@@ -187,6 +190,7 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
             status.weights_latency_us.store(latency_ns / 1000, Ordering::SeqCst);
         }
         let t0 = Instant::now();
+        collector.set_randomization_scale(policy.randomization_scale);
         let rollout = collector.collect(&policy.model, &policy.normalizer)?;
         let origin = ChunkOrigin {
             header: &header,
@@ -296,7 +300,7 @@ mod tests {
                 .collect();
             normalizer.update(&batch);
             let header = Header::new("r", 5);
-            let w = rollout::weights_message(&model, &normalizer, 42, &header, (7, 1))?;
+            let w = rollout::weights_message(&model, &normalizer, 42, &header, (7, 1), 1.0)?;
             let expect = Expect {
                 run_id: "r".into(),
                 config_hash: 5,

@@ -108,25 +108,26 @@ struct Learner {
     ingest: (f64, u64, u64),
     /// The build, for the metrics lines.
     build: String,
+    /// The randomization curriculum's scale for the next rollouts: sent with the weights, widened
+    /// after each qualifying iteration, saved with every checkpoint.
+    randomization_scale: f32,
 }
 
 /// Runs the learner of `cfg` on `bus` until its budget is spent or `shutdown` is requested.
 pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shutdown) -> anyhow::Result<()> {
-    if cfg.sim.task.randomization_curriculum.enabled {
-        // The actors sample the dynamics; they would need the scale with every weights message.
-        anyhow::bail!(
-            "invalid config `task.randomization_curriculum.enabled` = true: the distributed learner \
-             does not broadcast the curriculum's scale yet; allowed here: false (use `dynamite train`)"
-        );
-    }
     let dir = at.dir.clone();
     let sim_id = at.sim_identity.clone();
     let setup = TrainerSetup::for_run(&cfg, &sim_id);
+    let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
     let trainer = if at.resume {
         cfg.check_resume(&dir)?;
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
-        Trainer::resume(setup, &stem)?.0
+        let (trainer, extra) = Trainer::resume(setup, &stem)?;
+        if let Some(scale) = extra.get("randomization_scale").and_then(serde_json::Value::as_f64) {
+            randomization_scale = scale as f32;
+        }
+        trainer
     } else {
         std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
         std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
@@ -170,6 +171,7 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
     let router_link = RouterLink::starting_with(bus.router_ids());
     let gate = IterationGate::new(admission_rules(&cfg), Instant::now());
     let mut learner = Learner {
+        randomization_scale,
         expect: cfg.expect(&at.run)?,
         shape: chunk_shape(&cfg),
         cfg,
@@ -274,6 +276,7 @@ impl Learner {
             self.trainer.iteration(),
             &self.header,
             (self.epoch, round),
+            self.randomization_scale,
         )?;
         Ok(w.encode_to_vec())
     }
@@ -456,6 +459,12 @@ impl Learner {
             &self.build,
         );
         line["time_waiting_s"] = json!(t_wait);
+        line["randomization_scale"] = json!(self.randomization_scale);
+        self.randomization_scale = self.cfg.sim.task.randomization_curriculum.next_scale(
+            self.randomization_scale,
+            agg.mean_length().map(|l| l / self.cfg.sim.episode_steps() as f32),
+            agg.mean_tracking_error(),
+        );
         let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
         line["ingest"] = json!({
             "messages": msgs, "bytes": bytes, "decode_s": secs,
@@ -502,7 +511,8 @@ impl Learner {
     }
 
     fn checkpoint(&mut self) -> anyhow::Result<()> {
-        let stem = self.trainer.save(&self.dir.join("ckpt"), serde_json::Value::Null)?;
+        let extra = json!({ "randomization_scale": self.randomization_scale });
+        let stem = self.trainer.save(&self.dir.join("ckpt"), extra)?;
         let bytes = std::fs::read(policy::checkpoint::model_paths(&stem).0)?;
         let announce = CheckpointAnnounce {
             header: Some(self.header.clone()),

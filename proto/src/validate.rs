@@ -210,6 +210,12 @@ fn check_checksum(safetensors: &[u8], checksum: u64) -> Result<(), DecodeError> 
 pub fn decode_weights(bytes: &[u8], expect: &Expect) -> Result<Weights, DecodeError> {
     let w: Weights = decode_for_run(bytes, expect)?;
     check_checksum(&w.safetensors, w.checksum)?;
+    if !(0.0..=1.0).contains(&w.randomization_scale) {
+        return Err(DecodeError::Invalid {
+            field: "randomization_scale",
+            why: format!("{} is outside [0, 1]", w.randomization_scale),
+        });
+    }
     Ok(w)
 }
 

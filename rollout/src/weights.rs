@@ -8,7 +8,8 @@ use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, model_from_bytes, weig
 use policy::{ActorCritic, ObsNormalizer};
 use proto::{CheckpointBytes, Header, Weights};
 
-/// The weights message of `model` at `version`, with the normalizer frozen for it;
+/// The weights message of `model` at `version`, with the normalizer frozen for it and the
+/// randomization curriculum's `randomization_scale` for the rollouts of this version;
 /// `(epoch, round)` identify the learner process and the re-send.
 pub fn weights_message(
     model: &ActorCritic,
@@ -16,6 +17,7 @@ pub fn weights_message(
     version: u64,
     header: &Header,
     (epoch, round): (u64, u32),
+    randomization_scale: f32,
 ) -> anyhow::Result<Weights> {
     let safetensors = weights_bytes(model)?;
     Ok(Weights {
@@ -28,6 +30,7 @@ pub fn weights_message(
         learner_epoch: epoch,
         round,
         sent_unix_ns: unix_ns(),
+        randomization_scale,
     })
 }
 
