@@ -132,6 +132,8 @@ pub struct IterationGate {
     pending: Vec<TrajectoryChunk>,
     carried: Vec<TrajectoryChunk>,
     counters: Counters,
+    /// Actors marked lost since the service last asked (for its log).
+    newly_lost: Vec<String>,
 }
 
 impl IterationGate {
@@ -146,6 +148,7 @@ impl IterationGate {
             pending: Vec::new(),
             carried: Vec::new(),
             counters: Counters::default(),
+            newly_lost: Vec::new(),
         }
     }
 
@@ -170,9 +173,7 @@ impl IterationGate {
                 self.offer(*c, now);
             }
             Event::Heartbeat(hb) => self.heartbeat(hb, now),
-            Event::Tick => {
-                self.mark_lost(now);
-            }
+            Event::Tick => self.mark_lost(now),
             Event::Stop => return Step::Stopped,
         }
         self.decide(now)
@@ -236,17 +237,20 @@ impl IterationGate {
         }
     }
 
-    /// Marks the actors silent for longer than `actor_timeout` as lost; returns their ids.
-    pub fn mark_lost(&mut self, now: Instant) -> Vec<String> {
-        let mut newly_lost = Vec::new();
+    /// Marks the actors silent for longer than `actor_timeout` as lost (every `Tick` does).
+    pub fn mark_lost(&mut self, now: Instant) {
         for (id, a) in &mut self.actors {
             if !a.lost && now.saturating_duration_since(a.last_heard) > self.rules.actor_timeout {
                 a.lost = true;
-                newly_lost.push(id.clone());
+                self.counters.add(Counter::ActorsLost, 1);
+                self.newly_lost.push(id.clone());
             }
         }
-        self.counters.add(Counter::ActorsLost, newly_lost.len() as u64);
-        newly_lost
+    }
+
+    /// The actors marked lost since the last call.
+    pub fn take_newly_lost(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.newly_lost)
     }
 
     /// Whether the batch is ready, the weights are due again, or neither.
@@ -432,6 +436,8 @@ mod tests {
         assert_eq!(g.on(Event::Tick, secs(t0, 2.9)), Step::Wait, "3 s have not passed");
         assert_eq!(g.on(Event::Tick, secs(t0, 3.1)), Step::Ready(Completion::Short));
         assert!(g.actors()["b"].lost && !g.actors()["a"].lost);
+        assert_eq!(g.take_newly_lost(), vec!["b".to_string()]);
+        assert!(g.take_newly_lost().is_empty(), "each loss is reported once");
         assert_eq!(g.counters().get(Counter::ActorsLost), 1);
         assert_eq!(g.counters().get(Counter::IterationsShort), 1);
         // b is back with its heartbeat.

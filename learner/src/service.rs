@@ -314,9 +314,11 @@ impl Learner {
         self.gate.heartbeat(hb, Instant::now());
     }
 
-    /// Marks silent actors lost (logged; the gate counts them).
+    /// Marks silent actors lost and logs every actor the gate has marked lost since the last
+    /// check (the gate counts them).
     fn mark_lost_actors(&mut self) {
-        for id in self.gate.mark_lost(Instant::now()) {
+        self.gate.mark_lost(Instant::now());
+        for id in self.gate.take_newly_lost() {
             tracing::warn!(
                 "actor {id} missed {} heartbeats: dropped from the iteration",
                 self.cfg.dist.missed_heartbeats
