@@ -97,8 +97,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
-        if let Some(scale) = extra.get("randomization_scale").and_then(serde_json::Value::as_f64) {
-            randomization_scale = scale as f32;
+        if let Some(scale) = learner::trainer::saved_randomization_scale(&extra) {
+            randomization_scale = scale;
         }
         let envs = collector_state_path(&stem);
         if envs.exists() {
@@ -188,7 +188,6 @@ fn train(
     mut collector: Collector,
     mut randomization_scale: f32,
 ) -> anyhow::Result<()> {
-    let curriculum = &cfg.sim.task.randomization_curriculum;
     let first_iteration = trainer.iteration() + 1;
     // A resumed run appends to the metrics of the iterations before it.
     if first_iteration > 1 {
@@ -231,11 +230,7 @@ fn train(
             env!("DYNAMITE_BUILD"),
         );
         line["randomization_scale"] = json!(randomization_scale);
-        randomization_scale = curriculum.next_scale(
-            randomization_scale,
-            agg.mean_length().map(|l| l / cfg.sim.episode_steps() as f32),
-            agg.mean_tracking_error(),
-        );
+        randomization_scale = agg.next_randomization_scale(cfg, randomization_scale);
         writeln!(metrics, "{line}")?;
         metrics.flush()?;
         bar.set_position(iteration);

@@ -54,6 +54,17 @@ impl EpisodeAgg {
         (self.track_n > 0).then(|| (self.track_xy / self.track_n as f64) as f32)
     }
 
+    /// The randomization curriculum's scale after an iteration at `scale` with these episodes
+    /// (`dynamite train` and the learner service widen it by the same rule).
+    pub fn next_randomization_scale(&self, cfg: &spec::RunConfig, scale: f32) -> f32 {
+        let sim = &cfg.sim;
+        sim.task.randomization_curriculum.next_scale(
+            scale,
+            self.mean_length().map(|l| l / sim.episode_steps() as f32),
+            self.mean_tracking_error(),
+        )
+    }
+
     /// Means over the episodes added (nulls when none ended).
     pub fn to_json(&self) -> serde_json::Value {
         let n = self.n.max(1) as f64;

@@ -124,8 +124,8 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         let stem = latest_checkpoint(&dir.join("ckpt"))?
             .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
         let (trainer, extra) = Trainer::resume(setup, &stem)?;
-        if let Some(scale) = extra.get("randomization_scale").and_then(serde_json::Value::as_f64) {
-            randomization_scale = scale as f32;
+        if let Some(scale) = crate::trainer::saved_randomization_scale(&extra) {
+            randomization_scale = scale;
         }
         trainer
     } else {
@@ -462,11 +462,7 @@ impl Learner {
         );
         line["time_waiting_s"] = json!(t_wait);
         line["randomization_scale"] = json!(self.randomization_scale);
-        self.randomization_scale = self.cfg.sim.task.randomization_curriculum.next_scale(
-            self.randomization_scale,
-            agg.mean_length().map(|l| l / self.cfg.sim.episode_steps() as f32),
-            agg.mean_tracking_error(),
-        );
+        self.randomization_scale = agg.next_randomization_scale(&self.cfg, self.randomization_scale);
         let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
         line["ingest"] = json!({
             "messages": msgs, "bytes": bytes, "decode_s": secs,

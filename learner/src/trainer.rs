@@ -104,6 +104,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(policy::checkpoint::write_atomic(path, bytes)?)
 }
 
+/// The curriculum scale a checkpoint's extra state saved (`randomization_scale`), if any.
+pub fn saved_randomization_scale(extra: &serde_json::Value) -> Option<f32> {
+    extra
+        .get("randomization_scale")
+        .and_then(serde_json::Value::as_f64)
+        .map(|s| s as f32)
+}
+
 /// The newest checkpoint stem in `ckpt_dir` whose model and training state are both complete.
 pub fn latest_checkpoint(ckpt_dir: &Path) -> anyhow::Result<Option<PathBuf>> {
     if !ckpt_dir.exists() {
