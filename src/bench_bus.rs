@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::Context;
+use learner::metrics::IterationMetrics;
 
 /// Arguments of `dynamite bench-bus`.
 #[derive(Debug, clap::Args)]
@@ -26,7 +27,7 @@ pub struct BenchBusArgs {
     runs_dir: PathBuf,
 }
 
-fn lines(path: &Path) -> anyhow::Result<Vec<serde_json::Value>> {
+fn lines(path: &Path) -> anyhow::Result<Vec<IterationMetrics>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     Ok(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
 }
@@ -79,17 +80,11 @@ pub fn run(args: &BenchBusArgs) -> anyhow::Result<()> {
     ];
     a.extend(budget.iter().cloned());
     run_child(&a)?;
-    let keep = |l: &&serde_json::Value| l["iteration"].as_u64().unwrap_or(0) > args.warmup;
+    let keep = |l: &&IterationMetrics| l.iteration > args.warmup;
     let one = lines(&single.join("metrics.jsonl"))?;
     let bus = lines(&args.runs_dir.join("bench-bus").join("metrics.jsonl"))?;
-    let rate = |v: &[serde_json::Value]| {
-        mean(
-            v.iter()
-                .filter(keep)
-                .map(|l| l["env_steps_per_s"].as_f64().unwrap_or(f64::NAN)),
-        )
-    };
-    let field = |v: &[serde_json::Value], f: &dyn Fn(&serde_json::Value) -> Option<f64>| {
+    let rate = |v: &[IterationMetrics]| mean(v.iter().filter(keep).map(|l| l.env_steps_per_s));
+    let field = |v: &[IterationMetrics], f: &dyn Fn(&IterationMetrics) -> Option<f64>| {
         mean(v.iter().filter(keep).filter_map(f))
     };
     let (r1, r2) = (rate(&one), rate(&bus));
@@ -100,25 +95,23 @@ pub fn run(args: &BenchBusArgs) -> anyhow::Result<()> {
     );
     println!(
         "dynamite train (1 process):        {r1:>8.0} env steps/s | sim {:.3} s, inference {:.3} s, update {:.3} s per iteration",
-        field(&one, &|l| l["time_sim_s"].as_f64()),
-        field(&one, &|l| l["time_inference_s"].as_f64()),
-        field(&one, &|l| l["time_update_s"].as_f64()),
+        field(&one, &|l| Some(l.time_sim_s)),
+        field(&one, &|l| Some(l.time_inference_s)),
+        field(&one, &|l| Some(l.time_update_s)),
     );
     println!(
         "dynamite up ({} actors over zenoh): {r2:>8.0} env steps/s | sim {:.3} s, inference {:.3} s (slowest actor), update {:.3} s, waiting {:.3} s",
         args.actors,
-        field(&bus, &|l| l["time_sim_s"].as_f64()),
-        field(&bus, &|l| l["time_inference_s"].as_f64()),
-        field(&bus, &|l| l["time_update_s"].as_f64()),
-        field(&bus, &|l| l["time_waiting_s"].as_f64()),
+        field(&bus, &|l| Some(l.time_sim_s)),
+        field(&bus, &|l| Some(l.time_inference_s)),
+        field(&bus, &|l| Some(l.time_update_s)),
+        field(&bus, &|l| l.time_waiting_s),
     );
     println!("ratio (bus / single process): {:.3}", r2 / r1);
     let latency = field(&bus, &|l| {
-        l["bus"]["actors"].as_object().map(|a| {
-            a.values()
-                .filter_map(|x| x["weights_latency_ms"].as_f64())
-                .fold(0.0, f64::max)
-        })
+        l.bus
+            .as_ref()
+            .map(|b| b.actors.values().map(|a| a.weights_latency_ms).fold(0.0, f64::max))
     });
     println!(
         "weights broadcast latency (publication to acting, slowest of {} actors): {latency:.2} ms",
@@ -126,9 +119,9 @@ pub fn run(args: &BenchBusArgs) -> anyhow::Result<()> {
     );
     println!(
         "chunk ingest (decode + validate): {:.0} MB/s, {:.1} chunks and {:.2} MB per iteration",
-        field(&bus, &|l| l["ingest"]["mb_per_s"].as_f64()),
-        field(&bus, &|l| l["ingest"]["messages"].as_f64()),
-        field(&bus, &|l| l["ingest"]["bytes"].as_f64().map(|b| b / 1e6)),
+        field(&bus, &|l| l.ingest.as_ref().map(|i| i.mb_per_s)),
+        field(&bus, &|l| l.ingest.as_ref().map(|i| i.messages as f64)),
+        field(&bus, &|l| l.ingest.as_ref().map(|i| i.bytes as f64 / 1e6)),
     );
     Ok(())
 }

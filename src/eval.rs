@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use actor::CheckpointDriver;
 use evaluator::walking::{evaluate, evaluate_under_randomization};
-use serde_json::json;
 
 use crate::config::ConfigArgs;
 
@@ -44,7 +43,7 @@ pub struct EvalArgs {
 /// Runs the evaluation and prints its summary.
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let stem = args.ckpt.with_extension("");
-    let mut driver = CheckpointDriver::load(&stem, &crate::train::sim_identity(&args.config), 1)?;
+    let mut driver = CheckpointDriver::load(&stem, &args.config.layers().sim_identity(), 1)?;
     if args.suite != "id" {
         let out = args.out.clone().unwrap_or_else(|| stem.with_extension("eval"));
         let report = evaluator::suite::run_suite(
@@ -61,9 +60,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         println!(
             "wrote {} ({:.0} s{})",
             out.display(),
-            report["wall_s"].as_f64().unwrap_or(0.0),
-            report["seconds_per_1000_episodes"]
-                .as_f64()
+            report.wall_s,
+            report
+                .seconds_per_1000_episodes
                 .map(|x| format!(", {x:.0} s per 1000 episodes"))
                 .unwrap_or_default()
         );
@@ -77,15 +76,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.seed,
         args.threads,
     )?;
-    summary["under_randomization"] = evaluate_under_randomization(
+    summary.under_randomization = Some(evaluate_under_randomization(
         &mut driver,
         args.config.resolve()?,
         args.episodes,
         args.envs,
         args.seed,
         args.threads,
-    )?;
-    summary["checkpoint"] = json!(stem.display().to_string());
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+    )?);
+    summary.checkpoint = Some(stem.display().to_string());
+    println!("{}", String::from_utf8_lossy(&spec::json::pretty(&summary)));
     Ok(())
 }

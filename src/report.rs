@@ -36,14 +36,14 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
     let mut inputs = Vec::new();
     for s in &args.inputs {
         let (model, seed, path) = parse_input(s)?;
-        let suite: serde_json::Value =
+        let suite: evaluator::suite::SuiteReport =
             serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?)
                 .with_context(|| format!("parsing {}", path.display()))?;
         inputs.push(Input { model, seed, suite });
     }
     let report = aggregate(&inputs)?;
     std::fs::create_dir_all(&args.out)?;
-    std::fs::write(args.out.join("report.json"), serde_json::to_vec_pretty(&report)?)?;
+    std::fs::write(args.out.join("report.json"), spec::json::pretty(&report))?;
     let md = markdown(&report);
     std::fs::write(args.out.join("report.md"), &md)?;
     println!("{md}");

@@ -81,7 +81,7 @@ pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> an
     let mut driver = match &args.ckpt {
         Some(path) => Some(actor::CheckpointDriver::load(
             path,
-            &crate::train::sim_identity(&args.config),
+            &args.config.layers().sim_identity(),
             args.envs,
         )?),
         None => None,

@@ -11,9 +11,11 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use crate::stats::{holm, paired_t, summarize};
+use crate::stats::{TTest, holm, paired_t, summarize};
+use crate::suite::{MagnitudeRow, RepresentationResult, SuiteReport, fixed_opt};
+use crate::walking::WalkingEval;
 use anyhow::Context;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 
 /// One parsed input.
 #[derive(Debug, Clone)]
@@ -23,7 +25,134 @@ pub struct Input {
     /// Seed id.
     pub seed: u64,
     /// The suite result.
-    pub suite: serde_json::Value,
+    pub suite: SuiteReport,
+}
+
+/// The sweeps' report over models x seeds (`report.json`, and `study.json`'s `sweeps`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepReport {
+    /// Models in input order (the first is compared with each other).
+    pub models: Vec<String>,
+    /// One row per (sweep, level).
+    pub rows: Vec<SweepRow>,
+    /// The paired tests, Holm-adjusted over all of them.
+    pub tests: Vec<PairedTest>,
+    /// Tests in the Holm family (0 in reports written before the one declared family, whose
+    /// Holm families were each sweep's comparisons).
+    #[serde(default)]
+    pub family_size: usize,
+    /// The 2x2 factorial, when its four arms are given.
+    pub factorial_2x2: Option<Factorial>,
+}
+
+/// One sweep level: each model's mean return over seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRow {
+    /// Sweep name.
+    pub sweep: String,
+    /// Level index.
+    pub level: usize,
+    /// Level label.
+    pub label: String,
+    /// Per model.
+    pub models: BTreeMap<String, LevelStats>,
+}
+
+/// A level's mean return over seeds (spread and interval from two seeds on).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LevelStats {
+    /// Seeds.
+    pub n: usize,
+    /// Mean over seeds (the one value below two seeds).
+    pub mean: Option<f64>,
+    /// Standard deviation over seeds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sd: Option<f64>,
+    /// 95 % t-interval.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ci95: Option<[f64; 2]>,
+}
+
+/// One seed-paired t-test of the first model against another on one endpoint of one sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedTest {
+    /// Sweep name.
+    pub sweep: String,
+    /// Endpoint (`mean_return`, `severe_fall_rate`, `severe_tracking_error`; reports written
+    /// before the endpoints were declared tested the mean return only).
+    #[serde(default = "mean_return_endpoint")]
+    pub endpoint: String,
+    /// The first model.
+    pub a: String,
+    /// The other.
+    pub b: String,
+    /// Mean of a - b over seeds.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub mean_diff: f64,
+    /// t statistic.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub t: f64,
+    /// Degrees of freedom.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub df: f64,
+    /// Two-sided p-value.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub p: f64,
+    /// Holm-adjusted over the family.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub p_holm: f64,
+    /// Cohen's d_z.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub cohens_dz: f64,
+}
+
+fn mean_return_endpoint() -> String {
+    ENDPOINTS[0].into()
+}
+
+/// The 2x2 factorial on the mean return over every sweep level.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Factorial {
+    /// The outcome analysed.
+    pub outcome: String,
+    /// Bottleneck main effect.
+    pub bottleneck: Effect,
+    /// Aux-loss main effect.
+    pub aux: Effect,
+    /// Their interaction.
+    pub interaction: Effect,
+}
+
+/// One effect of a factorial, paired by seed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Effect {
+    /// Estimate.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub effect: f64,
+    /// t statistic.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub t: f64,
+    /// Degrees of freedom.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub df: f64,
+    /// Two-sided p-value.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub p: f64,
+    /// Cohen's d_z.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub d_z: f64,
+}
+
+impl From<&TTest> for Effect {
+    fn from(t: &TTest) -> Self {
+        Self {
+            effect: t.mean_diff,
+            t: t.t,
+            df: t.df,
+            p: t.p,
+            d_z: t.effect,
+        }
+    }
 }
 
 /// One level's outcomes.
@@ -39,19 +168,18 @@ struct LevelResult {
 type Levels = BTreeMap<(String, usize), LevelResult>;
 
 /// Every (sweep, level) of a suite with a mean return.
-fn levels_of(suite: &serde_json::Value) -> Levels {
+fn levels_of(suite: &SuiteReport) -> Levels {
     let mut out = BTreeMap::new();
-    for sw in suite["sweeps"].as_array().into_iter().flatten() {
-        let name = sw["name"].as_str().unwrap_or("?").to_string();
-        for (i, l) in sw["levels"].as_array().into_iter().flatten().enumerate() {
-            if let Some(m) = l["mean_return"].as_f64() {
+    for sw in suite.sweeps.iter().flatten() {
+        for (i, l) in sw.levels.iter().enumerate() {
+            if let Some(m) = l.mean_return {
                 out.insert(
-                    (name.clone(), i),
+                    (sw.name.clone(), i),
                     LevelResult {
-                        label: l["label"].as_str().unwrap_or("?").to_string(),
+                        label: l.label.clone(),
                         mean_return: m,
-                        fall_rate: l["fall_rate"].as_f64(),
-                        tracking_error: l["tracking_error_xy"].as_f64(),
+                        fall_rate: Some(l.fall_rate),
+                        tracking_error: l.tracking_error_xy,
                     },
                 );
             }
@@ -81,7 +209,7 @@ fn endpoint(levels: &Levels, sweep: &str, endpoint: &str) -> Option<f64> {
 }
 
 /// Builds the report from inputs.
-pub fn aggregate(inputs: &[Input]) -> anyhow::Result<serde_json::Value> {
+pub fn aggregate(inputs: &[Input]) -> anyhow::Result<SweepReport> {
     let mut models: Vec<String> = Vec::new();
     for i in inputs {
         if !models.contains(&i.model) {
@@ -119,7 +247,7 @@ pub fn aggregate(inputs: &[Input]) -> anyhow::Result<serde_json::Value> {
     }
     let mut rows = Vec::new();
     for ((sweep, li), label) in &levels {
-        let mut cells = serde_json::Map::new();
+        let mut cells = BTreeMap::new();
         for m in &models {
             let values: Vec<f64> = table[m.as_str()]
                 .values()
@@ -128,12 +256,27 @@ pub fn aggregate(inputs: &[Input]) -> anyhow::Result<serde_json::Value> {
             cells.insert(
                 m.clone(),
                 match summarize(&values, 0.95) {
-                    Ok(s) => json!({ "n": s.n, "mean": s.mean, "sd": s.sd, "ci95": [s.ci_low, s.ci_high] }),
-                    Err(_) => json!({ "n": values.len(), "mean": values.first() }),
+                    Ok(s) => LevelStats {
+                        n: s.n,
+                        mean: Some(s.mean),
+                        sd: Some(s.sd),
+                        ci95: Some([s.ci_low, s.ci_high]),
+                    },
+                    Err(_) => LevelStats {
+                        n: values.len(),
+                        mean: values.first().copied(),
+                        sd: None,
+                        ci95: None,
+                    },
                 },
             );
         }
-        rows.push(json!({ "sweep": sweep, "level": li, "label": label, "models": cells }));
+        rows.push(SweepRow {
+            sweep: sweep.clone(),
+            level: *li,
+            label: label.clone(),
+            models: cells,
+        });
     }
     let sweeps: Vec<String> = levels
         .keys()
@@ -168,26 +311,35 @@ pub fn aggregate(inputs: &[Input]) -> anyhow::Result<serde_json::Value> {
         }
     }
     let adjusted = holm(&family.iter().map(|f| f.3.p).collect::<Vec<_>>());
-    let tests: Vec<serde_json::Value> = family
+    let tests: Vec<PairedTest> = family
         .into_iter()
         .zip(adjusted)
-        .map(|((sweep, ep, other, t), p_holm)| {
-            json!({
-                "sweep": sweep, "endpoint": ep, "a": base, "b": other, "mean_diff": t.mean_diff, "t": t.t,
-                "df": t.df, "p": t.p, "p_holm": p_holm, "cohens_dz": t.effect,
-            })
+        .map(|((sweep, ep, other, t), p_holm)| PairedTest {
+            sweep,
+            endpoint: ep.into(),
+            a: base.clone(),
+            b: other,
+            mean_diff: t.mean_diff,
+            t: t.t,
+            df: t.df,
+            p: t.p,
+            p_holm,
+            cohens_dz: t.effect,
         })
         .collect();
     let factorial = factorial(&table)?;
-    Ok(json!({
-        "models": models, "rows": rows, "tests": tests, "family_size": tests.len(),
-        "factorial_2x2": factorial,
-    }))
+    Ok(SweepReport {
+        models: models.clone(),
+        rows,
+        family_size: tests.len(),
+        tests,
+        factorial_2x2: factorial,
+    })
 }
 
 /// The 2×2 factorial on each seed's mean return over every sweep level, when all four arms are
 /// present (None otherwise).
-fn factorial(table: &BTreeMap<&str, BTreeMap<u64, Levels>>) -> anyhow::Result<Option<serde_json::Value>> {
+fn factorial(table: &BTreeMap<&str, BTreeMap<u64, Levels>>) -> anyhow::Result<Option<Factorial>> {
     const ARMS: [&str; 4] = ["dynamite", "no_aux", "aux_only", "no_latent"];
     if !ARMS.iter().all(|a| table.contains_key(a)) {
         return Ok(None);
@@ -205,109 +357,392 @@ fn factorial(table: &BTreeMap<&str, BTreeMap<u64, Levels>>) -> anyhow::Result<Op
     };
     let [a, b, c, d] = ARMS.map(arm);
     let f = crate::stats::factorial_2x2(&a, &b, &c, &d).context("the 2x2 factorial")?;
-    let test =
-        |t: &crate::stats::TTest| json!({ "effect": t.mean_diff, "t": t.t, "df": t.df, "p": t.p, "d_z": t.effect });
-    Ok(Some(json!({
-        "outcome": "mean return over every sweep level",
-        "bottleneck": test(&f.bottleneck), "aux": test(&f.aux), "interaction": test(&f.interaction),
-    })))
+    Ok(Some(Factorial {
+        outcome: "mean return over every sweep level".into(),
+        bottleneck: (&f.bottleneck).into(),
+        aux: (&f.aux).into(),
+        interaction: (&f.interaction).into(),
+    }))
+}
+
+/// A table cell with two decimals (`-` when not a number).
+fn f2(x: f64) -> String {
+    if x.is_finite() { format!("{x:.2}") } else { "-".into() }
 }
 
 /// The report as Markdown.
-pub fn markdown(report: &serde_json::Value) -> String {
+pub fn markdown(report: &SweepReport) -> String {
     let mut s = String::new();
-    let models: Vec<String> = report["models"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|m| m.as_str().map(String::from))
-        .collect();
-    let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
+    let models = &report.models;
+    let f = |x: Option<f64>| x.map_or_else(|| "-".into(), f2);
     let _ = writeln!(
         s,
         "# Report: mean return per sweep level (mean over seeds [95% t-interval])\n"
     );
     let _ = writeln!(s, "| sweep | level | {} |", models.join(" | "));
     let _ = writeln!(s, "| --- | --- |{}", " ---: |".repeat(models.len()));
-    for r in report["rows"].as_array().into_iter().flatten() {
+    for r in &report.rows {
         let cells: Vec<String> = models
             .iter()
             .map(|m| {
-                let c = &r["models"][m];
+                let c = r.models.get(m);
+                let n = c.map_or_else(|| "null".to_string(), |c| c.n.to_string());
+                let ci = c.and_then(|c| c.ci95);
                 format!(
-                    "{} [{}, {}] (n={})",
-                    f(&c["mean"]),
-                    f(&c["ci95"][0]),
-                    f(&c["ci95"][1]),
-                    c["n"]
+                    "{} [{}, {}] (n={n})",
+                    f(c.and_then(|c| c.mean)),
+                    f(ci.map(|c| c[0])),
+                    f(ci.map(|c| c[1]))
                 )
             })
             .collect();
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} |",
-            r["sweep"].as_str().unwrap_or("?"),
-            r["label"].as_str().unwrap_or("?"),
-            cells.join(" | ")
-        );
+        let _ = writeln!(s, "| {} | {} | {} |", r.sweep, r.label, cells.join(" | "));
     }
     let _ = writeln!(
         s,
         "\n## Paired t-tests by seed (one Holm family of {} tests: every sweep x endpoint x comparison)\n\n\
          Endpoints: mean return over the sweep's levels; fall rate and tracking error at its two \
          severe levels.\n",
-        report["family_size"]
+        report.family_size
     );
     let _ = writeln!(
         s,
         "| sweep | endpoint | comparison | mean diff | t | df | p | p (Holm) | d_z |"
     );
     let _ = writeln!(s, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |");
-    for t in report["tests"].as_array().into_iter().flatten() {
+    for t in &report.tests {
         let _ = writeln!(
             s,
             "| {} | {} | {} vs {} | {} | {} | {} | {:.4} | {:.4} | {} |",
-            t["sweep"].as_str().unwrap_or("?"),
-            t["endpoint"].as_str().unwrap_or("?"),
-            t["a"].as_str().unwrap_or("?"),
-            t["b"].as_str().unwrap_or("?"),
-            f(&t["mean_diff"]),
-            f(&t["t"]),
-            f(&t["df"]),
-            t["p"].as_f64().unwrap_or(f64::NAN),
-            t["p_holm"].as_f64().unwrap_or(f64::NAN),
-            f(&t["cohens_dz"])
+            t.sweep,
+            t.endpoint,
+            t.a,
+            t.b,
+            f2(t.mean_diff),
+            f2(t.t),
+            f2(t.df),
+            t.p,
+            t.p_holm,
+            f2(t.cohens_dz)
         );
     }
-    let fact = &report["factorial_2x2"];
-    if fact.is_object() {
+    if let Some(fact) = &report.factorial_2x2 {
         let _ = writeln!(
             s,
             "\n## 2x2 factorial (bottleneck x aux loss, paired by seed; {})\n\n| effect | estimate | t | p | d_z |\n| --- | ---: | ---: | ---: | ---: |",
-            fact["outcome"].as_str().unwrap_or("?")
+            fact.outcome
         );
-        for effect in ["bottleneck", "aux", "interaction"] {
-            let e = &fact[effect];
-            let _ = writeln!(
-                s,
-                "| {effect} | {} | {} | {} | {} |",
-                f(&e["effect"]),
-                f(&e["t"]),
-                e["p"].as_f64().map(|p| format!("{p:.4}")).unwrap_or_else(|| "-".into()),
-                f(&e["d_z"])
-            );
+        for (effect, e) in [
+            ("bottleneck", &fact.bottleneck),
+            ("aux", &fact.aux),
+            ("interaction", &fact.interaction),
+        ] {
+            let p = if e.p.is_finite() {
+                format!("{:.4}", e.p)
+            } else {
+                "-".into()
+            };
+            let _ = writeln!(s, "| {effect} | {} | {} | {p} | {} |", f2(e.effect), f2(e.t), f2(e.d_z));
         }
     }
     s
+}
+
+/// Bootstrap resamples of a per-seed mean, and the seed of their draws (fixed: a report is a
+/// function of its runs).
+pub const BOOTSTRAP_RESAMPLES: usize = 10_000;
+const BOOTSTRAP_SEED: u64 = 0;
+
+/// A per-seed value's mean over seeds with its 95 % t-interval and its 95 % percentile
+/// bootstrap interval (both `None` below two seeds). With few seeds the bootstrap interval is
+/// narrower than the t-interval: it cannot see beyond the observed seeds, which is why both are
+/// reported.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SeedStats {
+    /// Mean over seeds (the one value below two seeds; `None` without any).
+    pub mean: Option<f64>,
+    /// 95 % t-interval.
+    pub ci95: Option<[f64; 2]>,
+    /// 95 % percentile bootstrap interval.
+    pub bootstrap95: Option<[f64; 2]>,
+    /// Seeds.
+    pub n: usize,
+}
+
+impl SeedStats {
+    /// The statistics of per-seed values `x`.
+    pub fn of(x: &[f64]) -> Self {
+        let bootstrap95 = crate::stats::bootstrap_mean_ci(x, 0.95, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED)
+            .ok()
+            .map(|(lo, hi)| [lo, hi]);
+        match summarize(x, 0.95) {
+            Ok(s) => Self {
+                mean: Some(s.mean),
+                ci95: Some([s.ci_low, s.ci_high]),
+                bootstrap95,
+                n: x.len(),
+            },
+            Err(_) => Self {
+                mean: x.first().copied(),
+                ci95: None,
+                bootstrap95: None,
+                n: x.len(),
+            },
+        }
+    }
+
+    /// `mean [t-interval]` with three decimals.
+    pub fn with_ci(&self) -> String {
+        match self.ci95 {
+            Some([lo, hi]) => format!(
+                "{} [{}, {}]",
+                fixed_opt(self.mean, 3),
+                fixed_opt(Some(lo), 3),
+                fixed_opt(Some(hi), 3)
+            ),
+            None => fixed_opt(self.mean, 3),
+        }
+    }
+
+    /// The bootstrap interval, `[lo, hi]` (`-` without one).
+    pub fn bootstrap(&self) -> String {
+        match self.bootstrap95 {
+            Some([lo, hi]) => format!("[{}, {}]", fixed_opt(Some(lo), 3), fixed_opt(Some(hi), 3)),
+            None => "-".into(),
+        }
+    }
+}
+
+/// One model's in-distribution evaluations over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IdSummary {
+    /// Mean return.
+    pub mean_return: SeedStats,
+    /// Fraction of time-outs.
+    pub timeout_fraction: SeedStats,
+    /// Tracking error (seeds that measured it).
+    pub tracking_error_xy: SeedStats,
+    /// Mean episode length.
+    pub mean_length: SeedStats,
+    /// Seeds that walk (the in-distribution criterion).
+    pub walking: usize,
+    /// Seeds that walk under randomization (`None` when an evaluation predates that criterion).
+    #[serde(default)]
+    pub walking_under_randomization: Option<usize>,
+    /// Seeds that meet both.
+    #[serde(default)]
+    pub walking_both: Option<usize>,
+}
+
+/// The per-model summary of in-distribution evaluations (each model's seeds).
+pub fn id_summary<'a>(runs: impl IntoIterator<Item = (&'a str, &'a WalkingEval)>) -> BTreeMap<String, IdSummary> {
+    let mut by_model: BTreeMap<String, Vec<&WalkingEval>> = BTreeMap::new();
+    for (model, id) in runs {
+        by_model.entry(model.to_string()).or_default().push(id);
+    }
+    by_model
+        .into_iter()
+        .map(|(model, ids)| {
+            let col = |f: fn(&WalkingEval) -> Option<f64>| {
+                SeedStats::of(&ids.iter().filter_map(|v| f(v)).collect::<Vec<_>>())
+            };
+            // Evaluations from before the randomized criterion existed do not carry it.
+            let all_randomized = ids.iter().all(|v| v.under_randomization.is_some());
+            let count = |f: fn(&WalkingEval) -> bool| ids.iter().filter(|v| f(v)).count();
+            let summary = IdSummary {
+                mean_return: col(|v| Some(v.mean_return)),
+                timeout_fraction: col(|v| Some(v.timeout_fraction)),
+                tracking_error_xy: col(|v| v.tracking_error_xy),
+                mean_length: col(|v| Some(v.mean_length)),
+                walking: count(|v| v.walking),
+                walking_under_randomization: all_randomized.then(|| count(WalkingEval::walks_under_randomization)),
+                walking_both: all_randomized.then(|| count(|v| v.walking && v.walks_under_randomization())),
+            };
+            (model, summary)
+        })
+        .collect()
+}
+
+/// One push magnitude of a model's push recovery over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PushSummaryRow {
+    /// Push magnitude, m/s.
+    pub magnitude: f64,
+    /// Pushed episodes, summed over seeds.
+    pub pushed: u64,
+    /// Episodes, summed over seeds.
+    pub episodes: u64,
+    /// Recovery rate (seeds with pushed episodes).
+    pub recovery_rate: SeedStats,
+    /// Fall rate.
+    pub fall_rate: SeedStats,
+    /// Recovery time of the recovered, s.
+    pub mean_recovery_s: SeedStats,
+    /// Peak tracking error, m/s.
+    pub mean_peak_error: SeedStats,
+}
+
+/// Per model, per push magnitude: the push-recovery outcomes of its seeds' suites.
+pub fn push_summary<'a>(
+    runs: impl IntoIterator<Item = (&'a str, &'a [MagnitudeRow])>,
+) -> BTreeMap<String, Vec<PushSummaryRow>> {
+    let mut by_model: BTreeMap<String, Vec<&[MagnitudeRow]>> = BTreeMap::new();
+    for (model, rows) in runs {
+        by_model.entry(model.to_string()).or_default().push(rows);
+    }
+    by_model
+        .into_iter()
+        .map(|(model, seeds)| {
+            let mut magnitudes: Vec<f64> = seeds.iter().flat_map(|rows| rows.iter().map(|r| r.magnitude)).collect();
+            magnitudes.sort_by(f64::total_cmp);
+            magnitudes.dedup();
+            let rows = magnitudes
+                .iter()
+                .map(|&m| {
+                    let at: Vec<&MagnitudeRow> = seeds
+                        .iter()
+                        .filter_map(|rows| rows.iter().find(|r| r.magnitude == m))
+                        .collect();
+                    let col = |f: fn(&MagnitudeRow) -> Option<f64>| {
+                        SeedStats::of(&at.iter().filter_map(|r| f(r)).collect::<Vec<_>>())
+                    };
+                    PushSummaryRow {
+                        magnitude: m,
+                        pushed: at.iter().map(|r| r.pushed as u64).sum(),
+                        episodes: at.iter().map(|r| r.episodes as u64).sum(),
+                        recovery_rate: col(|r| r.recovery_rate),
+                        fall_rate: col(|r| r.fall_rate),
+                        mean_recovery_s: col(|r| r.mean_recovery_s),
+                        mean_peak_error: col(|r| r.mean_peak_error),
+                    }
+                })
+                .collect();
+            (model, rows)
+        })
+        .collect()
+}
+
+/// Whether any model had an episode standing at its push (so a recovery rate exists).
+pub fn any_pushed(push: &BTreeMap<String, Vec<PushSummaryRow>>) -> bool {
+    push.values().flatten().any(|r| r.pushed > 0)
+}
+
+/// One model's representation metrics over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RepresentationSummary {
+    /// Ridge probe R² per factor target.
+    pub ridge_r2: BTreeMap<String, SeedStats>,
+    /// MLP probe R² per factor target.
+    pub mlp_r2: BTreeMap<String, SeedStats>,
+    /// MIG.
+    pub mig: SeedStats,
+    /// DCI disentanglement.
+    pub dci_disentanglement: SeedStats,
+    /// SAP.
+    pub sap: SeedStats,
+    /// Effective rank.
+    pub effective_rank: SeedStats,
+}
+
+/// Per model, the representation metrics of its seeds' analysed representations (the targets
+/// are those of the model's first seed).
+pub fn representation_summary<'a>(
+    runs: impl IntoIterator<Item = (&'a str, &'a RepresentationResult)>,
+) -> BTreeMap<String, RepresentationSummary> {
+    let mut by_model: BTreeMap<String, Vec<&crate::suite::Representation>> = BTreeMap::new();
+    for (model, rep) in runs {
+        if let Some(rep) = rep.analysed() {
+            by_model.entry(model.to_string()).or_default().push(rep);
+        }
+    }
+    let finite = |x: f64| x.is_finite().then_some(x);
+    by_model
+        .into_iter()
+        .map(|(model, reps)| {
+            let col = |f: &dyn Fn(&crate::suite::Representation) -> Option<f64>| {
+                SeedStats::of(&reps.iter().filter_map(|r| f(r)).collect::<Vec<_>>())
+            };
+            let names: Vec<String> = reps[0].targets.iter().map(|t| t.target.clone()).collect();
+            let per_target = |f: fn(&crate::suite::TargetResult) -> f64| -> BTreeMap<String, SeedStats> {
+                names
+                    .iter()
+                    .enumerate()
+                    .map(|(k, name)| (name.clone(), col(&|r| r.targets.get(k).and_then(|t| finite(f(t))))))
+                    .collect()
+            };
+            let summary = RepresentationSummary {
+                ridge_r2: per_target(|t| t.ridge_r2),
+                mlp_r2: per_target(|t| t.mlp_r2),
+                mig: col(&|r| r.disentanglement.and_then(|d| finite(d.mig))),
+                dci_disentanglement: col(&|r| r.disentanglement.and_then(|d| finite(d.dci_disentanglement))),
+                sap: col(&|r| r.disentanglement.and_then(|d| finite(d.sap))),
+                effective_rank: col(&|r| finite(r.geometry.effective_rank)),
+            };
+            (model, summary)
+        })
+        .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn suite(returns: &[f64]) -> serde_json::Value {
-        json!({ "sweeps": [{ "name": "friction", "levels": returns.iter().enumerate()
-            .map(|(i, r)| json!({ "label": format!("L{i}"), "mean_return": r })).collect::<Vec<_>>() }] })
+    use crate::suite::{Derived, LevelResult as Level, SweepResult};
+
+    fn level(label: String, mean_return: f64, fall_rate: f64, tracking: f64) -> Level {
+        Level {
+            label,
+            x: 0.0,
+            episodes: 6,
+            mean_return: Some(mean_return),
+            sd_return: None,
+            ci95_return: None,
+            fall_rate,
+            tracking_error_xy: Some(tracking),
+            mean_length: 1000.0,
+        }
+    }
+
+    fn sweep(name: &str, levels: Vec<Level>) -> SweepResult {
+        SweepResult {
+            name: name.into(),
+            x_label: String::new(),
+            levels,
+            derived: Derived {
+                sensitivity: None,
+                severe_mean: None,
+                worst_case: None,
+                degradation: None,
+                retention: None,
+            },
+        }
+    }
+
+    fn suite_of(sweeps: Vec<SweepResult>) -> SuiteReport {
+        SuiteReport {
+            checkpoint: "v000001".into(),
+            policy_version: 1,
+            episodes_per_level: 6,
+            seed: 42,
+            sweeps: Some(sweeps),
+            push_recovery: None,
+            representation: None,
+            interventions: None,
+            wall_s: 0.0,
+            episodes_total: 0,
+            seconds_per_1000_episodes: None,
+        }
+    }
+
+    /// One sweep of the given mean returns; fall rate and tracking error vary with the return,
+    /// so their endpoints have a spread over seeds.
+    fn suite(returns: &[f64]) -> SuiteReport {
+        let levels = returns
+            .iter()
+            .enumerate()
+            .map(|(i, r)| level(format!("L{i}"), *r, 0.01 * r, 0.02 * r))
+            .collect();
+        suite_of(vec![sweep("friction", levels)])
     }
 
     #[test]
@@ -345,10 +780,11 @@ mod tests {
             },
         ];
         let r = aggregate(&inputs).expect("report");
-        let t = &r["tests"][0];
+        let t = &r.tests[0];
+        assert_eq!(t.endpoint, "mean_return");
         // Per-seed means over levels: dynamite 9, 10.5, 9; mlp 7.5, 8, 7.5 -> diffs 1.5, 2.5, 1.5.
-        assert!((t["mean_diff"].as_f64().expect("diff") - 11.0 / 6.0).abs() < 1e-12);
-        assert_eq!(r["rows"][0]["models"]["mlp"]["n"], 3);
+        assert!((t.mean_diff - 11.0 / 6.0).abs() < 1e-12);
+        assert_eq!(r.rows[0].models["mlp"].n, 3);
         let err = aggregate(&inputs[..5]).expect_err("seed 2 of mlp missing");
         assert!(format!("{err:#}").contains("seed 2"), "{err:#}");
     }
@@ -373,13 +809,19 @@ mod tests {
         );
     }
 
-    fn suite_with(returns: &[f64], falls: &[f64]) -> serde_json::Value {
-        json!({ "sweeps": [
-            { "name": "friction", "levels": returns.iter().zip(falls).enumerate().map(|(i, (r, f))| json!({
-                "label": format!("L{i}"), "mean_return": r, "fall_rate": f, "tracking_error_xy": 0.1 + f })).collect::<Vec<_>>() },
-            { "name": "push", "levels": returns.iter().zip(falls).enumerate().map(|(i, (r, f))| json!({
-                "label": format!("P{i}"), "mean_return": r - 1.0, "fall_rate": f, "tracking_error_xy": 0.2 })).collect::<Vec<_>>() },
-        ] })
+    fn suite_with(returns: &[f64], falls: &[f64]) -> SuiteReport {
+        let levels = |prefix: &str, offset: f64, tracking: &dyn Fn(f64) -> f64| -> Vec<Level> {
+            returns
+                .iter()
+                .zip(falls)
+                .enumerate()
+                .map(|(i, (r, f))| level(format!("{prefix}{i}"), r + offset, *f, tracking(*f)))
+                .collect()
+        };
+        suite_of(vec![
+            sweep("friction", levels("L", 0.0, &|f| 0.1 + f)),
+            sweep("push", levels("P", -1.0, &|_| 0.2)),
+        ])
     }
 
     /// Holm runs over one family: 2 sweeps x 3 endpoints x 1 comparison = 6 tests, and the
@@ -404,22 +846,19 @@ mod tests {
             })
             .collect();
         let r = aggregate(&inputs).expect("report");
-        assert_eq!(r["family_size"], 6);
-        let tests = r["tests"].as_array().expect("tests");
+        assert_eq!(r.family_size, 6);
+        let tests = &r.tests;
         let falls = tests
             .iter()
-            .find(|t| t["sweep"] == "friction" && t["endpoint"] == "severe_fall_rate")
+            .find(|t| t.sweep == "friction" && t.endpoint == "severe_fall_rate")
             .expect("the fall-rate endpoint");
         // Severe levels 1 and 2 only: dynamite (0.2 + 0.4 + 0.01 s) / 2, mlp (0.5 + 0.6 - 0.02 s) / 2;
         // mean over seeds of the difference: (0.6 - 1.1 + 0.03 * 2) / 2 = -0.22.
-        assert!(
-            (falls["mean_diff"].as_f64().expect("diff") + 0.22).abs() < 1e-9,
-            "{falls}"
-        );
-        let p: Vec<f64> = tests.iter().map(|t| t["p"].as_f64().expect("p")).collect();
-        let p_holm: Vec<f64> = tests.iter().map(|t| t["p_holm"].as_f64().expect("p")).collect();
+        assert!((falls.mean_diff + 0.22).abs() < 1e-9, "{falls:?}");
+        let p: Vec<f64> = tests.iter().map(|t| t.p).collect();
+        let p_holm: Vec<f64> = tests.iter().map(|t| t.p_holm).collect();
         assert_eq!(p_holm, crate::stats::holm(&p), "adjusted over the whole family");
-        assert!(r["factorial_2x2"].is_null(), "no factorial without its four arms");
+        assert!(r.factorial_2x2.is_none(), "no factorial without its four arms");
     }
 
     #[test]
@@ -441,11 +880,9 @@ mod tests {
             })
             .collect();
         let r = aggregate(&inputs).expect("report");
-        let f = &r["factorial_2x2"];
-        assert!(f.is_object(), "{r}");
-        let bottleneck = f["bottleneck"]["effect"].as_f64().expect("estimate");
-        let aux = f["aux"]["effect"].as_f64().expect("estimate");
-        assert!((bottleneck - 2.01).abs() < 0.02 && (aux - 1.01).abs() < 0.02, "{f}");
+        let f = r.factorial_2x2.as_ref().expect("the factorial");
+        let (bottleneck, aux) = (f.bottleneck.effect, f.aux.effect);
+        assert!((bottleneck - 2.01).abs() < 0.02 && (aux - 1.01).abs() < 0.02, "{f:?}");
         let mut missing = inputs.clone();
         missing.retain(|i| !(i.model == "aux_only" && i.seed == 2));
         assert!(aggregate(&missing).is_err(), "an arm missing a seed is an error");

@@ -14,11 +14,42 @@ use prost::Message;
 use proto::counter::{Counter, Counters};
 use proto::validate::{Expect, decode_checkpoint, decode_for_run, decode_spec};
 use proto::{CheckpointAnnounce, Metrics, RunControl};
+use serde::{Deserialize, Serialize};
 use serde_json::json;
+
+use crate::walking::WalkingEval;
 
 use bus::{Bus, Shutdown, announce_ready, get_until};
 use proto::keys::Keys;
 use spec::RunConfig;
+
+/// One evaluated checkpoint (`eval/vNNNNNN.json`, a line of `eval/eval.jsonl`, and the
+/// evaluator's metrics message).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvaluatorLine {
+    /// The in-distribution evaluation.
+    #[serde(flatten)]
+    pub eval: WalkingEval,
+    /// Its wall time, s.
+    pub eval_seconds: f64,
+    /// The suite run on the checkpoint, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub suite: Option<SuiteRun>,
+    /// The evaluator's counters so far.
+    #[serde(default)]
+    pub counters: std::collections::BTreeMap<String, u64>,
+}
+
+/// Where a suite's results went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SuiteRun {
+    /// Suite name.
+    pub name: String,
+    /// Its output directory.
+    pub dir: PathBuf,
+    /// Its wall time, s.
+    pub seconds: f64,
+}
 
 /// What an evaluator evaluates, and where it writes (its configuration comes from the learner).
 #[derive(Debug, Clone)]
@@ -66,9 +97,9 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
     let mut suites_done: BTreeSet<u64> = BTreeSet::new();
     let mut last_fetched: Option<(u64, Vec<u8>)> = None;
     let mut done_up_to = 0u64;
-    let publish = |bus: &bus::Bus, version: u64, env_steps: u64, line: &serde_json::Value| -> anyhow::Result<()> {
+    let publish = |bus: &bus::Bus, version: u64, env_steps: u64, line: serde_json::Value| -> anyhow::Result<()> {
         let mut scalars = std::collections::BTreeMap::new();
-        proto::scalars::scalars("", line, &mut scalars);
+        proto::scalars::scalars("", &line, &mut scalars);
         let m = Metrics {
             header: Some(header.clone()),
             source: "evaluator".into(),
@@ -81,7 +112,7 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
         Ok(())
     };
     // Tell the learner an evaluator follows this run (it keeps serving the final checkpoint).
-    publish(&bus, 0, 0, &json!({ "ready": true }))?;
+    publish(&bus, 0, 0, json!({ "ready": true }))?;
     announce_ready("evaluator", &args.run);
     let mut env_steps_of = std::collections::BTreeMap::new();
     while !shutdown.requested() {
@@ -120,7 +151,7 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
                         out: out_dir.join(format!("v{v:06}.suite")),
                     };
                     match evaluate_version(bytes, &expect, &spec.sim_preset, &cfg, *v, 1, args.seed, Some(req)) {
-                        Ok(line) => tracing::info!("v{f}: suite {}", line["suite"]),
+                        Ok(line) => tracing::info!("v{f}: suite {:?}", line.suite),
                         Err(e) => tracing::warn!("checkpoint v{f}: suite failed: {e:#}"),
                     }
                 }
@@ -159,21 +190,22 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
         });
         match result {
             Ok(mut line) => {
-                line["counters"] = json!(counters.by_name());
+                line.counters = counters.by_name();
+                let doc = spec::json::document(&line);
                 let path = out_dir.join(format!("v{version:06}.json"));
                 let tmp = path.with_extension("json.tmp");
-                std::fs::write(&tmp, serde_json::to_vec_pretty(&line)?)?;
+                std::fs::write(&tmp, serde_json::to_vec_pretty(&doc)?)?;
                 std::fs::rename(&tmp, &path)?;
                 let mut log = std::fs::OpenOptions::new()
                     .create(true)
                     .append(true)
                     .open(out_dir.join("eval.jsonl"))?;
-                writeln!(log, "{line}")?;
-                publish(&bus, version, env_steps_of.get(&version).copied().unwrap_or(0), &line)?;
+                writeln!(log, "{doc}")?;
+                publish(&bus, version, env_steps_of.get(&version).copied().unwrap_or(0), doc)?;
                 tracing::info!(
                     "v{version}: timeouts {:.2}, tracking {:.3} m/s",
-                    line["timeout_fraction"].as_f64().unwrap_or(f64::NAN),
-                    line["tracking_error_xy"].as_f64().unwrap_or(f64::NAN)
+                    line.eval.timeout_fraction,
+                    line.eval.tracking_error_xy.unwrap_or(f64::NAN)
                 );
                 done_up_to = version;
             }
@@ -217,7 +249,7 @@ fn evaluate_version(
     episodes: usize,
     seed: u64,
     suite: Option<SuiteRequest>,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<EvaluatorLine> {
     let ckpt = decode_checkpoint(bytes, expect)?;
     let driver = || -> anyhow::Result<CheckpointDriver> {
         let p = rollout::policy_from_checkpoint(&ckpt, &spec::obs_layout(), sim_preset)?;
@@ -228,7 +260,7 @@ fn evaluate_version(
     };
     let mut id_driver = driver()?;
     let t0 = std::time::Instant::now();
-    let mut line = crate::walking::evaluate(
+    let eval = crate::walking::evaluate(
         &mut id_driver,
         cfg.sim.clone(),
         episodes,
@@ -236,7 +268,12 @@ fn evaluate_version(
         seed,
         cfg.dist.eval_threads,
     )?;
-    line["eval_seconds"] = json!(t0.elapsed().as_secs_f64());
+    let mut line = EvaluatorLine {
+        eval,
+        eval_seconds: t0.elapsed().as_secs_f64(),
+        suite: None,
+        counters: Default::default(),
+    };
     if let Some(req) = suite {
         let mut driver = driver()?;
         let t1 = std::time::Instant::now();
@@ -250,7 +287,11 @@ fn evaluate_version(
             &format!("v{version:06}"),
             &req.out,
         )?;
-        line["suite"] = json!({ "name": req.suite, "dir": req.out, "seconds": t1.elapsed().as_secs_f64() });
+        line.suite = Some(SuiteRun {
+            name: req.suite.into(),
+            dir: req.out,
+            seconds: t1.elapsed().as_secs_f64(),
+        });
     }
     Ok(line)
 }

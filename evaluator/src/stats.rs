@@ -282,7 +282,9 @@ pub fn paired_differences(a: (&str, &[(u64, f64)]), b: (&str, &[(u64, f64)])) ->
     Ok(ma.iter().map(|(s, v)| v - mb[s]).collect())
 }
 
-/// One-sample t-test of `d` against 0 (the paired test on differences).
+/// One-sample t-test of `d` against 0 (the paired test on differences). When every difference
+/// is exactly 0 (two policies with the same value at every seed, e.g. a fall rate of 0 for both)
+/// the test reads "no difference", t = 0 and p = 1, not the undefined 0 / 0.
 pub fn one_sample_t(d: &[f64]) -> Result<TTest, StatsError> {
     if d.len() < 2 {
         return Err(StatsError::TooFew {
@@ -292,6 +294,15 @@ pub fn one_sample_t(d: &[f64]) -> Result<TTest, StatsError> {
         });
     }
     let (m, s, n) = (mean(d), sd(d), d.len() as f64);
+    if d.iter().all(|x| *x == 0.0) {
+        return Ok(TTest {
+            t: 0.0,
+            df: n - 1.0,
+            p: 1.0,
+            mean_diff: 0.0,
+            effect: 0.0,
+        });
+    }
     let t = m / (s / n.sqrt());
     Ok(TTest {
         t,
@@ -429,6 +440,17 @@ mod tests {
         close(r.p, 0.007_976_773_042_878_721, 1e-12);
         close(r.effect, 1.297_120_705_213_591_4, 1e-10);
         assert_eq!(r.df, 7.0);
+    }
+
+    #[test]
+    fn identical_arms_give_no_difference_not_an_undefined_test() {
+        let same = seeded(&[0.0, 0.0, 0.0]);
+        let r = paired_t(("a", &same), ("b", &same)).expect("paired");
+        assert_eq!((r.t, r.p, r.mean_diff, r.effect), (0.0, 1.0, 0.0, 0.0));
+        // The same nonzero difference at every seed is not "no difference".
+        let shifted = seeded(&[0.1, 0.1, 0.1]);
+        let r = paired_t(("a", &shifted), ("b", &same)).expect("paired");
+        assert!(r.p < 1e-9, "{r:?}");
     }
 
     #[test]

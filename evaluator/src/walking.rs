@@ -12,11 +12,77 @@
 //! with pushes, at least 80 % of the episodes reach the time limit and the mean tracking error
 //! (t >= 2 s, leaving out the 2 s after each push) is at most 0.25 m/s.
 
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 use sim::{EpisodeSummary, SimConfig, VecEnv};
+use spec::json::finite;
 
 use crate::protocol::{in_distribution, under_randomization};
 use actor::CheckpointDriver;
+
+/// The in-distribution evaluation (`id.json`, the evaluator's per-checkpoint line).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WalkingEval {
+    /// Checkpoint version evaluated.
+    pub policy_version: u64,
+    /// Full episodes run.
+    pub episodes: usize,
+    /// Evaluation seed.
+    pub eval_seed: u64,
+    /// Fraction of the episodes that reached the time limit.
+    pub timeout_fraction: f64,
+    /// Mean episode length, control steps.
+    pub mean_length: f64,
+    /// Mean episode return.
+    pub mean_return: f64,
+    /// Mean tracking error over t >= 2 s, m/s (`None`: no episode lasted 2 s).
+    pub tracking_error_xy: Option<f64>,
+    /// The walking criterion: >= 95 % time-outs and tracking error <= 0.15 m/s.
+    pub walking: bool,
+    /// The same episodes under randomization (absent from evaluations that did not run it,
+    /// and from those written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub under_randomization: Option<UnderRandomization>,
+    /// The checkpoint file evaluated (`dynamite eval` and the study write it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<String>,
+}
+
+impl WalkingEval {
+    /// Whether the policy walks under randomization (false when that was not evaluated).
+    pub fn walks_under_randomization(&self) -> bool {
+        self.under_randomization
+            .as_ref()
+            .is_some_and(|u| u.walks_under_randomization)
+    }
+}
+
+/// The "walks under randomization" evaluation, with pushes (the criterion) and without.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UnderRandomization {
+    /// With pushes of U(0.5, 2.0) m/s every 5-10 s.
+    pub with_pushes: RandomizedOutcome,
+    /// Without pushes.
+    pub without_pushes: RandomizedOutcome,
+    /// The criterion, met with pushes.
+    pub walks_under_randomization: bool,
+}
+
+/// One condition of [`UnderRandomization`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RandomizedOutcome {
+    /// Full episodes run.
+    pub episodes: usize,
+    /// Fraction that reached the time limit.
+    pub full_episode_fraction: f64,
+    /// Episodes whose physics diverged (ended as falls).
+    pub diverged: usize,
+    /// Mean episode return.
+    pub mean_return: f64,
+    /// Mean tracking error over t >= 2 s outside the 2 s after each push, m/s.
+    pub tracking_error_xy_outside_pushes: Option<f64>,
+    /// >= 80 % full episodes and tracking error <= 0.25 m/s.
+    pub meets_criterion: bool,
+}
 
 /// Seconds after a push that the randomized criterion's tracking error leaves out.
 const PUSH_EXCLUSION_S: f32 = 2.0;
@@ -30,21 +96,23 @@ pub fn evaluate(
     envs: usize,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<WalkingEval> {
     let cfg = in_distribution(task);
     let (eps, _) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
     let (full, mean_return) = outcome_shares(&eps);
     let mean_track = mean_finite(eps.iter().map(|e| e.tracking_error_xy as f64));
-    Ok(json!({
-        "policy_version": driver.policy_version(),
-        "episodes": eps.len(),
-        "eval_seed": seed,
-        "timeout_fraction": full,
-        "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len() as f64,
-        "mean_return": mean_return,
-        "tracking_error_xy": mean_track,
-        "walking": full >= 0.95 && mean_track <= 0.15,
-    }))
+    Ok(WalkingEval {
+        policy_version: driver.policy_version(),
+        episodes: eps.len(),
+        eval_seed: seed,
+        timeout_fraction: full,
+        mean_length: eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len() as f64,
+        mean_return,
+        tracking_error_xy: finite(mean_track),
+        walking: full >= 0.95 && mean_track <= 0.15,
+        under_randomization: None,
+        checkpoint: None,
+    })
 }
 
 /// The fraction of `eps` that reached the time limit, and their mean return.
@@ -63,30 +131,28 @@ pub fn evaluate_under_randomization(
     envs: usize,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<serde_json::Value> {
-    let mut out = serde_json::Map::new();
-    for (name, pushes) in [("with_pushes", true), ("without_pushes", false)] {
+) -> anyhow::Result<UnderRandomization> {
+    let mut outcome = |pushes: bool| -> anyhow::Result<RandomizedOutcome> {
         let cfg = under_randomization(task.clone(), pushes)?;
         let (eps, track) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
         let (full, mean_return) = outcome_shares(&eps);
         let mean_track = mean_finite(track.into_iter());
-        out.insert(
-            name.into(),
-            json!({
-                "episodes": eps.len(),
-                "full_episode_fraction": full,
-                "diverged": eps.iter().filter(|e| e.reason == sim::EndReason::Diverged).count(),
-                "mean_return": mean_return,
-                "tracking_error_xy_outside_pushes": mean_track,
-                "meets_criterion": full >= 0.8 && mean_track <= 0.25,
-            }),
-        );
-    }
-    out.insert(
-        "walks_under_randomization".into(),
-        out["with_pushes"]["meets_criterion"].clone(),
-    );
-    Ok(serde_json::Value::Object(out))
+        Ok(RandomizedOutcome {
+            episodes: eps.len(),
+            full_episode_fraction: full,
+            diverged: eps.iter().filter(|e| e.reason == sim::EndReason::Diverged).count(),
+            mean_return,
+            tracking_error_xy_outside_pushes: finite(mean_track),
+            meets_criterion: full >= 0.8 && mean_track <= 0.25,
+        })
+    };
+    let with_pushes = outcome(true)?;
+    let without_pushes = outcome(false)?;
+    Ok(UnderRandomization {
+        walks_under_randomization: with_pushes.meets_criterion,
+        with_pushes,
+        without_pushes,
+    })
 }
 
 fn mean_finite(values: impl Iterator<Item = f64>) -> f64 {

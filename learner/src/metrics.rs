@@ -2,9 +2,132 @@
 //! episodes that ended, the update's losses and timings, the counters. Written by
 //! `dynamite train` and the learner service alike.
 
-use serde_json::json;
+use std::collections::BTreeMap;
 
+use serde::{Deserialize, Serialize};
+
+use crate::ppo::{GradientFlow, UpdateStats};
 use crate::{Trainer, UpdateReport};
+
+/// One iteration's metrics (a line of `metrics.jsonl`). Fields a line of an older build lacks
+/// read as their defaults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct IterationMetrics {
+    /// PPO iteration.
+    pub iteration: u64,
+    /// Env steps trained on so far.
+    pub env_steps: u64,
+    /// Wall time since the process started training, s.
+    pub wall_s: f64,
+    /// The build that ran the iteration (commit, `-dirty` with local changes).
+    pub build: String,
+    /// Env steps of the iteration per second of its wall time.
+    pub env_steps_per_s: f64,
+    /// Env steps in the update's batch.
+    pub batch_env_steps: u64,
+    /// Simulation time of the iteration, s.
+    pub time_sim_s: f64,
+    /// Policy inference time while collecting, s.
+    pub time_inference_s: f64,
+    /// Update time, s.
+    pub time_update_s: f64,
+    /// The episodes that ended.
+    pub episode: EpisodeStats,
+    /// The update's losses.
+    pub loss: UpdateStats,
+    /// Names of the aux-loss targets (the order of `loss.aux_per_target`).
+    pub aux_targets: Vec<String>,
+    /// Gradient-flow diagnostics (on the iterations they are due).
+    pub gradient_flow: Vec<GradientFlow>,
+    /// Mean action standard deviation after the update.
+    pub action_std: f32,
+    /// Diverged physics states so far.
+    pub diverged_total: u64,
+    /// The randomization curriculum's scale the iteration collected at.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub randomization_scale: Option<f32>,
+    /// Time the learner waited for chunks, s (the learner service).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub time_waiting_s: Option<f64>,
+    /// What the learner decoded (the learner service).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ingest: Option<Ingest>,
+    /// The actors and the bus counters (the learner service).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bus: Option<BusReport>,
+}
+
+/// Means over one iteration's ended episodes (`None` when none ended).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EpisodeStats {
+    /// Episodes that ended.
+    pub episodes: usize,
+    /// Mean return.
+    #[serde(rename = "return")]
+    pub mean_return: Option<f64>,
+    /// Mean length, control steps.
+    pub length: Option<f64>,
+    /// Fraction that reached the time limit.
+    pub timeout_fraction: Option<f64>,
+    /// Episodes whose physics diverged.
+    pub diverged: usize,
+    /// Mean tracking error of the episodes that measured it, m/s.
+    pub tracking_error_xy: Option<f64>,
+    /// Mean return per reward term.
+    pub terms: BTreeMap<String, f64>,
+}
+
+/// Chunk decoding in one iteration of the learner service.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Ingest {
+    /// Messages decoded.
+    pub messages: u64,
+    /// Their bytes.
+    pub bytes: u64,
+    /// Decode time, s.
+    pub decode_s: f64,
+    /// Decode throughput, MB/s (0 without decode time).
+    pub mb_per_s: f64,
+}
+
+/// The actors as the learner sees them, and its bus counters.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BusReport {
+    /// Actors whose chunks the iteration trained on.
+    pub contributors: Vec<String>,
+    /// Every actor heard from, by id.
+    pub actors: BTreeMap<String, ActorReport>,
+    /// Dropped and lost messages by kind.
+    pub counters: BTreeMap<String, u64>,
+    /// Actors not lost.
+    pub actors_live: usize,
+}
+
+/// An actor's latest heartbeat.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorReport {
+    /// Its envs.
+    pub envs: u32,
+    /// Its collection speed.
+    pub env_steps_per_s: f64,
+    /// The policy version it acts with.
+    pub version: u64,
+    /// Versions behind the learner.
+    pub lag: u64,
+    /// Lost (silent past the heartbeat timeout).
+    pub lost: bool,
+    /// Latency of its last weights, ms.
+    pub weights_latency_ms: f64,
+}
+
+impl IterationMetrics {
+    /// The line as written to `metrics.jsonl` and carried by the `Metrics` message.
+    pub fn to_json(&self) -> serde_json::Value {
+        spec::json::document(self)
+    }
+}
 
 /// Episode statistics of one iteration.
 #[derive(Debug, Default)]
@@ -65,24 +188,23 @@ impl EpisodeAgg {
         )
     }
 
-    /// Means over the episodes added (nulls when none ended).
-    pub fn to_json(&self) -> serde_json::Value {
+    /// Means over the episodes added (`None`s when none ended).
+    pub fn stats(&self) -> EpisodeStats {
         let n = self.n.max(1) as f64;
-        let terms: serde_json::Map<String, serde_json::Value> =
-            self.terms.iter().map(|(k, v)| (k.clone(), json!(v / n))).collect();
-        json!({
-            "episodes": self.n,
-            "return": if self.n > 0 { json!(self.ret / n) } else { json!(null) },
-            "length": if self.n > 0 { json!(self.len / n) } else { json!(null) },
-            "timeout_fraction": if self.n > 0 { json!(self.timeouts as f64 / n) } else { json!(null) },
-            "diverged": self.diverged,
-            "tracking_error_xy": if self.track_n > 0 { json!(self.track_xy / self.track_n as f64) } else { json!(null) },
-            "terms": terms,
-        })
+        let ended = self.n > 0;
+        EpisodeStats {
+            episodes: self.n,
+            mean_return: ended.then(|| self.ret / n),
+            length: ended.then(|| self.len / n),
+            timeout_fraction: ended.then(|| self.timeouts as f64 / n),
+            diverged: self.diverged,
+            tracking_error_xy: (self.track_n > 0).then(|| self.track_xy / self.track_n as f64),
+            terms: self.terms.iter().map(|(k, v)| (k.clone(), v / n)).collect(),
+        }
     }
 }
 
-/// The metrics line of one iteration.
+/// The metrics of one iteration (the service-only parts left empty).
 pub fn metrics_line(
     trainer: &Trainer,
     report: &UpdateReport,
@@ -91,15 +213,27 @@ pub fn metrics_line(
     wall_s: f64,
     diverged_total: u64,
     build: &str,
-) -> serde_json::Value {
+) -> IterationMetrics {
     let (t_sim, t_inf, t_iter) = timing;
-    json!({
-        "iteration": trainer.iteration(), "env_steps": trainer.env_steps(), "wall_s": wall_s,
-        "build": build,
-        "env_steps_per_s": report.env_steps as f64 / t_iter.max(1e-9), "batch_env_steps": report.env_steps,
-        "time_sim_s": t_sim, "time_inference_s": t_inf, "time_update_s": report.seconds,
-        "episode": episodes.to_json(), "loss": report.stats, "aux_targets": spec::FACTOR_TARGETS,
-        "gradient_flow": report.gradient_flow, "action_std": report.action_std,
-        "diverged_total": diverged_total,
-    })
+    IterationMetrics {
+        iteration: trainer.iteration(),
+        env_steps: trainer.env_steps(),
+        wall_s,
+        build: build.into(),
+        env_steps_per_s: report.env_steps as f64 / t_iter.max(1e-9),
+        batch_env_steps: report.env_steps,
+        time_sim_s: t_sim,
+        time_inference_s: t_inf,
+        time_update_s: report.seconds,
+        episode: episodes.stats(),
+        loss: report.stats.clone(),
+        aux_targets: spec::FACTOR_TARGETS.iter().map(|t| t.to_string()).collect(),
+        gradient_flow: report.gradient_flow.clone(),
+        action_std: report.action_std,
+        diverged_total,
+        randomization_scale: None,
+        time_waiting_s: None,
+        ingest: None,
+        bus: None,
+    }
 }

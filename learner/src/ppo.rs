@@ -6,7 +6,7 @@ use candle_core::{Device, Result, Tensor, Var};
 use policy::gaussian::{entropy, kl, log_prob};
 use policy::{ActorCritic, PolicyInput};
 use rand::seq::SliceRandom;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
 
@@ -131,7 +131,8 @@ pub fn ppo_loss(model: &ActorCritic, mb: &PpoBatch, cfg: &PpoConfig) -> Result<L
 }
 
 /// Means of the loss terms over an update, and the final learning rate.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct UpdateStats {
     /// Mean surrogate loss.
     pub surrogate: f32,
@@ -438,7 +439,7 @@ mod tests {
 }
 
 /// Gradient-flow diagnostics of one factor on the shared trunk.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GradientFlow {
     /// Factor index (latent order).
     pub factor: usize,

@@ -25,7 +25,7 @@ use proto::keys::Keys;
 use spec::RunConfig;
 
 use crate::admission::{Admission, AdmissionRules, Completion, Event, IterationGate, Step};
-use crate::metrics::{EpisodeAgg, metrics_line};
+use crate::metrics::{ActorReport, BusReport, EpisodeAgg, Ingest, metrics_line};
 use crate::{Trainer, TrainerSetup, latest_checkpoint};
 use proto::scalars::scalars;
 
@@ -460,33 +460,39 @@ impl Learner {
             batch.iter().map(|c| c.diverged_total).sum(),
             &self.build,
         );
-        line["time_waiting_s"] = json!(t_wait);
-        line["randomization_scale"] = json!(self.randomization_scale);
+        line.time_waiting_s = Some(t_wait);
+        line.randomization_scale = Some(self.randomization_scale);
         self.randomization_scale = agg.next_randomization_scale(&self.cfg, self.randomization_scale);
         let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
-        line["ingest"] = json!({
-            "messages": msgs, "bytes": bytes, "decode_s": secs,
-            "mb_per_s": if secs > 0.0 { bytes as f64 / secs / 1e6 } else { 0.0 },
+        line.ingest = Some(Ingest {
+            messages: msgs,
+            bytes,
+            decode_s: secs,
+            mb_per_s: if secs > 0.0 { bytes as f64 / secs / 1e6 } else { 0.0 },
         });
-        let actors: serde_json::Map<String, serde_json::Value> = self
+        let actors = self
             .gate
             .actors()
             .iter()
             .map(|(id, a)| {
-                (
-                    id.clone(),
-                    json!({
-                        "envs": a.heartbeat.n_envs, "env_steps_per_s": a.heartbeat.env_steps_per_s,
-                        "version": a.heartbeat.policy_version, "lag": a.heartbeat.lag, "lost": a.lost,
-                        "weights_latency_ms": a.heartbeat.weights_latency_ms,
-                    }),
-                )
+                let report = ActorReport {
+                    envs: a.heartbeat.n_envs,
+                    env_steps_per_s: a.heartbeat.env_steps_per_s,
+                    version: a.heartbeat.policy_version,
+                    lag: a.heartbeat.lag,
+                    lost: a.lost,
+                    weights_latency_ms: a.heartbeat.weights_latency_ms,
+                };
+                (id.clone(), report)
             })
             .collect();
-        line["bus"] = json!({
-            "contributors": contributors, "actors": actors, "counters": self.gate.counters().by_name(),
-            "actors_live": self.gate.actors().values().filter(|a| !a.lost).count(),
+        line.bus = Some(BusReport {
+            contributors: contributors.iter().map(|c| c.to_string()).collect(),
+            actors,
+            counters: self.gate.counters().by_name(),
+            actors_live: self.gate.actors().values().filter(|a| !a.lost).count(),
         });
+        let line = line.to_json();
         writeln!(self.metrics, "{line}")?;
         self.metrics.flush()?;
         self.publish_metrics(&line)?;

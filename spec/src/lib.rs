@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use sim::SimConfig;
 use toml::{Table, Value};
 
+pub mod json;
 mod ppo;
 
 pub use ppo::PpoConfig;

@@ -11,6 +11,9 @@ use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
+use crate::report::{PushSummaryRow, SeedStats, SweepReport};
+use crate::suite::Correlation;
+
 /// Per model: one curve per seed of (env steps, mean episode return) from `metrics.jsonl`.
 pub type Curves = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
 
@@ -237,39 +240,32 @@ pub fn pareto(points: &[(String, f64, f64)], stem: &Path) -> anyhow::Result<()> 
     save(&Pareto(points), stem, (900, 650))
 }
 
-struct SweepCurves<'a>(&'a serde_json::Value);
+struct SweepCurves<'a>(&'a SweepReport);
 
 impl Figure for SweepCurves<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
     where
         DB::ErrorType: 'static,
     {
-        let models: Vec<String> = self.0["models"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter_map(|m| m.as_str().map(String::from))
-            .collect();
-        let rows = self.0["rows"].as_array().cloned().unwrap_or_default();
-        let mut sweeps: Vec<String> = Vec::new();
-        for r in &rows {
-            let s = r["sweep"].as_str().unwrap_or("?").to_string();
-            if !sweeps.contains(&s) {
-                sweeps.push(s);
+        let models = &self.0.models;
+        let rows = &self.0.rows;
+        let mut sweeps: Vec<&str> = Vec::new();
+        for r in rows {
+            if !sweeps.contains(&r.sweep.as_str()) {
+                sweeps.push(&r.sweep);
             }
         }
         let panels = root.split_evenly((2, sweeps.len().div_ceil(2).max(1)));
         for (panel, sweep) in panels.iter().zip(&sweeps) {
-            let mine: Vec<&serde_json::Value> = rows.iter().filter(|r| r["sweep"].as_str() == Some(sweep)).collect();
             // (level, mean, lo, hi) per model
             let pts = |m: &str| -> Vec<(f64, f64, f64, f64)> {
-                mine.iter()
+                rows.iter()
+                    .filter(|r| r.sweep == *sweep)
                     .filter_map(|r| {
-                        let c = &r["models"][m];
-                        let mean = c["mean"].as_f64()?;
-                        let lo = c["ci95"][0].as_f64().unwrap_or(mean);
-                        let hi = c["ci95"][1].as_f64().unwrap_or(mean);
-                        Some((r["level"].as_f64()?, mean, lo, hi))
+                        let c = r.models.get(m)?;
+                        let mean = c.mean?;
+                        let [lo, hi] = c.ci95.unwrap_or([mean, mean]);
+                        Some((r.level as f64, mean, lo, hi))
                     })
                     .collect()
             };
@@ -277,7 +273,7 @@ impl Figure for SweepCurves<'_> {
             let xs = padded(all.iter().map(|p| p.0));
             let ys = padded(all.iter().flat_map(|p| [p.2, p.3]));
             let mut chart = ChartBuilder::on(panel)
-                .caption(sweep, ("sans-serif", 20))
+                .caption(*sweep, ("sans-serif", 20))
                 .margin(8)
                 .x_label_area_size(35)
                 .y_label_area_size(55)
@@ -288,7 +284,7 @@ impl Figure for SweepCurves<'_> {
                 .y_desc("mean return")
                 .label_style(("sans-serif", 13))
                 .draw()?;
-            for m in &models {
+            for m in models {
                 draw_mean_with_ci(&mut chart, m, &pts(m), false)?;
             }
             draw_legend(&mut chart)?;
@@ -299,23 +295,27 @@ impl Figure for SweepCurves<'_> {
 
 /// Sweep curves of a `report::aggregate` result: per sweep, each model's mean return per level
 /// with its 95 % t-interval over seeds.
-pub fn sweep_curves(report: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
+pub fn sweep_curves(report: &SweepReport, stem: &Path) -> anyhow::Result<()> {
     save(&SweepCurves(report), stem, (1500, 900))
 }
 
-struct PushCurves<'a>(&'a serde_json::Value);
+/// Per model, its push summary rows.
+type PushSummary = BTreeMap<String, Vec<PushSummaryRow>>;
 
-/// (magnitude, mean, CI low, CI high) of `key` over seeds, per magnitude of one model's rows.
-fn push_points(rows: &serde_json::Value, key: &str) -> Vec<(f64, f64, f64, f64)> {
-    rows.as_array()
-        .into_iter()
-        .flatten()
+struct PushCurves<'a>(&'a PushSummary);
+
+/// One outcome of a push summary row.
+type Outcome = fn(&PushSummaryRow) -> &SeedStats;
+
+/// (magnitude, mean, CI low, CI high) of one outcome over seeds, per magnitude of one model's
+/// rows with a mean.
+fn push_points(rows: &[PushSummaryRow], outcome: Outcome) -> Vec<(f64, f64, f64, f64)> {
+    rows.iter()
         .filter_map(|r| {
-            let v = &r[key];
-            let mean = v["mean"].as_f64()?;
-            let lo = v["ci95"][0].as_f64().unwrap_or(mean);
-            let hi = v["ci95"][1].as_f64().unwrap_or(mean);
-            Some((r["magnitude"].as_f64()?, mean, lo, hi))
+            let v = outcome(r);
+            let mean = v.mean?;
+            let [lo, hi] = v.ci95.unwrap_or([mean, mean]);
+            Some((r.magnitude, mean, lo, hi))
         })
         .collect()
 }
@@ -325,17 +325,17 @@ impl Figure for PushCurves<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let models: Vec<(&String, &serde_json::Value)> = self.0.as_object().into_iter().flatten().collect();
+        let models: Vec<(&String, &Vec<PushSummaryRow>)> = self.0.iter().collect();
         let panels = root.split_evenly((1, 2));
-        let outcomes = [
-            ("recovery_rate", "recovered (fraction of pushed episodes)"),
-            ("mean_recovery_s", "recovery time of the recovered (s)"),
+        let outcomes: [(Outcome, bool, &str); 2] = [
+            (|r| &r.recovery_rate, true, "recovered (fraction of pushed episodes)"),
+            (|r| &r.mean_recovery_s, false, "recovery time of the recovered (s)"),
         ];
-        for (panel, (key, label)) in panels.iter().zip(outcomes) {
+        for (panel, (outcome, is_rate, label)) in panels.iter().zip(outcomes) {
             // A rate's t-interval can leave [0, 1]; its bars are drawn inside.
-            let points = |rows: &serde_json::Value| -> Vec<(f64, f64, f64, f64)> {
-                let p = push_points(rows, key);
-                if key != "recovery_rate" {
+            let points = |rows: &[PushSummaryRow]| -> Vec<(f64, f64, f64, f64)> {
+                let p = push_points(rows, outcome);
+                if !is_rate {
                     return p;
                 }
                 p.into_iter()
@@ -368,7 +368,7 @@ impl Figure for PushCurves<'_> {
 /// Push-recovery curves of a study's push summary (per model, rows of `magnitude` with
 /// `recovery_rate` and `mean_recovery_s` as mean + 95 % t-interval over seeds): the recovered
 /// fraction and the recovery time against push magnitude, one colour per model.
-pub fn push_curves(summary: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
+pub fn push_curves(summary: &PushSummary, stem: &Path) -> anyhow::Result<()> {
     save(&PushCurves(summary), stem, (1400, 560))
 }
 
@@ -453,23 +453,11 @@ impl Figure for Heatmap<'_> {
 
 /// The latent-factor correlation heatmap of a representation result's
 /// `latent_target_correlation` (rows: factor targets, columns: latent dimensions).
-pub fn latent_heatmap(corr: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
-    let targets: Vec<String> = corr["targets"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|t| t.as_str().map(String::from))
-        .collect();
-    let matrix: Vec<Vec<f64>> = corr["matrix"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .map(|r| r.as_array().into_iter().flatten().filter_map(|v| v.as_f64()).collect())
-        .collect();
+pub fn latent_heatmap(corr: &Correlation, stem: &Path) -> anyhow::Result<()> {
     save(
         &Heatmap {
-            targets,
-            matrix: &matrix,
+            targets: corr.targets.clone(),
+            matrix: &corr.matrix,
         },
         stem,
         (1100, 520),
@@ -495,18 +483,57 @@ mod tests {
             &dir.join("pareto"),
         )
         .expect("pareto");
-        let report = serde_json::json!({ "models": ["a", "b"], "rows": [
-            { "sweep": "friction", "level": 0, "models": { "a": { "mean": 1.0, "ci95": [0.5, 1.5] }, "b": { "mean": 2.0 } } },
-            { "sweep": "friction", "level": 1, "models": { "a": { "mean": 0.5, "ci95": [0.0, 1.0] }, "b": { "mean": 1.0 } } },
-        ] });
+        let stats = |n: usize, mean: f64, ci95: Option<[f64; 2]>| crate::report::LevelStats {
+            n,
+            mean: Some(mean),
+            sd: None,
+            ci95,
+        };
+        let row = |level: usize, a: crate::report::LevelStats, b: crate::report::LevelStats| crate::report::SweepRow {
+            sweep: "friction".into(),
+            level,
+            label: format!("L{level}"),
+            models: [("a".to_string(), a), ("b".to_string(), b)].into(),
+        };
+        let report = SweepReport {
+            models: vec!["a".into(), "b".into()],
+            rows: vec![
+                row(0, stats(3, 1.0, Some([0.5, 1.5])), stats(1, 2.0, None)),
+                row(1, stats(3, 0.5, Some([0.0, 1.0])), stats(1, 1.0, None)),
+            ],
+            tests: Vec::new(),
+            family_size: 0,
+            factorial_2x2: None,
+        };
         sweep_curves(&report, &dir.join("sweeps")).expect("sweeps");
-        let push = serde_json::json!({ "mlp": [
-            { "magnitude": 0.5, "recovery_rate": { "mean": 0.9, "ci95": [0.8, 1.0] }, "mean_recovery_s": { "mean": 0.4 } },
-            { "magnitude": 1.5, "recovery_rate": { "mean": 0.3, "ci95": [0.1, 0.5] }, "mean_recovery_s": { "mean": 1.2 } },
-        ] });
+        let seeds = |mean: f64, ci95: Option<[f64; 2]>| SeedStats {
+            mean: Some(mean),
+            ci95,
+            bootstrap95: None,
+            n: 3,
+        };
+        let push_row = |magnitude: f64, rate: SeedStats, time: SeedStats| PushSummaryRow {
+            magnitude,
+            pushed: 18,
+            episodes: 18,
+            recovery_rate: rate,
+            fall_rate: seeds(0.1, None),
+            mean_recovery_s: time,
+            mean_peak_error: seeds(0.5, None),
+        };
+        let push: PushSummary = [(
+            "mlp".to_string(),
+            vec![
+                push_row(0.5, seeds(0.9, Some([0.8, 1.0])), seeds(0.4, None)),
+                push_row(1.5, seeds(0.3, Some([0.1, 0.5])), seeds(1.2, None)),
+            ],
+        )]
+        .into();
         push_curves(&push, &dir.join("push")).expect("push");
-        let corr =
-            serde_json::json!({ "targets": ["friction", "mass"], "matrix": [[0.9, -0.2, 0.0], [0.1, -0.8, 0.4]] });
+        let corr = Correlation {
+            targets: vec!["friction".into(), "mass".into()],
+            matrix: vec![vec![0.9, -0.2, 0.0], vec![0.1, -0.8, 0.4]],
+        };
         latent_heatmap(&corr, &dir.join("heat")).expect("heatmap");
         for name in ["lc", "pareto", "sweeps", "push", "heat"] {
             for ext in ["png", "svg"] {

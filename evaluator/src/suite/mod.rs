@@ -29,211 +29,285 @@ use std::path::Path;
 use std::time::Instant;
 
 use actor::CheckpointDriver;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 use sim::SimConfig;
 
 pub use plot::{plot_push, plot_sweeps};
-pub use push::{PushProtocol, run_push_recovery};
-pub use representation::{run_interventions, run_representation};
-pub use sweeps::{run_sweeps, study_sweeps};
+pub use push::{MagnitudeRow, ProtocolReport, PushProtocol, PushRecovery, run_push_recovery};
+pub use representation::{
+    ClampedRun, Correlation, Disentanglement, FactorIntervention, GeometryReport, Interventions, InterventionsResult,
+    LevelClamp, NullTest, Representation, RepresentationResult, Skipped, TargetNulls, TargetResult, run_interventions,
+    run_representation,
+};
+pub use sweeps::{Derived, LevelResult, SweepResult, run_sweeps, study_sweeps};
+
+/// A suite's result (`suite.json`): which checkpoint, how it was run, and the parts run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SuiteReport {
+    /// The checkpoint evaluated (its stem, or `vNNNNNN` in the evaluator service).
+    pub checkpoint: String,
+    /// Its policy version.
+    pub policy_version: u64,
+    /// Episodes per sweep level and push magnitude.
+    pub episodes_per_level: usize,
+    /// Evaluation seed.
+    pub seed: u64,
+    /// The OOD sweeps (suites `sweeps`, `all`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweeps: Option<Vec<SweepResult>>,
+    /// Push recovery (suites `push`, `all`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub push_recovery: Option<PushRecovery>,
+    /// The representation analyses (suite `representation`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub representation: Option<RepresentationResult>,
+    /// The interventions (suite `representation`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interventions: Option<InterventionsResult>,
+    /// Wall time of the suite, s.
+    pub wall_s: f64,
+    /// Episodes of the sweeps and push recovery.
+    pub episodes_total: usize,
+    /// Their cost (`None` without such episodes).
+    pub seconds_per_1000_episodes: Option<f64>,
+}
 
 fn round6(x: f32) -> f64 {
     (f64::from(x) * 1e6).round() / 1e6
 }
 
-/// A table cell: `v` with `places` decimals, `-` when it is not a number. A value that rounds
+/// A table cell: `x` with `places` decimals, `-` when it is not a number. A value that rounds
 /// to zero prints without a sign ("-0.0000" reads as a measured loss).
-pub fn fmt_fixed(v: &serde_json::Value, places: usize) -> String {
-    v.as_f64()
-        .map(|x| {
-            let text = format!("{x:.places$}");
-            match text.strip_prefix('-') {
-                Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
-                _ => text,
-            }
-        })
-        .unwrap_or_else(|| "-".into())
+pub fn fixed(x: f64, places: usize) -> String {
+    if !x.is_finite() {
+        return "-".into();
+    }
+    let text = format!("{x:.places$}");
+    match text.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => text,
+    }
+}
+
+/// [`fixed`] of an optional value (`-` when absent).
+pub fn fixed_opt(x: Option<f64>, places: usize) -> String {
+    fixed(x.unwrap_or(f64::NAN), places)
+}
+
+/// A number as JSON writes it (`1.0`, `0.5`), for settings quoted in a heading.
+pub fn json_number(x: f64) -> String {
+    serde_json::Value::from(x).to_string()
+}
+
+/// The sweeps' tables.
+fn sweeps_markdown(s: &mut String, report: &SuiteReport, sweeps: &[SweepResult]) {
+    let f = fixed_opt;
+    let _ = writeln!(
+        s,
+        "## OOD sweeps ({} episodes per level, mean action, eval seed {})\n",
+        report.episodes_per_level, report.seed
+    );
+    for sw in sweeps {
+        let _ = writeln!(s, "### {}\n", sw.name);
+        let _ = writeln!(
+            s,
+            "| level | mean return | 95% CI | fall rate | tracking error (m/s) | length |"
+        );
+        let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: |");
+        for l in &sw.levels {
+            let ci = l.ci95_return;
+            let _ = writeln!(
+                s,
+                "| {} | {} | [{}, {}] | {} | {} | {} |",
+                l.label,
+                f(l.mean_return, 2),
+                f(ci.map(|c| c[0]), 2),
+                f(ci.map(|c| c[1]), 2),
+                fixed(l.fall_rate, 2),
+                f(l.tracking_error_xy, 3),
+                fixed(l.mean_length, 0)
+            );
+        }
+        let d = &sw.derived;
+        let _ = writeln!(
+            s,
+            "\nsensitivity {} | severe mean {} | worst case {} | degradation {} | retention {}\n",
+            f(d.sensitivity, 2),
+            f(d.severe_mean, 2),
+            f(d.worst_case, 2),
+            f(d.degradation, 2),
+            f(d.retention, 3)
+        );
+    }
+}
+
+/// The representation's tables.
+fn representation_markdown(s: &mut String, rep: &RepresentationResult) {
+    let f = fixed;
+    let Some(rep) = rep.analysed() else {
+        // The heading's counts are those of a result without them.
+        let _ = writeln!(s, "## Representation (null samples, null episodes, null dims)\n");
+        if let RepresentationResult::Skipped(skip) = rep {
+            let _ = writeln!(s, "{}\n", skip.skipped);
+        }
+        return;
+    };
+    let _ = writeln!(
+        s,
+        "## Representation ({} samples, {} episodes, {} dims)\n",
+        rep.samples, rep.episodes, rep.dim
+    );
+    let _ = writeln!(
+        s,
+        "Each figure with its permutation null (factor values shuffled across episodes, {} \
+         permutations): `observed (null 95th percentile, p)`; compare codes of different widths by \
+         their distance to their own null.\n",
+        rep.permutations
+    );
+    let _ = writeln!(
+        s,
+        "| factor target | ridge R² (5 folds by episode) | KSG MI best dim (nats) | KSG MI joint (nats) |"
+    );
+    let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
+    let with_null = |x: f64, null: Option<&NullTest>| match null {
+        Some(n) => format!("{} ({}, p {})", f(x, 3), fixed_opt(n.null_q95, 3), f(n.p, 2)),
+        None => f(x, 3),
+    };
+    for r in &rep.targets {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            r.target,
+            with_null(r.ridge_r2, Some(&r.null.ridge_r2)),
+            with_null(r.ksg_mi_best_dim_nats, Some(&r.null.ksg_mi_best_dim_nats)),
+            with_null(
+                r.ksg_mi_joint_nats.unwrap_or(f64::NAN),
+                r.null.ksg_mi_joint_nats.as_ref()
+            )
+        );
+    }
+    let d = rep.disentanglement;
+    let g = &rep.geometry;
+    let of = |x: fn(&Disentanglement) -> f64| d.as_ref().map_or(f64::NAN, x);
+    let _ = writeln!(
+        s,
+        "\nMIG {} (episode level; null 95th percentile {}, p {}) | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
+        f(of(|d| d.mig), 3),
+        fixed_opt(d.and_then(|d| d.mig_null.null_q95), 3),
+        f(of(|d| d.mig_null.p), 2),
+        f(of(|d| d.dci_disentanglement), 3),
+        f(of(|d| d.dci_completeness), 3),
+        f(of(|d| d.dci_informativeness), 3),
+        f(of(|d| d.sap), 3),
+        f(g.effective_rank, 2),
+        f(g.study_rank_ratio, 2),
+        f(g.participation_ratio, 2),
+        f(g.condition_number, 1)
+    );
+}
+
+/// The interventions' table.
+fn interventions_markdown(s: &mut String, iv: &InterventionsResult) {
+    let f = fixed;
+    let _ = writeln!(
+        s,
+        "## Interventions (each factor subspace clamped to its mean, or to its mean at one end of its parameter's range)\n"
+    );
+    let iv = match iv {
+        InterventionsResult::Skipped(skip) => {
+            let _ = writeln!(s, "{}\n", skip.skipped);
+            return;
+        }
+        InterventionsResult::Run(iv) => iv,
+    };
+    let _ = writeln!(
+        s,
+        "baseline: reward per step {} | falls per 1000 env steps {}\n",
+        f(iv.baseline_reward_per_step, 4),
+        f(iv.baseline_falls_per_1000_steps, 2)
+    );
+    let _ = writeln!(
+        s,
+        "| factor subspace | clamped to | latent shift (RMS) | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
+    );
+    let _ = writeln!(s, "| --- | --- | ---: | ---: | ---: | ---: |");
+    for r in &iv.factors {
+        let mut row = |to: String, shift: Option<f64>, v: &ClampedRun| {
+            let _ = writeln!(
+                s,
+                "| {} | {to} | {} | {} | {} | {} |",
+                r.factor,
+                fixed_opt(shift, 4),
+                f(v.delta_reward_per_step, 4),
+                f(v.delta_falls_per_1000_steps, 2),
+                f(v.action_change_rms, 4)
+            );
+        };
+        row("its mean".into(), None, &r.to_mean);
+        for lv in &r.clamped_to_level_means {
+            let to = format!("its mean at {} = {}", lv.parameter, f(lv.pinned_at, 2));
+            row(to, Some(lv.latent_shift_rms), &lv.run);
+        }
+    }
+    let _ = writeln!(s);
+}
+
+/// The push-recovery table.
+fn push_markdown(s: &mut String, push: &PushRecovery) {
+    let f = fixed_opt;
+    let p = &push.protocol;
+    let n = json_number;
+    let _ = writeln!(
+        s,
+        "## Push recovery (walk {} s, one push, {} s window; recovered = error within the episode's \
+         own mean error over the {} s before the push + {} m/s, held {} s, starting within {} s; a fall \
+         is a failure)\n",
+        n(p.settle_s),
+        n(p.window_s),
+        n(p.baseline_s),
+        n(p.margin_m_s),
+        n(p.hold_s),
+        n(p.return_within_s)
+    );
+    let _ = writeln!(
+        s,
+        "| push (m/s) | pushed | fall rate | recovery rate | mean recovery (s) | peak error (m/s) | post-push return |"
+    );
+    let _ = writeln!(s, "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for m in &push.magnitudes {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            n(m.magnitude),
+            m.pushed,
+            f(m.fall_rate, 2),
+            f(m.recovery_rate, 2),
+            f(m.mean_recovery_s, 2),
+            f(m.mean_peak_error, 2),
+            f(m.mean_post_push_return, 2)
+        );
+    }
 }
 
 /// Markdown tables of a suite result.
-pub fn markdown(report: &serde_json::Value) -> String {
+pub fn markdown(report: &SuiteReport) -> String {
     let mut s = String::new();
-    let f = fmt_fixed;
     let _ = writeln!(
         s,
         "# Evaluation suite: {} (policy version {})\n",
-        report["checkpoint"].as_str().unwrap_or("?"),
-        report["policy_version"]
+        report.checkpoint, report.policy_version
     );
-    if let Some(sweeps) = report["sweeps"].as_array() {
-        let _ = writeln!(
-            s,
-            "## OOD sweeps ({} episodes per level, mean action, eval seed {})\n",
-            report["episodes_per_level"], report["seed"]
-        );
-        for sw in sweeps {
-            let _ = writeln!(s, "### {}\n", sw["name"].as_str().unwrap_or("?"));
-            let _ = writeln!(
-                s,
-                "| level | mean return | 95% CI | fall rate | tracking error (m/s) | length |"
-            );
-            let _ = writeln!(s, "| --- | ---: | ---: | ---: | ---: | ---: |");
-            for l in sw["levels"].as_array().into_iter().flatten() {
-                let ci = &l["ci95_return"];
-                let _ = writeln!(
-                    s,
-                    "| {} | {} | [{}, {}] | {} | {} | {} |",
-                    l["label"].as_str().unwrap_or("?"),
-                    f(&l["mean_return"], 2),
-                    f(&ci[0], 2),
-                    f(&ci[1], 2),
-                    f(&l["fall_rate"], 2),
-                    f(&l["tracking_error_xy"], 3),
-                    f(&l["mean_length"], 0)
-                );
-            }
-            let d = &sw["derived"];
-            let _ = writeln!(
-                s,
-                "\nsensitivity {} | severe mean {} | worst case {} | degradation {} | retention {}\n",
-                f(&d["sensitivity"], 2),
-                f(&d["severe_mean"], 2),
-                f(&d["worst_case"], 2),
-                f(&d["degradation"], 2),
-                f(&d["retention"], 3)
-            );
-        }
+    if let Some(sweeps) = &report.sweeps {
+        sweeps_markdown(&mut s, report, sweeps);
     }
-    if let Some(rep) = report.get("representation") {
-        let _ = writeln!(
-            s,
-            "## Representation ({} samples, {} episodes, {} dims)\n",
-            rep["samples"], rep["episodes"], rep["dim"]
-        );
-        if let Some(skip) = rep["skipped"].as_str() {
-            let _ = writeln!(s, "{skip}\n");
-        }
-        if let Some(t) = rep["targets"].as_array() {
-            let _ = writeln!(
-                s,
-                "Each figure with its permutation null (factor values shuffled across episodes, {} \
-                 permutations): `observed (null 95th percentile, p)`; compare codes of different widths by \
-                 their distance to their own null.\n",
-                rep["permutations"]
-            );
-            let _ = writeln!(
-                s,
-                "| factor target | ridge R² (5 folds by episode) | KSG MI best dim (nats) | KSG MI joint (nats) |"
-            );
-            let _ = writeln!(s, "| --- | ---: | ---: | ---: |");
-            let with_null = |r: &serde_json::Value, key: &str| {
-                let n = &r["null"][key];
-                if n.is_object() {
-                    format!("{} ({}, p {})", f(&r[key], 3), f(&n["null_q95"], 3), f(&n["p"], 2))
-                } else {
-                    f(&r[key], 3)
-                }
-            };
-            for r in t {
-                let _ = writeln!(
-                    s,
-                    "| {} | {} | {} | {} |",
-                    r["target"].as_str().unwrap_or("?"),
-                    with_null(r, "ridge_r2"),
-                    with_null(r, "ksg_mi_best_dim_nats"),
-                    with_null(r, "ksg_mi_joint_nats")
-                );
-            }
-            let d = &rep["disentanglement"];
-            let g = &rep["geometry"];
-            let _ = writeln!(
-                s,
-                "\nMIG {} (episode level; null 95th percentile {}, p {}) | DCI D {} C {} I {} | SAP {} | effective rank {} | (Σσ)²/Σσ² {} | participation ratio {} | condition number {}\n",
-                f(&d["mig"], 3),
-                f(&d["mig_null"]["null_q95"], 3),
-                f(&d["mig_null"]["p"], 2),
-                f(&d["dci_disentanglement"], 3),
-                f(&d["dci_completeness"], 3),
-                f(&d["dci_informativeness"], 3),
-                f(&d["sap"], 3),
-                f(&g["effective_rank"], 2),
-                f(&g["study_rank_ratio"], 2),
-                f(&g["participation_ratio"], 2),
-                f(&g["condition_number"], 1)
-            );
-        }
+    if let Some(rep) = &report.representation {
+        representation_markdown(&mut s, rep);
     }
-    if let Some(iv) = report.get("interventions") {
-        let _ = writeln!(
-            s,
-            "## Interventions (each factor subspace clamped to its mean, or to its mean at one end of its parameter's range)\n"
-        );
-        if let Some(skip) = iv["skipped"].as_str() {
-            let _ = writeln!(s, "{skip}\n");
-        } else {
-            let _ = writeln!(
-                s,
-                "baseline: reward per step {} | falls per 1000 env steps {}\n",
-                f(&iv["baseline_reward_per_step"], 4),
-                f(&iv["baseline_falls_per_1000_steps"], 2)
-            );
-            let _ = writeln!(
-                s,
-                "| factor subspace | clamped to | latent shift (RMS) | Δ reward per step | Δ falls per 1000 steps | action change (RMS) |"
-            );
-            let _ = writeln!(s, "| --- | --- | ---: | ---: | ---: | ---: |");
-            for r in iv["factors"].as_array().into_iter().flatten() {
-                let factor = r["factor"].as_str().unwrap_or("?");
-                let mut row = |to: String, v: &serde_json::Value| {
-                    let _ = writeln!(
-                        s,
-                        "| {factor} | {to} | {} | {} | {} | {} |",
-                        f(&v["latent_shift_rms"], 4),
-                        f(&v["delta_reward_per_step"], 4),
-                        f(&v["delta_falls_per_1000_steps"], 2),
-                        f(&v["action_change_rms"], 4)
-                    );
-                };
-                row("its mean".into(), r);
-                for lv in r["clamped_to_level_means"].as_array().into_iter().flatten() {
-                    let to = format!(
-                        "its mean at {} = {}",
-                        lv["parameter"].as_str().unwrap_or("?"),
-                        f(&lv["pinned_at"], 2)
-                    );
-                    row(to, lv);
-                }
-            }
-            let _ = writeln!(s);
-        }
+    if let Some(iv) = &report.interventions {
+        interventions_markdown(&mut s, iv);
     }
-    if let Some(push) = report["push_recovery"]["magnitudes"].as_array() {
-        let p = &report["push_recovery"]["protocol"];
-        let _ = writeln!(
-            s,
-            "## Push recovery (walk {} s, one push, {} s window; recovered = error within the episode's \
-             own mean error over the {} s before the push + {} m/s, held {} s, starting within {} s; a fall \
-             is a failure)\n",
-            p["settle_s"], p["window_s"], p["baseline_s"], p["margin_m_s"], p["hold_s"], p["return_within_s"]
-        );
-        let _ = writeln!(
-            s,
-            "| push (m/s) | pushed | fall rate | recovery rate | mean recovery (s) | peak error (m/s) | post-push return |"
-        );
-        let _ = writeln!(s, "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
-        for m in push {
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {} | {} | {} | {} |",
-                m["magnitude"],
-                m["pushed"],
-                f(&m["fall_rate"], 2),
-                f(&m["recovery_rate"], 2),
-                f(&m["mean_recovery_s"], 2),
-                f(&m["mean_peak_error"], 2),
-                f(&m["mean_post_push_return"], 2)
-            );
-        }
+    if let Some(push) = &report.push_recovery {
+        push_markdown(&mut s, push);
     }
     s
 }
@@ -249,22 +323,31 @@ pub fn run_suite(
     threads: usize,
     checkpoint: &str,
     out: &Path,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<SuiteReport> {
     let cfg = crate::protocol::in_distribution(task.clone());
     std::fs::create_dir_all(out)?;
     let t0 = Instant::now();
-    let mut report = json!({
-        "checkpoint": checkpoint, "policy_version": driver.policy_version(),
-        "episodes_per_level": episodes, "seed": seed,
-    });
+    let mut report = SuiteReport {
+        checkpoint: checkpoint.into(),
+        policy_version: driver.policy_version(),
+        episodes_per_level: episodes,
+        seed,
+        sweeps: None,
+        push_recovery: None,
+        representation: None,
+        interventions: None,
+        wall_s: 0.0,
+        episodes_total: 0,
+        seconds_per_1000_episodes: None,
+    };
     let mut total_episodes = 0usize;
     if suite == "sweeps" || suite == "all" {
-        report["sweeps"] = run_sweeps(driver, &cfg, episodes, seed, threads)?;
+        report.sweeps = Some(run_sweeps(driver, &cfg, episodes, seed, threads)?);
         total_episodes += study_sweeps().iter().map(|s| s.levels.len()).sum::<usize>() * episodes;
     }
     if suite == "push" || suite == "all" {
         let magnitudes = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0];
-        report["push_recovery"] = run_push_recovery(
+        report.push_recovery = Some(run_push_recovery(
             driver,
             &cfg,
             &magnitudes,
@@ -272,7 +355,7 @@ pub fn run_suite(
             seed,
             threads,
             PushProtocol::default(),
-        )?;
+        )?);
         total_episodes += magnitudes.len() * episodes;
     }
     if suite == "representation" {
@@ -292,30 +375,23 @@ pub fn run_suite(
             seed,
             threads,
         };
-        report["representation"] = run_representation(driver, &rcfg, collect, Some(&collection))?;
-        if report["representation"].get("samples").is_some() {
-            report["representation"]["collection"] = json!("latents.safetensors");
-        }
-        report["interventions"] = run_interventions(driver, &rcfg, 32, 400, seed, threads)?;
+        report.representation = Some(run_representation(driver, &rcfg, collect, Some(&collection))?);
+        report.interventions = Some(run_interventions(driver, &rcfg, 32, 400, seed, threads)?);
     }
     let wall = t0.elapsed().as_secs_f64();
-    report["wall_s"] = json!(wall);
-    report["episodes_total"] = json!(total_episodes);
-    report["seconds_per_1000_episodes"] = if total_episodes > 0 {
-        json!(wall / total_episodes as f64 * 1000.0)
-    } else {
-        json!(null)
-    };
-    std::fs::write(out.join("suite.json"), serde_json::to_vec_pretty(&report)?)?;
+    report.wall_s = wall;
+    report.episodes_total = total_episodes;
+    report.seconds_per_1000_episodes = (total_episodes > 0).then(|| wall / total_episodes as f64 * 1000.0);
+    std::fs::write(out.join("suite.json"), spec::json::pretty(&report))?;
     std::fs::write(out.join("suite.md"), markdown(&report))?;
-    if report.get("sweeps").is_some() {
-        plot_sweeps(&report, &out.join("sweeps"))?;
+    if let Some(sweeps) = &report.sweeps {
+        plot_sweeps(sweeps, &out.join("sweeps"))?;
     }
-    if report.get("push_recovery").is_some() {
-        plot_push(&report, &out.join("push_recovery"))?;
+    if let Some(push) = &report.push_recovery {
+        plot_push(push, &out.join("push_recovery"))?;
     }
-    if let Some(corr) = report["representation"].get("latent_target_correlation") {
-        figures::latent_heatmap(corr, &out.join("latent_correlation"))?;
+    if let Some(rep) = report.representation.as_ref().and_then(RepresentationResult::analysed) {
+        figures::latent_heatmap(&rep.latent_target_correlation, &out.join("latent_correlation"))?;
     }
     Ok(report)
 }
@@ -375,20 +451,25 @@ mod tests {
     fn rates_are_over_the_pushed_episodes_and_absent_when_none_was_pushed() {
         // Every episode fell before the push: no rate at all, not a recovery or fall rate of 0.
         let none = magnitude_summary(2.0, 6, 6, &[]);
-        assert_eq!(none["pushed"], 0);
-        assert_eq!(none["fell_before_push"], 6);
-        for key in ["fall_rate", "recovery_rate", "mean_recovery_s", "mean_peak_error"] {
-            assert!(none[key].is_null(), "{key}: {}", none[key]);
+        assert_eq!(none.pushed, 0);
+        assert_eq!(none.fell_before_push, 6);
+        for (key, rate) in [
+            ("fall_rate", none.fall_rate),
+            ("recovery_rate", none.recovery_rate),
+            ("mean_recovery_s", none.mean_recovery_s),
+            ("mean_peak_error", none.mean_peak_error),
+        ] {
+            assert!(rate.is_none(), "{key}: {rate:?}");
         }
         // Two of six stood until the push: one recovered in 0.02 s, one fell.
         let recovered = score_push(&[0.2], &[0.5, 0.1, 0.1], &[0.1; 3], false, rule(2, 10));
         let fell = score_push(&[0.2], &[0.5, 0.9], &[0.1; 2], true, rule(2, 10));
         let two = magnitude_summary(2.0, 6, 4, &[recovered, fell]);
-        assert_eq!(two["pushed"], 2);
-        assert_eq!(two["fall_rate"], 0.5);
-        assert_eq!(two["recovery_rate"], 0.5);
-        assert!((two["mean_recovery_s"].as_f64().expect("a recovery time") - 0.02).abs() < 1e-6);
-        assert!((two["mean_peak_error"].as_f64().expect("a peak error") - 0.7).abs() < 1e-6);
+        assert_eq!(two.pushed, 2);
+        assert_eq!(two.fall_rate, Some(0.5));
+        assert_eq!(two.recovery_rate, Some(0.5));
+        assert!((two.mean_recovery_s.expect("a recovery time") - 0.02).abs() < 1e-6);
+        assert!((two.mean_peak_error.expect("a peak error") - 0.7).abs() < 1e-6);
     }
 
     #[test]
@@ -403,11 +484,11 @@ mod tests {
     #[test]
     fn derived_metrics_of_a_sweep() {
         let d = derived(&[10.0, 8.0, 6.0, 3.0, 1.0]);
-        assert_eq!(d["sensitivity"], 9.0);
-        assert_eq!(d["severe_mean"], 2.0);
-        assert_eq!(d["worst_case"], 1.0);
-        assert_eq!(d["degradation"], 8.0);
-        assert_eq!(d["retention"], 0.2);
+        assert_eq!(d.sensitivity, Some(9.0));
+        assert_eq!(d.severe_mean, Some(2.0));
+        assert_eq!(d.worst_case, Some(1.0));
+        assert_eq!(d.degradation, Some(8.0));
+        assert_eq!(d.retention, Some(0.2));
     }
 
     #[test]

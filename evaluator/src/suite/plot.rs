@@ -7,23 +7,19 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::figures::{Figure, save};
+use super::{PushRecovery, SweepResult};
 
-struct Sweeps<'a>(&'a serde_json::Value);
+struct Sweeps<'a>(&'a [SweepResult]);
 
-/// (x, mean return, CI low, CI high, fall rate) of each level of one sweep.
-fn sweep_points(sweep: &serde_json::Value) -> Vec<(f64, f64, f64, f64, f64)> {
-    sweep["levels"]
-        .as_array()
-        .into_iter()
-        .flatten()
+/// (x, mean return, CI low, CI high, fall rate) of each level of one sweep with a mean return
+/// and its interval.
+fn sweep_points(sweep: &SweepResult) -> Vec<(f64, f64, f64, f64, f64)> {
+    sweep
+        .levels
+        .iter()
         .filter_map(|l| {
-            Some((
-                l["x"].as_f64()?,
-                l["mean_return"].as_f64()?,
-                l["ci95_return"][0].as_f64()?,
-                l["ci95_return"][1].as_f64()?,
-                l["fall_rate"].as_f64()?,
-            ))
+            let [lo, hi] = l.ci95_return?;
+            Some((l.x, l.mean_return?, lo, hi, l.fall_rate))
         })
         .collect()
 }
@@ -33,9 +29,8 @@ impl Figure for Sweeps<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let sweeps = self.0["sweeps"].as_array().cloned().unwrap_or_default();
         let panels = root.split_evenly((2, 3));
-        for (panel, sw) in panels.iter().zip(&sweeps) {
+        for (panel, sw) in panels.iter().zip(self.0) {
             let pts = sweep_points(sw);
             if pts.is_empty() {
                 continue;
@@ -49,7 +44,7 @@ impl Figure for Sweeps<'_> {
             let pad = ((ymax - ymin) * 0.1).max(1e-3);
             let xpad = 0.05 * (xmax - xmin + 1e-9);
             let mut chart = ChartBuilder::on(panel)
-                .caption(sw["name"].as_str().unwrap_or("?"), ("sans-serif", 22))
+                .caption(&sw.name, ("sans-serif", 22))
                 .margin(10)
                 .x_label_area_size(40)
                 .y_label_area_size(55)
@@ -58,7 +53,7 @@ impl Figure for Sweeps<'_> {
                 .set_secondary_coord(xmin - xpad..xmax + xpad, 0.0..1.0);
             chart
                 .configure_mesh()
-                .x_desc(sw["x_label"].as_str().unwrap_or(""))
+                .x_desc(&sw.x_label)
                 .y_desc("mean return (blue)")
                 .label_style(("sans-serif", 14))
                 .draw()?;
@@ -81,8 +76,8 @@ impl Figure for Sweeps<'_> {
 
 /// Every sweep's mean return (95 % CI bars over episodes) and fall rate per level, one panel
 /// each, as `<stem>.png` and `<stem>.svg`.
-pub fn plot_sweeps(report: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
-    save(&Sweeps(report), stem, (1500, 900))
+pub fn plot_sweeps(sweeps: &[SweepResult], stem: &Path) -> anyhow::Result<()> {
+    save(&Sweeps(sweeps), stem, (1500, 900))
 }
 
 struct Push(Vec<(f64, f64, f64)>);
@@ -124,19 +119,12 @@ impl Figure for Push {
 }
 
 /// Push recovery: fall rate and recovery rate against push magnitude, as `<stem>.png` and
-/// `<stem>.svg` (nothing when the report has no magnitudes).
-pub fn plot_push(report: &serde_json::Value, stem: &Path) -> anyhow::Result<()> {
-    let pts: Vec<(f64, f64, f64)> = report["push_recovery"]["magnitudes"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|m| {
-            Some((
-                m["magnitude"].as_f64()?,
-                m["fall_rate"].as_f64()?,
-                m["recovery_rate"].as_f64()?,
-            ))
-        })
+/// `<stem>.svg` (nothing when no magnitude had a pushed episode).
+pub fn plot_push(push: &PushRecovery, stem: &Path) -> anyhow::Result<()> {
+    let pts: Vec<(f64, f64, f64)> = push
+        .magnitudes
+        .iter()
+        .filter_map(|m| Some((m.magnitude, m.fall_rate?, m.recovery_rate?)))
         .collect();
     if pts.is_empty() {
         return Ok(());

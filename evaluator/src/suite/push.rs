@@ -5,7 +5,7 @@
 
 use actor::CheckpointDriver;
 use rand::SeedableRng;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 use sim::dynamics::DynamicsPins;
 use sim::{PushEvent, SimConfig};
 
@@ -111,6 +111,58 @@ pub fn score_push(pre: &[f32], errors: &[f32], rewards: &[f32], fell: bool, rule
     outcome
 }
 
+/// Push recovery's results (`suite.json`'s `push_recovery`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PushRecovery {
+    /// The protocol the rows were measured with.
+    pub protocol: ProtocolReport,
+    /// One row per push magnitude.
+    pub magnitudes: Vec<MagnitudeRow>,
+}
+
+/// [`PushProtocol`] as recorded in a result, seconds and m/s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolReport {
+    /// Walking time before the push.
+    pub settle_s: f64,
+    /// Observed window after the push.
+    pub window_s: f64,
+    /// Length of the pre-push tracking baseline.
+    pub baseline_s: f64,
+    /// Margin over the baseline.
+    pub margin_m_s: f64,
+    /// Hold period.
+    pub hold_s: f64,
+    /// Latest start of the hold period after the push.
+    pub return_within_s: f64,
+}
+
+/// One push magnitude's outcomes. The rates are over the pushed episodes only, and `None`
+/// when none was pushed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MagnitudeRow {
+    /// Push magnitude, m/s.
+    pub magnitude: f64,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes still standing at the push.
+    pub pushed: usize,
+    /// Episodes that fell before the push (not pushed).
+    pub fell_before_push: usize,
+    /// Share of the pushed episodes that fell in the window.
+    pub fall_rate: Option<f64>,
+    /// Share of the pushed episodes that recovered.
+    pub recovery_rate: Option<f64>,
+    /// Mean recovery time of the recovered, s.
+    pub mean_recovery_s: Option<f64>,
+    /// Mean peak tracking error in the window, m/s.
+    pub mean_peak_error: Option<f64>,
+    /// Mean return over the window.
+    pub mean_post_push_return: Option<f64>,
+    /// Mean recovery threshold (pre-push error + margin), m/s.
+    pub mean_threshold: Option<f64>,
+}
+
 /// One magnitude's row: the rates are over the pushed episodes only, and null when none was
 /// pushed (every episode fell before the push): a policy that never stood has no recovery rate,
 /// not a rate of 0.
@@ -119,24 +171,24 @@ pub fn magnitude_summary(
     episodes: usize,
     fell_before_push: usize,
     outcomes: &[PushOutcome],
-) -> serde_json::Value {
+) -> MagnitudeRow {
     let mean = |values: Vec<f64>| -> Option<f64> {
         (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
     };
     let share = |hits: usize| -> Option<f64> { (!outcomes.is_empty()).then(|| hits as f64 / outcomes.len() as f64) };
     let recovered: Vec<f64> = outcomes.iter().filter_map(|o| o.recovery_s.map(f64::from)).collect();
-    json!({
-        "magnitude": magnitude,
-        "episodes": episodes,
-        "pushed": outcomes.len(),
-        "fell_before_push": fell_before_push,
-        "fall_rate": share(outcomes.iter().filter(|o| o.fell).count()),
-        "recovery_rate": share(recovered.len()),
-        "mean_recovery_s": mean(recovered),
-        "mean_peak_error": mean(outcomes.iter().map(|o| o.peak_error as f64).collect()),
-        "mean_post_push_return": mean(outcomes.iter().map(|o| o.post_push_return as f64).collect()),
-        "mean_threshold": mean(outcomes.iter().map(|o| o.threshold as f64).collect()),
-    })
+    MagnitudeRow {
+        magnitude: f64::from(magnitude),
+        episodes,
+        pushed: outcomes.len(),
+        fell_before_push,
+        fall_rate: share(outcomes.iter().filter(|o| o.fell).count()),
+        recovery_rate: share(recovered.len()),
+        mean_recovery_s: mean(recovered),
+        mean_peak_error: mean(outcomes.iter().map(|o| o.peak_error as f64).collect()),
+        mean_post_push_return: mean(outcomes.iter().map(|o| o.post_push_return as f64).collect()),
+        mean_threshold: mean(outcomes.iter().map(|o| o.threshold as f64).collect()),
+    }
 }
 
 /// Runs push recovery at each magnitude.
@@ -148,7 +200,7 @@ pub fn run_push_recovery(
     seed: u64,
     threads: usize,
     protocol: PushProtocol,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<PushRecovery> {
     let dt = cfg.control_dt_s();
     let push_step = (protocol.settle_s / dt).round() as u32;
     let baseline_steps = (protocol.baseline_s / dt).round() as u32;
@@ -209,12 +261,15 @@ pub fn run_push_recovery(
         let fell_before_push = fell_before.iter().filter(|f| **f).count();
         out.push(magnitude_summary(m, episodes, fell_before_push, &outcomes));
     }
-    Ok(json!({
-        "protocol": {
-            "settle_s": round6(protocol.settle_s), "window_s": round6(protocol.window_s()),
-            "baseline_s": round6(protocol.baseline_s), "margin_m_s": round6(protocol.margin),
-            "hold_s": round6(protocol.hold_s), "return_within_s": round6(protocol.return_within_s),
+    Ok(PushRecovery {
+        protocol: ProtocolReport {
+            settle_s: round6(protocol.settle_s),
+            window_s: round6(protocol.window_s()),
+            baseline_s: round6(protocol.baseline_s),
+            margin_m_s: round6(protocol.margin),
+            hold_s: round6(protocol.hold_s),
+            return_within_s: round6(protocol.return_within_s),
         },
-        "magnitudes": out,
-    }))
+        magnitudes: out,
+    })
 }

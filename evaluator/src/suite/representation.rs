@@ -6,9 +6,229 @@ use std::path::Path;
 
 use actor::CheckpointDriver;
 use rand::{Rng, SeedableRng};
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 use sim::dynamics::DynamicsPins;
 use sim::{SimConfig, VecEnv};
+
+/// The representation suite's result (`suite.json`'s `representation`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RepresentationResult {
+    /// The analyses.
+    Analysed(Box<Representation>),
+    /// Why there was nothing to analyse.
+    Skipped(Skipped),
+}
+
+impl RepresentationResult {
+    /// The analyses, unless skipped.
+    pub fn analysed(&self) -> Option<&Representation> {
+        match self {
+            Self::Analysed(r) => Some(r),
+            Self::Skipped(_) => None,
+        }
+    }
+}
+
+/// A part of the suite that did not apply to the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Skipped {
+    /// Why.
+    pub skipped: String,
+}
+
+/// The analyses of a collected representation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Representation {
+    /// Samples collected (envs x steps).
+    pub samples: usize,
+    /// Episodes among them (independent factor draws).
+    pub episodes: usize,
+    /// Width of the representation.
+    pub dim: usize,
+    /// Forced-reset period, control steps.
+    pub window_steps: usize,
+    /// Permutations behind each null.
+    pub permutations: usize,
+    /// Per varying factor target.
+    pub targets: Vec<TargetResult>,
+    /// Disentanglement over the varying targets (`None` without a varying target or a split).
+    pub disentanglement: Option<Disentanglement>,
+    /// Pearson correlation of each latent dimension with each varying target.
+    pub latent_target_correlation: Correlation,
+    /// Geometry of the representation.
+    pub geometry: GeometryReport,
+    /// The collected samples' file, beside the result.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collection: Option<String>,
+}
+
+/// The probes and mutual information of one factor target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetResult {
+    /// Factor target name.
+    pub target: String,
+    /// Ridge probe R² (5 folds grouped by episode).
+    #[serde(with = "spec::json::nan_as_null")]
+    pub ridge_r2: f64,
+    /// The ridge penalty chosen in each fold.
+    pub ridge_alphas: Vec<f64>,
+    /// MLP probe R².
+    #[serde(with = "spec::json::nan_as_null")]
+    pub mlp_r2: f64,
+    /// KSG mutual information of the best single dimension, nats (episode level).
+    #[serde(with = "spec::json::nan_as_null")]
+    pub ksg_mi_best_dim_nats: f64,
+    /// KSG mutual information of the whole code, nats (episode level).
+    pub ksg_mi_joint_nats: Option<f64>,
+    /// Each figure against its permutation null.
+    pub null: TargetNulls,
+}
+
+/// The permutation nulls of a [`TargetResult`]'s figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetNulls {
+    /// Of the ridge R².
+    pub ridge_r2: NullTest,
+    /// Of the best dimension's MI.
+    pub ksg_mi_best_dim_nats: NullTest,
+    /// Of the joint MI.
+    pub ksg_mi_joint_nats: Option<NullTest>,
+}
+
+/// A figure against its permutation null.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NullTest {
+    /// The figure.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub observed: f64,
+    /// Mean of the finite null figures.
+    pub null_mean: Option<f64>,
+    /// Their 95th percentile.
+    pub null_q95: Option<f64>,
+    /// (1 + #null >= observed) / (1 + #null).
+    pub p: f64,
+}
+
+/// MIG (episode level), DCI and SAP.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Disentanglement {
+    /// Mutual information gap.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub mig: f64,
+    /// Episodes behind it.
+    pub mig_episodes: usize,
+    /// Its permutation null.
+    pub mig_null: NullTest,
+    /// DCI disentanglement.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub dci_disentanglement: f64,
+    /// DCI completeness.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub dci_completeness: f64,
+    /// DCI informativeness.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub dci_informativeness: f64,
+    /// Separated attribute predictability.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub sap: f64,
+}
+
+/// Correlations of latent dimensions with factor targets.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Correlation {
+    /// Row names (the varying targets).
+    pub targets: Vec<String>,
+    /// Targets x dimensions.
+    pub matrix: Vec<Vec<f64>>,
+}
+
+/// The geometry figures reported.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GeometryReport {
+    /// exp(entropy of the normalized singular values).
+    #[serde(with = "spec::json::nan_as_null")]
+    pub effective_rank: f64,
+    /// The study's (Σσ)²/Σσ².
+    #[serde(with = "spec::json::nan_as_null")]
+    pub study_rank_ratio: f64,
+    /// Participation ratio of the eigenvalues.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub participation_ratio: f64,
+    /// Largest over smallest singular value.
+    #[serde(with = "spec::json::nan_as_null")]
+    pub condition_number: f64,
+}
+
+/// The interventions' result (`suite.json`'s `interventions`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum InterventionsResult {
+    /// The clamped runs.
+    Run(Box<Interventions>),
+    /// Why there were none.
+    Skipped(Skipped),
+}
+
+/// Clamps of DynaMITE's factor subspaces against the unclamped run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Interventions {
+    /// Envs per run.
+    pub envs: usize,
+    /// Control steps per run.
+    pub steps: usize,
+    /// The unclamped run's reward per env step.
+    pub baseline_reward_per_step: f64,
+    /// The unclamped run's falls per 1000 env steps.
+    pub baseline_falls_per_1000_steps: f64,
+    /// What each clamp holds the subspace at.
+    pub clamped_to: String,
+    /// Per factor subspace.
+    pub factors: Vec<FactorIntervention>,
+}
+
+/// One run with a clamp.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClampedRun {
+    /// Reward per env step.
+    pub reward_per_step: f64,
+    /// Its change against the unclamped run.
+    pub delta_reward_per_step: f64,
+    /// Falls per 1000 env steps.
+    pub falls_per_1000_steps: f64,
+    /// Its change against the unclamped run.
+    pub delta_falls_per_1000_steps: f64,
+    /// RMS change of the mean action on the same inputs.
+    pub action_change_rms: f64,
+}
+
+/// A factor subspace clamped to its mean, and to its mean at each end of its parameter's range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FactorIntervention {
+    /// Subspace name.
+    pub factor: String,
+    /// Its latent dimensions, [start, end).
+    pub dims: [usize; 2],
+    /// Clamped to its mean over the unclamped run.
+    #[serde(flatten)]
+    pub to_mean: ClampedRun,
+    /// Clamped to its mean over runs with the parameter pinned at each end of its range.
+    pub clamped_to_level_means: Vec<LevelClamp>,
+}
+
+/// A clamp to the subspace's mean at one end of its parameter's range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LevelClamp {
+    /// The parameter pinned.
+    pub parameter: String,
+    /// Its value.
+    pub pinned_at: f64,
+    /// RMS distance of the level's mean from the unclamped mean.
+    pub latent_shift_rms: f64,
+    /// The clamped run.
+    #[serde(flatten)]
+    pub run: ClampedRun,
+}
 
 /// A sample's episode id is `env * EPISODE_ID_STRIDE + that env's episode counter`: one u64
 /// that names the episode for the grouped folds, and splits back into its two parts.
@@ -82,20 +302,20 @@ pub struct Collection {
 
 /// A figure against its permutation null: the factor values shuffled across episodes (every
 /// sample of an episode keeps its episode's shuffled value) and the figure recomputed.
-fn against_null(observed: f64, null: &[f64]) -> serde_json::Value {
+fn against_null(observed: f64, null: &[f64]) -> NullTest {
     let mut sorted: Vec<f64> = null.iter().copied().filter(|x| x.is_finite()).collect();
     sorted.sort_by(f64::total_cmp);
     let q95 = sorted
         .get(((sorted.len() as f64 * 0.95).ceil() as usize).saturating_sub(1))
         .copied();
     let above = sorted.iter().filter(|x| **x >= observed).count();
-    json!({
-        "observed": observed,
-        "null_mean": (!sorted.is_empty()).then(|| sorted.iter().sum::<f64>() / sorted.len() as f64),
-        "null_q95": q95,
+    NullTest {
+        observed,
+        null_mean: (!sorted.is_empty()).then(|| sorted.iter().sum::<f64>() / sorted.len() as f64),
+        null_q95: q95,
         // (1 + #null >= observed) / (1 + #null): never 0 with a finite null.
-        "p": (1 + above) as f64 / (1 + sorted.len()) as f64,
-    })
+        p: (1 + above) as f64 / (1 + sorted.len()) as f64,
+    }
 }
 
 /// A permutation of `0..n` from `rng` (Fisher-Yates).
@@ -122,7 +342,7 @@ pub fn run_representation(
     cfg: &SimConfig,
     c: Collection,
     dump: Option<&Path>,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<RepresentationResult> {
     let Collection {
         envs,
         steps,
@@ -142,7 +362,9 @@ pub fn run_representation(
         let targets = venv.factor_targets();
         let acted = driver.act_full(&obs)?;
         let Some((features, d)) = acted.features.clone() else {
-            return Ok(json!({ "skipped": "this model has no representation to analyse (MLP)" }));
+            return Ok(RepresentationResult::Skipped(Skipped {
+                skipped: "this model has no representation to analyse (MLP)".into(),
+            }));
         };
         dim = d;
         z.extend(features.iter().map(|&x| f64::from(x)));
@@ -244,15 +466,19 @@ pub fn run_representation(
             null_best.push(best_dim(&y_perm_ep));
             null_joint.extend(mi::ksg(&z_ep, dim, &y_perm_ep, 1, 5));
         }
-        per_target.push(json!({
-            "target": sim::dynamics::TARGET_NAMES[k], "ridge_r2": r2, "ridge_alphas": alphas, "mlp_r2": mlp_r2[vi],
-            "ksg_mi_best_dim_nats": best, "ksg_mi_joint_nats": joint,
-            "null": {
-                "ridge_r2": against_null(r2, &null_r2),
-                "ksg_mi_best_dim_nats": against_null(best, &null_best),
-                "ksg_mi_joint_nats": joint.map(|j| against_null(j, &null_joint)),
+        per_target.push(TargetResult {
+            target: sim::dynamics::TARGET_NAMES[k].into(),
+            ridge_r2: r2,
+            ridge_alphas: alphas,
+            mlp_r2: mlp_r2[vi],
+            ksg_mi_best_dim_nats: best,
+            ksg_mi_joint_nats: joint,
+            null: TargetNulls {
+                ridge_r2: against_null(r2, &null_r2),
+                ksg_mi_best_dim_nats: against_null(best, &null_best),
+                ksg_mi_joint_nats: joint.map(|j| against_null(j, &null_joint)),
             },
-        }));
+        });
     }
     let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
     let test: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 1).collect();
@@ -282,29 +508,44 @@ pub fn run_representation(
                 disentangle::mig(&z_ep, dim, &shuffled, m, 20)
             })
             .collect();
-        json!({
-            "mig": mig, "mig_episodes": first_row.len(), "mig_null": against_null(mig, &null_mig),
-            "dci_disentanglement": dci.disentanglement, "dci_completeness": dci.completeness,
-            "dci_informativeness": dci.informativeness,
-            "sap": disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
+        Some(Disentanglement {
+            mig,
+            mig_episodes: first_row.len(),
+            mig_null: against_null(mig, &null_mig),
+            dci_disentanglement: dci.disentanglement,
+            dci_completeness: dci.completeness,
+            dci_informativeness: dci.informativeness,
+            sap: disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
         })
     } else {
-        json!(null)
+        None
     };
     let g = geometry::geometry(&z, dim);
-    Ok(json!({
-        "samples": n, "episodes": groups.iter().collect::<std::collections::BTreeSet<_>>().len(), "dim": dim,
-        "window_steps": window, "permutations": permutations,
-        "targets": per_target, "disentanglement": disentanglement,
-        "latent_target_correlation": {
-            "targets": varying.iter().map(|&k| sim::dynamics::TARGET_NAMES[k]).collect::<Vec<_>>(),
-            "matrix": correlation,
+    Ok(RepresentationResult::Analysed(Box::new(Representation {
+        samples: n,
+        episodes: groups.iter().collect::<std::collections::BTreeSet<_>>().len(),
+        dim,
+        window_steps: window,
+        permutations,
+        targets: per_target,
+        disentanglement,
+        latent_target_correlation: Correlation {
+            targets: varying
+                .iter()
+                .map(|&k| sim::dynamics::TARGET_NAMES[k].to_string())
+                .collect(),
+            matrix: correlation,
         },
-        "geometry": {
-            "effective_rank": g.effective_rank, "study_rank_ratio": g.study_rank_ratio,
-            "participation_ratio": g.participation_ratio, "condition_number": g.condition_number,
+        geometry: GeometryReport {
+            effective_rank: g.effective_rank,
+            study_rank_ratio: g.study_rank_ratio,
+            participation_ratio: g.participation_ratio,
+            condition_number: g.condition_number,
         },
-    }))
+        collection: dump
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned()),
+    })))
 }
 
 /// Runs the policy `steps` control steps on `envs` envs under `pins` with an optional latent
@@ -402,17 +643,19 @@ fn clamped_run(
     values: &[f64],
     (base_reward, base_falls): (f64, f64),
     run: (usize, usize, u64, usize),
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<ClampedRun> {
     let clamp = policy::LatentClamp {
         start,
         values: values.iter().map(|&x| x as f32).collect(),
     };
     let (reward, falls, action_rms, _) = intervention_run(driver, cfg, DynamicsPins::default(), Some(&clamp), run)?;
-    Ok(json!({
-        "reward_per_step": reward, "delta_reward_per_step": reward - base_reward,
-        "falls_per_1000_steps": falls, "delta_falls_per_1000_steps": falls - base_falls,
-        "action_change_rms": action_rms,
-    }))
+    Ok(ClampedRun {
+        reward_per_step: reward,
+        delta_reward_per_step: reward - base_reward,
+        falls_per_1000_steps: falls,
+        delta_falls_per_1000_steps: falls - base_falls,
+        action_change_rms: action_rms,
+    })
 }
 
 /// Interventions on DynaMITE's factor subspaces, each run on the task's own dynamics: every
@@ -428,13 +671,15 @@ pub fn run_interventions(
     steps: usize,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<InterventionsResult> {
     let pc = driver.config().clone();
     if pc.kind != policy::ModelKind::Dynamite
         || pc.latent != policy::LatentKind::Factorized
         || !pc.head_input().reads_latent()
     {
-        return Ok(json!({ "skipped": "interventions need DynaMITE heads conditioned on a factorized latent" }));
+        return Ok(InterventionsResult::Skipped(Skipped {
+            skipped: "interventions need DynaMITE heads conditioned on a factorized latent".into(),
+        }));
     }
     let run = (envs, steps, seed, threads);
     let free = DynamicsPins::default();
@@ -445,14 +690,12 @@ pub fn run_interventions(
     let mut rows = Vec::new();
     for ((name, &width), (parameter, ends)) in names.iter().zip(&pc.factor_latent_dims).zip(&levels) {
         let base = (base_reward, base_falls);
-        let mut row = clamped_run(driver, cfg, start, &z_mean[start..start + width], base, run)?;
-        row["factor"] = json!(name);
-        row["dims"] = json!([start, start + width]);
+        let to_mean = clamped_run(driver, cfg, start, &z_mean[start..start + width], base, run)?;
         let mut swaps = Vec::new();
         for (value, pins) in ends {
             let (_, _, _, z_level) = intervention_run(driver, cfg, *pins, None, run)?;
             let level = &z_level[start..start + width];
-            let mut swap = clamped_run(driver, cfg, start, level, base, run)?;
+            let swap = clamped_run(driver, cfg, start, level, base, run)?;
             // How far the level's mean lies from the unclamped mean (0: the subspace does not
             // respond to this parameter, so the clamp cannot tell the policy anything new).
             let shift = level
@@ -461,21 +704,29 @@ pub fn run_interventions(
                 .map(|(a, b)| (a - b).powi(2))
                 .sum::<f64>()
                 / width as f64;
-            swap["latent_shift_rms"] = json!(shift.sqrt());
-            swap["parameter"] = json!(parameter);
-            swap["pinned_at"] = json!(value);
-            swaps.push(swap);
+            swaps.push(LevelClamp {
+                parameter: (*parameter).into(),
+                pinned_at: *value,
+                latent_shift_rms: shift.sqrt(),
+                run: swap,
+            });
         }
-        row["clamped_to_level_means"] = json!(swaps);
-        rows.push(row);
+        rows.push(FactorIntervention {
+            factor: (*name).into(),
+            dims: [start, start + width],
+            to_mean,
+            clamped_to_level_means: swaps,
+        });
         start += width;
     }
-    Ok(json!({
-        "envs": envs, "steps": steps, "baseline_reward_per_step": base_reward,
-        "baseline_falls_per_1000_steps": base_falls,
-        "clamped_to": "the subspace's mean over the unclamped run; clamped_to_level_means: its mean over a run with the parameter pinned at each end of its range",
-        "factors": rows,
-    }))
+    Ok(InterventionsResult::Run(Box::new(Interventions {
+        envs,
+        steps,
+        baseline_reward_per_step: base_reward,
+        baseline_falls_per_1000_steps: base_falls,
+        clamped_to: "the subspace's mean over the unclamped run; clamped_to_level_means: its mean over a run with the parameter pinned at each end of its range".into(),
+        factors: rows,
+    })))
 }
 
 #[cfg(test)]
@@ -486,11 +737,11 @@ mod tests {
     fn a_figure_is_read_against_its_permutation_null() {
         let null: Vec<f64> = (0..19).map(|i| i as f64 * 0.01).collect();
         let high = against_null(0.5, &null);
-        assert_eq!(high["p"], 0.05, "above every one of 19 nulls: p = 1/20");
-        assert!((high["null_q95"].as_f64().expect("q95") - 0.18).abs() < 1e-12);
-        assert_eq!(against_null(-1.0, &null)["p"], 1.0);
+        assert_eq!(high.p, 0.05, "above every one of 19 nulls: p = 1/20");
+        assert!((high.null_q95.expect("q95") - 0.18).abs() < 1e-12);
+        assert_eq!(against_null(-1.0, &null).p, 1.0);
         let mid = against_null(0.095, &null);
-        assert_eq!(mid["p"], 10.0 / 20.0, "9 of 19 nulls reach it: (1 + 9) / 20");
+        assert_eq!(mid.p, 10.0 / 20.0, "9 of 19 nulls reach it: (1 + 9) / 20");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let mut p = permutation(50, &mut rng);
         assert_ne!(p, (0..50).collect::<Vec<_>>());

@@ -3,7 +3,7 @@
 use crate::stats::summarize;
 use actor::CheckpointDriver;
 use rand::{Rng, SeedableRng};
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 use sim::dynamics::DynamicsPins;
 use sim::{EpisodeSummary, PushEvent, SimConfig, VecEnv};
 
@@ -180,7 +180,59 @@ pub(super) fn run_episodes(
     Ok(done.into_iter().flatten().collect())
 }
 
-fn level_result(eps: &[EpisodeSummary]) -> serde_json::Value {
+/// One sweep's results (an entry of `suite.json`'s `sweeps`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepResult {
+    /// Sweep name (`friction`, `push`, ...).
+    pub name: String,
+    /// X-axis label of its plot.
+    pub x_label: String,
+    /// Per level, in sweep order (level 0 is the in-distribution reference).
+    pub levels: Vec<LevelResult>,
+    /// Derived metrics over the levels' mean returns.
+    pub derived: Derived,
+}
+
+/// One sweep level's outcomes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LevelResult {
+    /// Label in tables.
+    pub label: String,
+    /// Position on the plot's x axis.
+    pub x: f64,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Mean return (`None` below two episodes, as are its spread and interval).
+    pub mean_return: Option<f64>,
+    /// Standard deviation of the returns.
+    pub sd_return: Option<f64>,
+    /// 95 % t-interval of the mean return.
+    pub ci95_return: Option<[f64; 2]>,
+    /// Fraction of episodes that fell.
+    pub fall_rate: f64,
+    /// Mean tracking error of the episodes that measured it, m/s.
+    pub tracking_error_xy: Option<f64>,
+    /// Mean episode length, control steps.
+    pub mean_length: f64,
+}
+
+/// A sweep's derived metrics (`None` where a level has no mean return, or for the retention
+/// when the reference return is 0).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Derived {
+    /// Best minus worst level.
+    pub sensitivity: Option<f64>,
+    /// Mean of the two worst levels.
+    pub severe_mean: Option<f64>,
+    /// Worst level.
+    pub worst_case: Option<f64>,
+    /// Reference level minus the severe mean.
+    pub degradation: Option<f64>,
+    /// Severe mean over the reference level.
+    pub retention: Option<f64>,
+}
+
+fn level_result(eps: &[EpisodeSummary], lvl: &Level) -> LevelResult {
     let returns: Vec<f64> = eps.iter().map(|e| e.total_reward as f64).collect();
     let s = summarize(&returns, 0.95).ok();
     let falls = eps.iter().filter(|e| e.reason.is_termination()).count();
@@ -189,30 +241,37 @@ fn level_result(eps: &[EpisodeSummary]) -> serde_json::Value {
         .map(|e| e.tracking_error_xy as f64)
         .filter(|x| x.is_finite())
         .collect();
-    json!({
-        "episodes": eps.len(),
-        "mean_return": s.map(|s| s.mean),
-        "sd_return": s.map(|s| s.sd),
-        "ci95_return": s.map(|s| [s.ci_low, s.ci_high]),
-        "fall_rate": falls as f64 / eps.len().max(1) as f64,
-        "tracking_error_xy": if track.is_empty() { None } else { Some(track.iter().sum::<f64>() / track.len() as f64) },
-        "mean_length": eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len().max(1) as f64,
-    })
+    LevelResult {
+        label: lvl.label.clone(),
+        x: lvl.x,
+        episodes: eps.len(),
+        mean_return: s.and_then(|s| spec::json::finite(s.mean)),
+        sd_return: s.and_then(|s| spec::json::finite(s.sd)),
+        ci95_return: s.map(|s| [s.ci_low, s.ci_high]),
+        fall_rate: falls as f64 / eps.len().max(1) as f64,
+        tracking_error_xy: if track.is_empty() {
+            None
+        } else {
+            Some(track.iter().sum::<f64>() / track.len() as f64)
+        },
+        mean_length: eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len().max(1) as f64,
+    }
 }
 
 /// Sensitivity, severe mean, worst case, degradation and retention of a sweep's mean returns.
-pub fn derived(means: &[f64]) -> serde_json::Value {
+pub fn derived(means: &[f64]) -> Derived {
     let mut sorted = means.to_vec();
     sorted.sort_by(f64::total_cmp);
     let severe = sorted.iter().take(2).sum::<f64>() / sorted.len().min(2) as f64;
     let id = means[0];
-    json!({
-        "sensitivity": sorted[sorted.len() - 1] - sorted[0],
-        "severe_mean": severe,
-        "worst_case": sorted[0],
-        "degradation": id - severe,
-        "retention": if id.abs() > 1e-12 { Some(severe / id) } else { None },
-    })
+    let finite = spec::json::finite;
+    Derived {
+        sensitivity: finite(sorted[sorted.len() - 1] - sorted[0]),
+        severe_mean: finite(severe),
+        worst_case: finite(sorted[0]),
+        degradation: finite(id - severe),
+        retention: if id.abs() > 1e-12 { finite(severe / id) } else { None },
+    }
 }
 
 /// Runs the sweeps.
@@ -222,7 +281,7 @@ pub fn run_sweeps(
     episodes: usize,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<Vec<SweepResult>> {
     let step_s = cfg.control_dt_s();
     let push_steps: Vec<u32> = [5.0f32, 10.0, 15.0]
         .iter()
@@ -241,16 +300,15 @@ pub fn run_sweeps(
                 })
                 .collect();
             let eps = run_episodes(driver, cfg, lvl.pins, pushes, seed, threads, |_, _, _| {})?;
-            let mut r = level_result(&eps);
-            r["label"] = json!(lvl.label);
-            r["x"] = json!(lvl.x);
-            levels.push(r);
+            levels.push(level_result(&eps, lvl));
         }
-        let means: Vec<f64> = levels
-            .iter()
-            .map(|l| l["mean_return"].as_f64().unwrap_or(f64::NAN))
-            .collect();
-        out.push(json!({ "name": sweep.name, "x_label": sweep.x_label, "levels": levels, "derived": derived(&means) }));
+        let means: Vec<f64> = levels.iter().map(|l| l.mean_return.unwrap_or(f64::NAN)).collect();
+        out.push(SweepResult {
+            name: sweep.name.into(),
+            x_label: sweep.x_label.into(),
+            derived: derived(&means),
+            levels,
+        });
     }
-    Ok(json!(out))
+    Ok(out)
 }

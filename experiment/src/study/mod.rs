@@ -1,4 +1,4 @@
-//! `dynamite study --preset pilot|paper`: trains and evaluates a grid of runs (models x seeds x
+//! The study (`dynamite study --preset pilot|paper`): trains and evaluates a grid of runs (models x seeds x
 //! tasks), then writes the study report. Every stage is resumable and skips what is done: a run
 //! whose newest checkpoint has reached the budget is not trained again, a partly trained one is
 //! resumed exactly from its checkpoint, and an evaluation whose JSON exists is not rerun. So the
@@ -14,31 +14,26 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use crate::config::ConfigArgs;
-
-mod report;
+pub mod report;
 pub use report::write_report;
 
-/// Arguments of `dynamite study`.
-#[derive(Debug, clap::Args)]
-pub struct StudyArgs {
+/// What `dynamite study` does.
+#[derive(Debug, Clone)]
+pub struct StudyRun {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
     /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
-    #[arg(long, value_parser = ["pilot", "paper"])]
-    preset: String,
+    pub preset: String,
     /// Print the grid and its estimated cost; run nothing.
-    #[arg(long)]
-    dry_run: bool,
+    pub dry_run: bool,
     /// Only write the report from what has been trained and evaluated so far.
-    #[arg(long)]
-    report_only: bool,
+    pub report_only: bool,
     /// Start even though the estimated cost exceeds a day of this machine (the `paper` preset).
-    #[arg(long)]
-    yes: bool,
+    pub yes: bool,
     /// Simulation threads for the evaluations.
-    #[arg(long, default_value_t = 2)]
-    threads: usize,
+    pub threads: usize,
+    /// The build recorded in the training runs' metrics.
+    pub build: String,
 }
 
 /// A study grid and its budgets.
@@ -229,8 +224,8 @@ fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
     Ok(Some((it, stem)))
 }
 
-fn config_args(p: &Preset, cell: &Cell) -> ConfigArgs {
-    ConfigArgs {
+fn config_layers(p: &Preset, cell: &Cell) -> spec::Layers {
+    spec::Layers {
         task: cell.task.into(),
         gains: "train".into(),
         rewards: "isaaclab".into(),
@@ -247,7 +242,7 @@ fn config_args(p: &Preset, cell: &Cell) -> ConfigArgs {
 }
 
 /// Trains one cell to the budget (fresh, resumed, or skipped when done); returns its final stem.
-fn train_cell(p: &Preset, cell: &Cell) -> anyhow::Result<PathBuf> {
+fn train_cell(p: &Preset, cell: &Cell, build: &str) -> anyhow::Result<PathBuf> {
     let name = cell.run_name(p.name);
     let dir = PathBuf::from("runs").join(&name);
     let done = trained_iterations(&dir)?;
@@ -259,19 +254,20 @@ fn train_cell(p: &Preset, cell: &Cell) -> anyhow::Result<PathBuf> {
     }
     let resume = done.is_some();
     println!("{name}: {}", if resume { "resuming" } else { "training" });
-    crate::train::run(&crate::train::TrainArgs::new(
-        config_args(p, cell),
-        name.clone(),
+    crate::train::run(&crate::train::TrainRun {
+        layers: config_layers(p, cell),
+        run: name.clone(),
         resume,
-    ))?;
+        build: build.into(),
+    })?;
     trained_iterations(&dir)?
         .map(|(_, stem)| stem)
         .with_context(|| format!("{name}: no checkpoint after training"))
 }
 
 fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow::Result<()> {
-    let cfg = config_args(p, cell);
-    let sim_id = crate::train::sim_identity(&cfg);
+    let cfg = config_layers(p, cell);
+    let sim_id = cfg.sim_identity();
     let eval_dir = stem
         .parent()
         .and_then(Path::parent)
@@ -283,15 +279,15 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
         let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
         let mut id =
             evaluator::walking::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
-        id["under_randomization"] = evaluator::walking::evaluate_under_randomization(
+        id.under_randomization = Some(evaluator::walking::evaluate_under_randomization(
             &mut driver,
             cfg.resolve()?,
             p.id_episodes,
             24,
             p.eval_seed,
             threads,
-        )?;
-        learner::trainer::write_atomic(&id_path, &serde_json::to_vec_pretty(&id)?)?;
+        )?);
+        learner::trainer::write_atomic(&id_path, &spec::json::pretty(&id))?;
     }
     for suite in ["all", "representation"] {
         let out = eval_dir.join(suite);
@@ -320,7 +316,7 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
 }
 
 /// Runs `dynamite study`.
-pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
+pub fn run(args: &StudyRun) -> anyhow::Result<()> {
     let p = preset(&args.preset)?;
     print_plan(&p);
     if args.dry_run {
@@ -335,7 +331,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
     }
     let t0 = Instant::now();
     for cell in p.cells() {
-        let stem = train_cell(&p, &cell)?;
+        let stem = train_cell(&p, &cell, &args.build)?;
         evaluate_cell(&p, &cell, &stem, args.threads)?;
         // The report is rewritten after every run, so a partial study always has one.
         write_report(&p)?;

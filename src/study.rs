@@ -1,0 +1,35 @@
+//! `dynamite study`: the flags of the study grid (`experiment::study`).
+
+/// Arguments of `dynamite study`.
+#[derive(Debug, clap::Args)]
+pub struct StudyArgs {
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
+    /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
+    #[arg(long, value_parser = ["pilot", "paper"])]
+    preset: String,
+    /// Print the grid and its estimated cost; run nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Only write the report from what has been trained and evaluated so far.
+    #[arg(long)]
+    report_only: bool,
+    /// Start even though the estimated cost exceeds a day of this machine (the `paper` preset).
+    #[arg(long)]
+    yes: bool,
+    /// Simulation threads for the evaluations.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+/// Runs `dynamite study`.
+pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
+    experiment::study::run(&experiment::study::StudyRun {
+        preset: args.preset.clone(),
+        dry_run: args.dry_run,
+        report_only: args.report_only,
+        yes: args.yes,
+        threads: args.threads,
+        build: env!("DYNAMITE_BUILD").into(),
+    })
+}
