@@ -42,6 +42,13 @@ pub struct EvalArgs {
 
 /// Runs the evaluation and prints its summary.
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    if args.episodes == 0 || args.envs == 0 {
+        anyhow::bail!(
+            "`--episodes` = {} and `--envs` = {}: allowed >= 1 each (no episodes give no statistics)",
+            args.episodes,
+            args.envs
+        );
+    }
     let stem = args.ckpt.with_extension("");
     let mut driver = CheckpointDriver::load(&stem, &args.config.layers().sim_identity(), 1)?;
     if args.suite != "id" {

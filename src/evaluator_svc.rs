@@ -40,7 +40,7 @@ pub struct EvaluatorArgs {
 pub fn run(args: &EvaluatorArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let at = evaluator::service::EvaluatorRun {
         run: args.bus.run.clone(),
-        out_dir: args.runs_dir.join(&args.bus.run).join("eval"),
+        out_dir: spec::run_dir(&args.runs_dir, &args.bus.run)?.join("eval"),
         episodes: args.episodes,
         seed: args.seed,
         suite: args.suite.clone(),

@@ -26,7 +26,7 @@ pub fn run(args: &LearnerArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let cfg = args.config.resolve_run()?;
     let at = learner::service::LearnerRun {
         run: args.bus.run.clone(),
-        dir: args.runs_dir.join(&args.bus.run),
+        dir: spec::run_dir(&args.runs_dir, &args.bus.run)?,
         resume: args.resume,
         sim_identity: args.config.layers().sim_identity(),
         watch_router: args.bus.mode == bus::Mode::Client,

@@ -173,7 +173,7 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
         "train.sim_threads=1".into(),
     ]);
     config.resolve_run()?;
-    let dir = args.runs_dir.join(&args.run);
+    let dir = spec::run_dir(&args.runs_dir, &args.run)?;
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     let port = if args.port == 0 {

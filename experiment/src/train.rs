@@ -67,7 +67,7 @@ fn prune_collector_states(ckpt: &Path, newest: &Path) {
 /// Runs training.
 pub fn run(args: &TrainRun) -> anyhow::Result<()> {
     let cfg = args.layers.resolve_run()?;
-    let dir = PathBuf::from("runs").join(&args.run);
+    let dir = spec::run_dir(Path::new("runs"), &args.run)?;
     let sim_id = args.layers.sim_identity();
     let setup = TrainerSetup::for_run(&cfg, &sim_id);
     let mut collector = Collector::new(

@@ -87,6 +87,9 @@ impl HeadInput {
     }
 }
 
+/// The widest layer a configuration may ask for (a larger one is a typo, and would not fit).
+pub const MAX_WIDTH: usize = 16_384;
+
 /// Model hyperparameters (stored with every checkpoint).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -179,12 +182,67 @@ impl PolicyConfig {
         })
     }
 
-    /// Checks that the head input fits the model kind: only DynaMITE has a latent to read.
+    /// Checks the sizes (each a positive width; the attention heads divide the width; at most
+    /// [`MAX_WIDTH`] wide) and that the head input fits the model kind (only DynaMITE has a
+    /// latent to read). The error names the key and what is allowed.
     pub fn validate(&self) -> std::result::Result<(), String> {
+        let size = |key: &str, v: usize| -> std::result::Result<(), String> {
+            if v == 0 || v > MAX_WIDTH {
+                return Err(format!("invalid config `model.{key}` = {v}: allowed 1..={MAX_WIDTH}"));
+            }
+            Ok(())
+        };
+        if self.kind == ModelKind::Mlp {
+            if self.hidden.is_empty() {
+                return Err("invalid config `model.hidden` = []: allowed one or more layer widths".into());
+            }
+            for (i, &h) in self.hidden.iter().enumerate() {
+                size(&format!("hidden[{i}]"), h)?;
+            }
+        }
+        if self.uses_history() {
+            size("history_len", self.history_len)?;
+            size("d_model", self.d_model)?;
+            size("ff_dim", self.ff_dim)?;
+            size("head_hidden", self.head_hidden)?;
+            if self.n_layers == 0 || self.n_layers > 64 {
+                return Err(format!(
+                    "invalid config `model.n_layers` = {}: allowed 1..=64",
+                    self.n_layers
+                ));
+            }
+            if self.n_heads == 0 || !self.d_model.is_multiple_of(self.n_heads) {
+                return Err(format!(
+                    "invalid config `model.n_heads` = {}: allowed a divisor of model.d_model = {} (>= 1)",
+                    self.n_heads, self.d_model
+                ));
+            }
+        }
+        if self.kind == ModelKind::Lstm {
+            size("d_model", self.d_model)?;
+            size("head_hidden", self.head_hidden)?;
+        }
+        if self.kind == ModelKind::Dynamite {
+            if self.factor_latent_dims.len() != self.factor_target_dims.len() {
+                return Err(format!(
+                    "invalid config `model.factor_latent_dims` = {:?}: allowed one size per factor ({} factors)",
+                    self.factor_latent_dims,
+                    self.factor_target_dims.len()
+                ));
+            }
+            for (i, &d) in self.factor_latent_dims.iter().enumerate() {
+                size(&format!("factor_latent_dims[{i}]"), d)?;
+            }
+        }
+        for (key, v) in [("init_log_std", self.init_log_std), ("output_gain", self.output_gain)] {
+            if !v.is_finite() {
+                return Err(format!("invalid config `model.{key}` = {v}: allowed a finite number"));
+            }
+        }
         let heads = self.head_input();
         if heads.reads_latent() && self.kind != ModelKind::Dynamite {
             return Err(format!(
-                "model.heads = {heads:?} reads a latent, which only `kind = \"dynamite\"` has; allowed for \
+                "invalid config `model.heads` = {heads:?}: it reads a latent, which only `kind = \"dynamite\"` has; allowed for \
                  {:?}: \"pooled\", \"obs_pooled\"",
                 self.kind
             ));

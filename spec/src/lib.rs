@@ -56,6 +56,31 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Checks the values, naming the key that is wrong.
+    fn validate(&self) -> anyhow::Result<()> {
+        if self.sim_threads == 0 || self.sim_threads > 1024 {
+            bail!(
+                "invalid config `train.sim_threads` = {}: allowed 1..=1024",
+                self.sim_threads
+            );
+        }
+        if self.iterations == 0 {
+            bail!("invalid config `train.iterations` = 0: allowed >= 1");
+        }
+        if self.checkpoint_every == 0 {
+            bail!("invalid config `train.checkpoint_every` = 0: allowed >= 1");
+        }
+        if !self.minutes.is_finite() || self.minutes < 0.0 {
+            bail!(
+                "invalid config `train.minutes` = {}: allowed a finite number >= 0 (0: no limit)",
+                self.minutes
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Settings of the distributed services (`learner`, `actor`, `evaluator`, `up`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -221,7 +246,7 @@ impl RunConfig {
         let mut model: PolicyConfig = take(&mut table, "model")
             .try_into()
             .context("invalid configuration [model]")?;
-        model.validate().map_err(|e| anyhow::anyhow!("invalid config {e}"))?;
+        model.validate().map_err(anyhow::Error::msg)?;
         if model.uses_history() {
             // Recorded resolved, so that a run's config and checkpoints say what the heads read.
             model.heads = Some(model.head_input());
@@ -239,8 +264,17 @@ impl RunConfig {
         sim.validate()?;
         ppo.validate().map_err(anyhow::Error::msg)?;
         dist.validate(ppo.n_envs)?;
-        if train.sim_threads == 0 {
-            bail!("invalid config `train.sim_threads` = 0: allowed >= 1");
+        train.validate()?;
+        let need = memory_estimate_bytes(&model, &ppo);
+        if need > MEMORY_BUDGET_BYTES {
+            bail!(
+                "invalid config: `ppo.n_envs` = {} x `ppo.rollout_len` = {} with this model would need ~{:.1} GiB \
+                 of rollout storage and model state (budget {:.0} GiB)",
+                ppo.n_envs,
+                ppo.rollout_len,
+                need / (1u64 << 30) as f64,
+                MEMORY_BUDGET_BYTES / (1u64 << 30) as f64
+            );
         }
         if model.obs_dim != sim::OBS_DIM || model.act_dim != sim::ACT_DIM {
             bail!(
@@ -264,6 +298,54 @@ impl RunConfig {
             dist,
         })
     }
+}
+
+/// The run directory of run `name` under `runs_dir`. A run name is a name, never a path: ASCII
+/// letters, digits, `-`, `_` and `.`, in `/`-separated parts (the study nests its runs as
+/// `study-<preset>/<cell>`), no part empty, `.` or `..`, at most 200 bytes. Checked before
+/// anything is created.
+pub fn run_dir(runs_dir: &std::path::Path, name: &str) -> anyhow::Result<std::path::PathBuf> {
+    let allowed = "letters, digits, `-`, `_`, `.` in `/`-separated parts, none empty, `.` or `..`";
+    let ok_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.');
+    let parts_ok = name
+        .split('/')
+        .all(|p| !p.is_empty() && p != "." && p != ".." && p.chars().all(ok_char));
+    if name.is_empty() || name.len() > 200 || !parts_ok {
+        bail!("invalid run name `{name}`: allowed {allowed} (a name, not a path)");
+    }
+    Ok(runs_dir.join(name))
+}
+
+/// Bytes of rollout storage and model state above which a configuration is refused.
+pub const MEMORY_BUDGET_BYTES: f64 = 16.0 * (1u64 << 30) as f64;
+
+/// A rough estimate of the bytes a run holds: its rollout storage (per env step the raw and
+/// normalized observation, the history window of the attention models, actions, means,
+/// log-probs, values, rewards and flags, in f32) and its model with gradients and Adam's two
+/// moments (4 copies of the parameters).
+pub fn memory_estimate_bytes(model: &PolicyConfig, ppo: &PpoConfig) -> f64 {
+    let (obs, act) = (model.obs_dim as f64, model.act_dim as f64);
+    let window = if model.uses_history() {
+        model.history_len as f64 * (obs + act)
+    } else {
+        0.0
+    };
+    let per_step = 4.0 * (2.0 * obs + window + 3.0 * act + 8.0);
+    let steps = ppo.n_envs as f64 * ppo.rollout_len as f64;
+    let mlp = |input: f64, out: f64| -> f64 {
+        let mut widths = vec![input];
+        widths.extend(model.hidden.iter().map(|&h| h as f64));
+        widths.push(out);
+        widths.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+    };
+    let d = model.d_model as f64;
+    let encoder = match model.kind {
+        policy::ModelKind::Mlp => 0.0,
+        policy::ModelKind::Lstm => 4.0 * d * (obs + d + 1.0),
+        _ => model.n_layers as f64 * (4.0 * d * d + 2.0 * d * model.ff_dim as f64),
+    };
+    let params = encoder + mlp(obs + d, act) + mlp(obs + d, 1.0);
+    steps * per_step + 4.0 * 4.0 * params
 }
 
 /// The study's four encoders (model presets).
@@ -483,6 +565,100 @@ mod tests {
             !cfg.rewards.weights.contains_key(&sim::reward::RewardTerm::FeetAirTime),
             "rewards replace whole"
         );
+    }
+
+    /// Every bad value of the limits table is refused at start-up with a message naming its
+    /// key, for the model presets it applies to (never a panic, an allocation or a run that
+    /// trains on NaN).
+    #[test]
+    fn out_of_range_values_are_refused_naming_the_key() {
+        let cases: [(&str, &str, &str); 33] = [
+            ("dynamite", "model.n_heads=0", "model.n_heads"),
+            ("dynamite", "model.n_heads=3", "model.n_heads"),
+            ("transformer", "model.history_len=0", "model.history_len"),
+            ("dynamite", "model.d_model=0", "model.d_model"),
+            ("dynamite", "model.ff_dim=0", "model.ff_dim"),
+            ("dynamite", "model.n_layers=0", "model.n_layers"),
+            ("dynamite", "model.head_hidden=0", "model.head_hidden"),
+            (
+                "dynamite",
+                "model.factor_latent_dims=[4, 0, 6, 4, 4]",
+                "model.factor_latent_dims[1]",
+            ),
+            (
+                "dynamite",
+                "model.factor_latent_dims=[4, 6]",
+                "model.factor_latent_dims",
+            ),
+            ("mlp", "model.hidden=[0]", "model.hidden[0]"),
+            ("mlp", "model.hidden=[]", "model.hidden"),
+            ("mlp", "model.hidden=[1000000]", "model.hidden[0]"),
+            ("lstm", "model.d_model=0", "model.d_model"),
+            ("mlp", "model.init_log_std=nan", "model.init_log_std"),
+            ("mlp", "ppo.learning_rate=inf", "ppo.learning_rate"),
+            ("mlp", "ppo.learning_rate=0.0", "ppo.learning_rate"),
+            ("mlp", "ppo.entropy_coef=nan", "ppo.entropy_coef"),
+            ("mlp", "ppo.value_coef=-1.0", "ppo.value_coef"),
+            ("dynamite", "ppo.aux_weight=-0.1", "ppo.aux_weight"),
+            ("mlp", "ppo.max_grad_norm=-1.0", "ppo.max_grad_norm"),
+            ("mlp", "ppo.max_grad_norm=0.0", "ppo.max_grad_norm"),
+            ("mlp", "ppo.desired_kl=0.0", "ppo.desired_kl"),
+            ("mlp", "ppo.n_envs=0", "ppo.n_envs"),
+            ("mlp", "ppo.n_envs=1000000000", "ppo.n_envs"),
+            ("mlp", "ppo.rollout_len=100000000", "ppo.rollout_len"),
+            ("mlp", "ppo.rollout_len=0", "ppo.rollout_len"),
+            ("mlp", "ppo.epochs=0", "ppo.epochs"),
+            ("dynamite", "model.history_len=16384", "ppo.n_envs"),
+            ("mlp", "train.checkpoint_every=0", "train.checkpoint_every"),
+            ("mlp", "train.iterations=0", "train.iterations"),
+            ("mlp", "train.minutes=-1.0", "train.minutes"),
+            ("mlp", "train.minutes=inf", "train.minutes"),
+            ("mlp", "train.sim_threads=0", "train.sim_threads"),
+        ];
+        for (model, set, key) in cases {
+            let mut layers = args("flat", &[set]);
+            layers.model = model.into();
+            let err = match layers.resolve_run() {
+                Ok(_) => panic!("`{set}` ({model}) was accepted"),
+                Err(e) => format!("{e:#}"),
+            };
+            assert!(err.contains(&format!("`{key}`")), "`{set}` ({model}): {err}");
+        }
+        // The defaults of every model preset stay within the limits and the memory budget.
+        for model in ["mlp", "lstm", "transformer", "dynamite"] {
+            let mut layers = args("flat", &["ppo.n_envs=4096"]);
+            layers.model = model.into();
+            let cfg = layers.resolve_run().expect("the paper preset's envs fit");
+            assert!(memory_estimate_bytes(&cfg.model, &cfg.ppo) < MEMORY_BUDGET_BYTES);
+        }
+    }
+
+    #[test]
+    fn a_run_name_is_a_name_never_a_path() {
+        let runs = std::path::Path::new("runs");
+        assert_eq!(
+            run_dir(runs, "gate-mlp_1.5").expect("a name"),
+            runs.join("gate-mlp_1.5")
+        );
+        assert!(
+            run_dir(runs, "study-pilot/randomized-mlp-s1").is_ok(),
+            "the study nests its runs"
+        );
+        for bad in [
+            "",
+            "../x",
+            "a/../../b",
+            "/abs/path",
+            "a//b",
+            "a/",
+            ".",
+            "a b",
+            "a\\b",
+            "x\0",
+        ] {
+            let err = run_dir(runs, bad).expect_err(bad);
+            assert!(format!("{err}").contains("a name, not a path"), "{bad}: {err}");
+        }
     }
 
     #[test]

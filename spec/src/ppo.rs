@@ -71,16 +71,36 @@ impl Default for PpoConfig {
     }
 }
 
+/// The most envs one run may ask for (the paper preset uses 4,096).
+pub const MAX_ENVS: usize = 65_536;
+/// The longest rollout (control steps per env per iteration) one run may ask for.
+pub const MAX_ROLLOUT_LEN: usize = 4_096;
+
 impl PpoConfig {
     /// Checks the values, naming the field that is wrong.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let bad = |f: &str, allowed: &str| Err(format!("invalid config `ppo.{f}`: allowed {allowed}"));
-        if self.learning_rate.is_nan() || self.learning_rate <= 0.0 {
-            return bad("learning_rate", "> 0");
+        if !self.learning_rate.is_finite() || self.learning_rate <= 0.0 {
+            return bad("learning_rate", "a finite number > 0");
+        }
+        if self.adaptive_lr && (!self.desired_kl.is_finite() || self.desired_kl <= 0.0) {
+            return bad("desired_kl", "a finite number > 0");
+        }
+        for (key, v) in [
+            ("value_coef", self.value_coef),
+            ("entropy_coef", self.entropy_coef),
+            ("aux_weight", self.aux_weight),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                return bad(key, "a finite number >= 0");
+            }
+        }
+        if !self.max_grad_norm.is_finite() || self.max_grad_norm <= 0.0 {
+            return bad("max_grad_norm", "a finite number > 0");
         }
         let [lo, hi] = self.lr_bounds;
         if self.adaptive_lr {
-            if lo.is_nan() || hi.is_nan() || lo <= 0.0 || lo > hi {
+            if !lo.is_finite() || !hi.is_finite() || lo <= 0.0 || lo > hi {
                 return bad("lr_bounds", "[lo, hi] with 0 < lo <= hi");
             }
             // The schedule applies a bound only when it moves the rate, so a start outside the
@@ -92,8 +112,14 @@ impl PpoConfig {
         if self.clip.is_nan() || self.clip <= 0.0 || self.clip >= 1.0 {
             return bad("clip", "(0, 1)");
         }
-        if self.epochs == 0 {
-            return bad("epochs", ">= 1");
+        if self.n_envs == 0 || self.n_envs > MAX_ENVS {
+            return bad("n_envs", &format!("1..={MAX_ENVS}"));
+        }
+        if self.rollout_len == 0 || self.rollout_len > MAX_ROLLOUT_LEN {
+            return bad("rollout_len", &format!("1..={MAX_ROLLOUT_LEN}"));
+        }
+        if self.epochs == 0 || self.epochs > 100 {
+            return bad("epochs", "1..=100");
         }
         if self.minibatches == 0 || self.minibatches > self.rollout_len * self.n_envs {
             return bad("minibatches", "1..=rollout_len * n_envs");
@@ -103,9 +129,6 @@ impl PpoConfig {
         }
         if self.grad_shards == 0 || self.grad_shards > 64 {
             return bad("grad_shards", "1..=64");
-        }
-        if self.rollout_len == 0 || self.n_envs == 0 {
-            return bad("rollout_len/n_envs", ">= 1");
         }
         Ok(())
     }
