@@ -292,6 +292,25 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
     assert_eq!(it, saved + 1);
     assert_eq!(batch(&m), 64.0, "both running actors follow the restarted learner");
     metrics.wait("training goes on", |it, _| it >= saved + 3);
+    // The killed learner's lines past its checkpoint were set aside: each iteration once.
+    let run_dir = c.dir.join("runs").join(&c.run);
+    let iterations = |file: &str| -> Vec<u64> {
+        std::fs::read_to_string(run_dir.join(file))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64())
+            .collect()
+    };
+    let kept = iterations("metrics.jsonl");
+    assert!(
+        kept.windows(2).all(|w| w[0] < w[1]),
+        "an iteration twice in metrics.jsonl: {kept:?}"
+    );
+    assert_eq!(kept[..saved as usize], (1..=saved).collect::<Vec<_>>());
+    assert!(
+        iterations("metrics.superseded.jsonl").iter().all(|&it| it > saved),
+        "only lines past the checkpoint are set aside"
+    );
 }
 
 #[test]

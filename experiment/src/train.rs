@@ -134,36 +134,6 @@ pub fn progress_message(line: &IterationMetrics) -> String {
     )
 }
 
-/// Before a resume from the checkpoint of iteration `first_iteration - 1`: the metrics lines of
-/// that iteration and later belong to a run that went past the checkpoint and was stopped, and
-/// the resumed run recomputes them. They move from `metrics.jsonl` (rewritten atomically) to the
-/// end of `metrics.superseded.jsonl`, so the curve has each iteration once and nothing is lost.
-fn set_aside_metrics_after(path: &Path, first_iteration: u64) -> anyhow::Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let (keep, superseded): (Vec<&str>, Vec<&str>) = text.lines().filter(|l| !l.trim().is_empty()).partition(|l| {
-        serde_json::from_str::<serde_json::Value>(l)
-            .ok()
-            .and_then(|v| v["iteration"].as_u64())
-            .is_none_or(|it| it < first_iteration)
-    });
-    if superseded.is_empty() {
-        return Ok(());
-    }
-    let mut aside = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path.with_file_name("metrics.superseded.jsonl"))?;
-    for line in &superseded {
-        writeln!(aside, "{line}")?;
-    }
-    aside.sync_all()?;
-    let kept: String = keep.iter().map(|l| format!("{l}\n")).collect();
-    learner::trainer::write_atomic(path, kept.as_bytes())?;
-    Ok(())
-}
-
 /// Runs iterations until the budget is spent. `randomization_scale` is the randomization
 /// curriculum's scale for the first of them (saved with every checkpoint).
 fn train(
@@ -177,7 +147,7 @@ fn train(
     let first_iteration = trainer.iteration() + 1;
     // A resumed run appends to the metrics of the iterations before it.
     if first_iteration > 1 {
-        set_aside_metrics_after(&dir.join("metrics.jsonl"), first_iteration)?;
+        learner::metrics::set_aside_metrics_after(&dir.join("metrics.jsonl"), first_iteration)?;
     }
     let metrics_file = std::fs::OpenOptions::new()
         .create(true)

@@ -3,11 +3,43 @@
 //! `dynamite train` and the learner service alike.
 
 use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use crate::ppo::{GradientFlow, UpdateStats};
 use crate::{Trainer, UpdateReport};
+
+/// Before a resume from the checkpoint of iteration `first_iteration - 1`: the metrics lines of
+/// that iteration and later belong to a run that went past the checkpoint and was stopped, and
+/// the resumed run recomputes them. They move from `metrics.jsonl` (rewritten atomically) to the
+/// end of `metrics.superseded.jsonl`, so the curve has each iteration once and nothing is lost.
+pub fn set_aside_metrics_after(path: &Path, first_iteration: u64) -> anyhow::Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let (keep, superseded): (Vec<&str>, Vec<&str>) = text.lines().filter(|l| !l.trim().is_empty()).partition(|l| {
+        serde_json::from_str::<serde_json::Value>(l)
+            .ok()
+            .and_then(|v| v["iteration"].as_u64())
+            .is_none_or(|it| it < first_iteration)
+    });
+    if superseded.is_empty() {
+        return Ok(());
+    }
+    let mut aside = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path.with_file_name("metrics.superseded.jsonl"))?;
+    for line in &superseded {
+        writeln!(aside, "{line}")?;
+    }
+    aside.sync_all()?;
+    let kept: String = keep.iter().map(|l| format!("{l}\n")).collect();
+    crate::trainer::write_atomic(path, kept.as_bytes())?;
+    Ok(())
+}
 
 /// One iteration's metrics (a line of `metrics.jsonl`). Fields a line of an older build lacks
 /// read as their defaults.

@@ -156,7 +156,11 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         let version: u64 = key.rsplit('/').next()?.parse().ok()?;
         checkpoint_bytes(&ckpt_dir, version, &ckpt_header)
     })?;
-    // A resumed run appends to the metrics of the iterations before it.
+    // A resumed run appends to the metrics of the iterations before it, the lines of a stopped
+    // tail past the checkpoint set aside as `dynamite train` does.
+    if at.resume {
+        crate::metrics::set_aside_metrics_after(&dir.join("metrics.jsonl"), trainer.iteration() + 1)?;
+    }
     let metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(at.resume)
