@@ -720,17 +720,8 @@ mod tests {
 
     fn suite_of(sweeps: Vec<SweepResult>) -> SuiteReport {
         SuiteReport {
-            checkpoint: "v000001".into(),
-            policy_version: 1,
-            episodes_per_level: 6,
-            seed: 42,
             sweeps: Some(sweeps),
-            push_recovery: None,
-            representation: None,
-            interventions: None,
-            wall_s: 0.0,
-            episodes_total: 0,
-            seconds_per_1000_episodes: None,
+            ..SuiteReport::new("v000001", 1, 6, 42)
         }
     }
 

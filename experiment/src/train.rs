@@ -9,7 +9,7 @@ use std::time::Instant;
 use actor::Collector;
 use anyhow::Context;
 use learner::metrics::{EpisodeAgg, IterationMetrics, metrics_line};
-use learner::{Trainer, TrainerSetup, latest_checkpoint};
+use learner::{Trainer, TrainerSetup};
 use serde_json::json;
 use sim::EpisodeSummary;
 
@@ -81,10 +81,7 @@ pub fn run(args: &TrainRun) -> anyhow::Result<()> {
     )?;
     let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
     let trainer = if args.resume {
-        cfg.check_resume(&dir)?;
-        let stem = latest_checkpoint(&dir.join("ckpt"))?
-            .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
-        let (trainer, extra) = Trainer::resume(setup, &stem)?;
+        let learner::trainer::Resumed { trainer, extra, stem } = learner::trainer::resume_run(&cfg, &dir, setup)?;
         if let Some(scale) = learner::trainer::saved_randomization_scale(&extra) {
             randomization_scale = scale;
         }
@@ -104,9 +101,7 @@ pub fn run(args: &TrainRun) -> anyhow::Result<()> {
         }
         trainer
     } else {
-        std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
-        Trainer::new(setup)?
+        learner::trainer::start_run(&cfg, &dir, setup)?
     };
     train(&cfg, &dir, trainer, collector, randomization_scale, &args.build)
 }

@@ -13,7 +13,6 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use prost::Message;
 use proto::counter::Counter;
 use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
@@ -26,7 +25,7 @@ use spec::RunConfig;
 
 use crate::admission::{Admission, AdmissionRules, Completion, Event, IterationGate, Step};
 use crate::metrics::{ActorReport, BusReport, EpisodeAgg, Ingest, metrics_line};
-use crate::{Trainer, TrainerSetup, latest_checkpoint};
+use crate::{Trainer, TrainerSetup};
 use proto::scalars::scalars;
 
 /// Where and how a learner runs (its configuration aside).
@@ -120,18 +119,13 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
     let setup = TrainerSetup::for_run(&cfg, &sim_id);
     let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
     let trainer = if at.resume {
-        cfg.check_resume(&dir)?;
-        let stem = latest_checkpoint(&dir.join("ckpt"))?
-            .with_context(|| format!("no complete checkpoint in {}", dir.join("ckpt").display()))?;
-        let (trainer, extra) = Trainer::resume(setup, &stem)?;
-        if let Some(scale) = crate::trainer::saved_randomization_scale(&extra) {
+        let resumed = crate::trainer::resume_run(&cfg, &dir, setup)?;
+        if let Some(scale) = crate::trainer::saved_randomization_scale(&resumed.extra) {
             randomization_scale = scale;
         }
-        trainer
+        resumed.trainer
     } else {
-        std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(dir.join("config.toml"), cfg.to_toml()?).context("writing config.toml")?;
-        Trainer::new(setup)?
+        crate::trainer::start_run(&cfg, &dir, setup)?
     };
     let header = Header::new(&at.run, cfg.config_hash()?);
     let spec = RunSpec {

@@ -8,6 +8,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use anyhow::Context;
+
 use candle_core::{Device, Tensor};
 use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, load_model, save_model};
 use policy::{ActorCritic, ModelKind, ObsNormalizer, PolicyConfig};
@@ -102,6 +104,34 @@ fn train_state_paths(stem: &Path) -> (PathBuf, PathBuf) {
 /// Writes `bytes` to `path` atomically ([`policy::checkpoint::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(policy::checkpoint::write_atomic(path, bytes)?)
+}
+
+/// A run continued from its newest complete checkpoint.
+pub struct Resumed {
+    /// The trainer as saved.
+    pub trainer: Trainer,
+    /// The caller's extra state saved with it.
+    pub extra: serde_json::Value,
+    /// The checkpoint's stem.
+    pub stem: PathBuf,
+}
+
+/// Continues the run in `dir` from its newest complete checkpoint, after checking that `cfg`
+/// is the run's configuration (`dynamite train --resume` and the learner service).
+pub fn resume_run(cfg: &spec::RunConfig, dir: &Path, setup: TrainerSetup) -> anyhow::Result<Resumed> {
+    cfg.check_resume(dir)?;
+    let ckpt = dir.join("ckpt");
+    let stem = latest_checkpoint(&ckpt)?.with_context(|| format!("no complete checkpoint in {}", ckpt.display()))?;
+    let (trainer, extra) = Trainer::resume(setup, &stem)?;
+    Ok(Resumed { trainer, extra, stem })
+}
+
+/// Starts run directory `dir`: its `ckpt/` and its resolved `config.toml`, and a fresh trainer.
+pub fn start_run(cfg: &spec::RunConfig, dir: &Path, setup: TrainerSetup) -> anyhow::Result<Trainer> {
+    std::fs::create_dir_all(dir.join("ckpt")).with_context(|| format!("creating {}", dir.display()))?;
+    let config = dir.join("config.toml");
+    std::fs::write(&config, cfg.to_toml()?).with_context(|| format!("writing {}", config.display()))?;
+    Trainer::new(setup)
 }
 
 /// The curriculum scale a checkpoint's extra state saved (`randomization_scale`), if any.

@@ -72,6 +72,25 @@ pub struct SuiteReport {
     pub seconds_per_1000_episodes: Option<f64>,
 }
 
+impl SuiteReport {
+    /// A report of `checkpoint` (policy version `policy_version`) with no part run yet.
+    pub fn new(checkpoint: &str, policy_version: u64, episodes_per_level: usize, seed: u64) -> Self {
+        Self {
+            checkpoint: checkpoint.into(),
+            policy_version,
+            episodes_per_level,
+            seed,
+            sweeps: None,
+            push_recovery: None,
+            representation: None,
+            interventions: None,
+            wall_s: 0.0,
+            episodes_total: 0,
+            seconds_per_1000_episodes: None,
+        }
+    }
+}
+
 fn round6(x: f32) -> f64 {
     (f64::from(x) * 1e6).round() / 1e6
 }
@@ -327,19 +346,7 @@ pub fn run_suite(
     let cfg = crate::protocol::in_distribution(task.clone());
     std::fs::create_dir_all(out)?;
     let t0 = Instant::now();
-    let mut report = SuiteReport {
-        checkpoint: checkpoint.into(),
-        policy_version: driver.policy_version(),
-        episodes_per_level: episodes,
-        seed,
-        sweeps: None,
-        push_recovery: None,
-        representation: None,
-        interventions: None,
-        wall_s: 0.0,
-        episodes_total: 0,
-        seconds_per_1000_episodes: None,
-    };
+    let mut report = SuiteReport::new(checkpoint, driver.policy_version(), episodes, seed);
     let mut total_episodes = 0usize;
     if suite == "sweeps" || suite == "all" {
         report.sweeps = Some(run_sweeps(driver, &cfg, episodes, seed, threads)?);
