@@ -314,6 +314,46 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
 }
 
 #[test]
+fn with_every_actor_gone_the_learner_says_what_it_waits_for_and_ends_at_its_budget() {
+    let c = Cluster::new("actors-gone");
+    let _router = c.router();
+    let bus = c.client();
+    let control = bus.subscribe(&c.keys().control(), 16).expect("subscribe to control");
+    let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+    // A budget of 20 s, from the learner's start.
+    let mut learner = c.learner("learner", &["--set", "train.minutes=0.3333"]);
+    let started = Instant::now();
+    let mut actors = [c.actor(0), c.actor(1)];
+    metrics.wait("2 iterations", |it, _| it >= 2);
+    for a in &mut actors {
+        a.child.kill().expect("SIGKILL every actor");
+        let _ = a.child.wait();
+    }
+    let status = loop {
+        if let Ok(Some(status)) = learner.child.try_wait() {
+            break status;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "the learner is still waiting 60 s after the start of its 20 s budget"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "the learner ends cleanly at its budget: {status}");
+    assert!(started.elapsed() >= Duration::from_secs(15), "it waited out its budget");
+    let log = std::fs::read_to_string(c.dir.join("learner.log")).expect("learner log");
+    assert!(
+        log.contains("waiting for iteration"),
+        "it says what it waits for:\n{log}"
+    );
+    assert!(log.contains("the time budget ran out while waiting"), "{log}");
+    let finished = std::iter::from_fn(|| control.recv_timeout(Duration::from_millis(500)))
+        .filter_map(|m| proto::RunControl::decode(m.bytes.as_slice()).ok())
+        .any(|c| c.kind == proto::run_control::Kind::Finished as i32);
+    assert!(finished, "the finish is announced");
+}
+
+#[test]
 fn a_restarted_router_is_rejoined_by_every_service_and_the_gap_is_counted() {
     let c = Cluster::new("router-restart");
     let mut router = c.router();

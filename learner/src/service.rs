@@ -189,7 +189,14 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         last_liveness_check: Instant::now(),
         ingest: (0.0, 0, 0),
     };
-    learner.run_loop()
+    let result = learner.run_loop();
+    if let Err(e) = &result {
+        // Every exit announces the finish, so that actors and the evaluator do not wait for a
+        // learner that is gone; the newest complete checkpoint is the final version.
+        tracing::error!("the learner stops on an error: {e:#}");
+        learner.announce_finished();
+    }
+    result
 }
 
 /// A checkpoint's files as a `CheckpointBytes` message.
@@ -209,6 +216,9 @@ fn checkpoint_bytes(ckpt_dir: &std::path::Path, version: u64, header: &Header) -
     )
 }
 
+/// How often a learner waiting for chunks says what it waits for.
+const WAIT_REPORT: Duration = Duration::from_secs(5);
+
 impl Learner {
     fn run_loop(&mut self) -> anyhow::Result<()> {
         let chunks = self.bus.subscribe(&self.keys.traj_all(), 4096)?;
@@ -216,6 +226,8 @@ impl Learner {
         let evaluator = self.bus.subscribe(&self.keys.metrics("evaluator"), 256)?;
         announce_ready("learner", &format!("iteration {}", self.trainer.iteration()));
         let start = Instant::now();
+        let deadline =
+            (self.cfg.train.minutes > 0.0).then(|| start + Duration::from_secs_f64(self.cfg.train.minutes * 60.0));
         let mut evaluated = 0u64;
         let mut evaluator_seen = false;
         let mut last_saved = self.trainer.iteration();
@@ -224,7 +236,7 @@ impl Learner {
                 break;
             }
             let t_iter = Instant::now();
-            let Some(batch) = self.gather(&chunks, &heartbeats)? else {
+            let Some(batch) = self.gather(&chunks, &heartbeats, deadline)? else {
                 break;
             };
             while let Some(m) = evaluator.try_recv() {
@@ -244,12 +256,7 @@ impl Learner {
             self.checkpoint()?;
         }
         let final_version = self.trainer.iteration();
-        let control = RunControl {
-            header: Some(self.header.clone()),
-            kind: proto::run_control::Kind::Finished as i32,
-            final_version,
-        };
-        self.bus.put(&self.keys.control(), control.encode_to_vec())?;
+        self.announce_finished();
         tracing::info!("finished at iteration {final_version}");
         // Keep serving checkpoints until the evaluator has reported the final version.
         let linger = Instant::now();
@@ -265,6 +272,19 @@ impl Learner {
         }
         println!("finished learner iteration {final_version}");
         Ok(())
+    }
+
+    /// Tells actors and the evaluator that the run is over at the current iteration (best
+    /// effort: on an error path the bus may be what failed).
+    fn announce_finished(&self) {
+        let control = RunControl {
+            header: Some(self.header.clone()),
+            kind: proto::run_control::Kind::Finished as i32,
+            final_version: self.trainer.iteration(),
+        };
+        if let Err(e) = self.bus.put(&self.keys.control(), control.encode_to_vec()) {
+            tracing::warn!("could not announce the finish: {e:#}");
+        }
     }
 
     fn weights_message(&self, round: u32) -> anyhow::Result<Vec<u8>> {
@@ -385,15 +405,31 @@ impl Learner {
         }
     }
 
-    /// Waits for one iteration's chunks; `None` if stopped before the batch was ready.
+    /// Waits for one iteration's chunks; `None` if stopped, or if the time budget ran out,
+    /// before the batch was ready. While it waits it says, every `WAIT_REPORT`, what for.
     fn gather(
         &mut self,
         chunks: &bus::Subscription,
         heartbeats: &bus::Subscription,
+        deadline: Option<Instant>,
     ) -> anyhow::Result<Option<Vec<TrajectoryChunk>>> {
         self.publish_weights(0)?;
         self.gate.begin(self.trainer.iteration(), Instant::now());
+        let mut last_report = Instant::now();
         loop {
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                tracing::warn!(
+                    "the time budget ran out while waiting for iteration {}: {} of {} env columns arrived",
+                    self.trainer.iteration() + 1,
+                    self.gate.pending_envs(),
+                    self.cfg.ppo.n_envs
+                );
+                return Ok(None);
+            }
+            if last_report.elapsed() >= WAIT_REPORT {
+                self.report_waiting();
+                last_report = Instant::now();
+            }
             while let Some(m) = heartbeats.try_recv() {
                 self.on_heartbeat(&m);
             }
@@ -423,6 +459,25 @@ impl Learner {
                 Step::Stopped => return Ok(None),
             }
         }
+    }
+
+    /// Logs what the iteration waits for: the env columns in, and the actors live and lost.
+    fn report_waiting(&self) {
+        let (live, lost): (Vec<&String>, Vec<&String>) = {
+            let (l, g): (Vec<_>, Vec<_>) = self.gate.actors().iter().partition(|(_, a)| !a.lost);
+            (
+                l.into_iter().map(|(id, _)| id).collect(),
+                g.into_iter().map(|(id, _)| id).collect(),
+            )
+        };
+        tracing::info!(
+            "waiting for iteration {}: {} of {} env columns; actors live {:?}, lost {:?}",
+            self.trainer.iteration() + 1,
+            self.gate.pending_envs(),
+            self.cfg.ppo.n_envs,
+            live,
+            lost
+        );
     }
 
     fn update(&mut self, batch: &[TrajectoryChunk], t_iter: Instant, start: Instant) -> anyhow::Result<()> {
