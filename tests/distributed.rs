@@ -163,11 +163,13 @@ impl Cluster {
     }
 
     fn actor(&self, index: usize) -> Proc {
-        Proc::start(
-            &self.dir,
-            &format!("actor{index}"),
-            &self.args("actor", &["--index", &index.to_string()]),
-        )
+        self.actor_with(index, &[])
+    }
+
+    fn actor_with(&self, index: usize, extra: &[&str]) -> Proc {
+        let mut a = self.args("actor", &["--index", &index.to_string()]);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        Proc::start(&self.dir, &format!("actor{index}"), &a)
     }
 
     fn client(&self) -> bus::Bus {
@@ -351,6 +353,37 @@ fn with_every_actor_gone_the_learner_says_what_it_waits_for_and_ends_at_its_budg
         .filter_map(|m| proto::RunControl::decode(m.bytes.as_slice()).ok())
         .any(|c| c.kind == proto::run_control::Kind::Finished as i32);
     assert!(finished, "the finish is announced");
+}
+
+#[test]
+fn an_actor_whose_learner_is_gone_says_so_and_stops() {
+    let c = Cluster::new("learner-gone");
+    let _router = c.router();
+    let bus = c.client();
+    let mut metrics = LearnerMetrics::new(&bus, &c.keys());
+    let mut learner = c.learner("learner", &[]);
+    let mut actors = [c.actor_with(0, &["--wait-s", "6"]), c.actor_with(1, &["--wait-s", "6"])];
+    metrics.wait("2 iterations", |it, _| it >= 2);
+    learner.child.kill().expect("SIGKILL the learner");
+    let _ = learner.child.wait();
+    let killed = Instant::now();
+    for a in &mut actors {
+        let status = loop {
+            if let Ok(Some(status)) = a.child.try_wait() {
+                break status;
+            }
+            assert!(
+                killed.elapsed() < Duration::from_secs(60),
+                "{} still waits 60 s after its learner died",
+                a.name
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        assert!(!status.success(), "{} stops with an error", a.name);
+        let log = std::fs::read_to_string(c.dir.join(format!("{}.log", a.name))).expect("actor log");
+        assert!(log.contains("the learner has been silent"), "{log}");
+    }
+    assert!(killed.elapsed() >= Duration::from_secs(5), "not before its --wait-s");
 }
 
 #[test]

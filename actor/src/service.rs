@@ -125,6 +125,11 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
     let mut seq = 0u64;
     let mut last_query = Instant::now();
     let mut waited: Option<Vec<u8>> = None;
+    // When the learner was last heard from (weights, or an answer to the latest-weights query):
+    // an actor whose learner has been silent for `wait` stops, saying so, rather than waiting
+    // for ever (a restarted learner within that time is followed).
+    let mut learner_heard = Instant::now();
+    let mut last_status = Instant::now();
     let finished = |counters: &mut Counters| -> bool {
         while let Some(m) = control_sub.try_recv() {
             match decode_for_run::<RunControl>(&m.bytes, &expect) {
@@ -155,6 +160,28 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
             // A broadcast may have been lost (router restart): ask for the latest.
             last_query = Instant::now();
             received.extend(bus.get(&keys.weights_latest(), Duration::from_secs(2))?);
+        }
+        if !received.is_empty() {
+            learner_heard = Instant::now();
+        }
+        let silent = learner_heard.elapsed();
+        if silent > wait {
+            heartbeat.stop();
+            anyhow::bail!(
+                "the learner has been silent for {:.0} s (no weights, no answer to the latest-weights query; \
+                 `--wait-s` {:.0}): actor {actor_id} stops after {seq} chunks",
+                silent.as_secs_f64(),
+                wait.as_secs_f64()
+            );
+        }
+        if silent > Duration::from_secs(10) && last_status.elapsed() > Duration::from_secs(10) {
+            last_status = Instant::now();
+            tracing::warn!(
+                "no word from the learner for {:.0} s (waiting for weights after v{}; stopping at {:.0} s)",
+                silent.as_secs_f64(),
+                policy.version,
+                wait.as_secs_f64()
+            );
         }
         let mut newest: Option<Weights> = None;
         for bytes in received {
