@@ -19,7 +19,8 @@ pub struct ActorArgs {
     /// Simulation threads (default: the run's `train.sim_threads`).
     #[arg(long)]
     sim_threads: Option<usize>,
-    /// Seconds to wait for the learner's configuration and weights.
+    /// Seconds to wait for the learner's configuration and weights, and for word from it
+    /// (weights, or an answer to the latest-weights query) before stopping.
     #[arg(long, default_value_t = 300.0)]
     wait_s: f64,
 }

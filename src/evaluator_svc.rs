@@ -30,7 +30,8 @@ pub struct EvaluatorArgs {
     /// Episodes per sweep level / push magnitude of `--suite`.
     #[arg(long, default_value_t = 10)]
     suite_episodes: usize,
-    /// Seconds to wait for the learner's configuration.
+    /// Seconds to wait for the learner's configuration, and for a sign of life from it (its
+    /// metrics or a checkpoint) before stopping.
     #[arg(long, default_value_t = 300.0)]
     wait_s: f64,
 }

@@ -356,18 +356,23 @@ fn with_every_actor_gone_the_learner_says_what_it_waits_for_and_ends_at_its_budg
 }
 
 #[test]
-fn an_actor_whose_learner_is_gone_says_so_and_stops() {
+fn actors_and_the_evaluator_whose_learner_is_gone_say_so_and_stop() {
     let c = Cluster::new("learner-gone");
     let _router = c.router();
     let bus = c.client();
     let mut metrics = LearnerMetrics::new(&bus, &c.keys());
     let mut learner = c.learner("learner", &[]);
     let mut actors = [c.actor_with(0, &["--wait-s", "6"]), c.actor_with(1, &["--wait-s", "6"])];
+    let mut evaluator = Proc::start(
+        &c.dir,
+        "evaluator",
+        &c.args("evaluator", &["--wait-s", "6", "--runs-dir", "runs"]),
+    );
     metrics.wait("2 iterations", |it, _| it >= 2);
     learner.child.kill().expect("SIGKILL the learner");
     let _ = learner.child.wait();
     let killed = Instant::now();
-    for a in &mut actors {
+    for a in actors.iter_mut().chain(std::iter::once(&mut evaluator)) {
         let status = loop {
             if let Ok(Some(status)) = a.child.try_wait() {
                 break status;
@@ -380,7 +385,7 @@ fn an_actor_whose_learner_is_gone_says_so_and_stops() {
             std::thread::sleep(Duration::from_millis(100));
         };
         assert!(!status.success(), "{} stops with an error", a.name);
-        let log = std::fs::read_to_string(c.dir.join(format!("{}.log", a.name))).expect("actor log");
+        let log = std::fs::read_to_string(c.dir.join(format!("{}.log", a.name))).expect("the log");
         assert!(log.contains("the learner has been silent"), "{log}");
     }
     assert!(killed.elapsed() >= Duration::from_secs(5), "not before its --wait-s");

@@ -88,6 +88,11 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
     };
     let announces = bus.subscribe(&keys.ckpt_announce(), 256)?;
     let control = bus.subscribe(&keys.control(), 16)?;
+    // The learner's metrics, one per iteration, are its sign of life: an evaluator whose learner
+    // has been silent for `wait` (and that has nothing left to evaluate) stops, saying so.
+    let learner_metrics = bus.subscribe(&keys.metrics("learner"), 64)?;
+    let mut learner_heard = std::time::Instant::now();
+    let mut last_status = std::time::Instant::now();
     let out_dir = args.out_dir.clone();
     std::fs::create_dir_all(&out_dir)?;
     let episodes = args.episodes.unwrap_or(cfg.dist.eval_episodes);
@@ -116,6 +121,28 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
     announce_ready("evaluator", &args.run);
     let mut env_steps_of = std::collections::BTreeMap::new();
     while !shutdown.requested() {
+        while learner_metrics.try_recv().is_some() {
+            learner_heard = std::time::Instant::now();
+        }
+        let silent = learner_heard.elapsed();
+        if waiting.is_empty() && final_version.is_none() {
+            if silent > args.wait {
+                anyhow::bail!(
+                    "the learner has been silent for {:.0} s (no metrics, no checkpoint; `--wait-s` {:.0}): \
+                     the evaluator stops after v{done_up_to}",
+                    silent.as_secs_f64(),
+                    args.wait.as_secs_f64()
+                );
+            }
+            if silent > Duration::from_secs(60) && last_status.elapsed() > Duration::from_secs(30) {
+                last_status = std::time::Instant::now();
+                tracing::warn!(
+                    "no word from the learner for {:.0} s (evaluated up to v{done_up_to}; stopping at {:.0} s)",
+                    silent.as_secs_f64(),
+                    args.wait.as_secs_f64()
+                );
+            }
+        }
         while let Some(m) = control.try_recv() {
             match decode_for_run::<RunControl>(&m.bytes, &expect) {
                 Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => final_version = Some(c.final_version),
@@ -126,6 +153,7 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
         if let Some(m) = announces.recv_timeout(Duration::from_millis(200)) {
             match decode_for_run::<CheckpointAnnounce>(&m.bytes, &expect) {
                 Ok(a) if a.version > done_up_to => {
+                    learner_heard = std::time::Instant::now();
                     env_steps_of.insert(a.version, a.env_steps);
                     waiting.insert(a.version);
                 }
