@@ -221,14 +221,13 @@ pub fn run(bus: Bus, keys: Keys, args: &EvaluatorRun, shutdown: &Shutdown) -> an
                 line.counters = counters.by_name();
                 let doc = spec::json::document(&line);
                 let path = out_dir.join(format!("v{version:06}.json"));
-                let tmp = path.with_extension("json.tmp");
-                std::fs::write(&tmp, serde_json::to_vec_pretty(&doc)?)?;
-                std::fs::rename(&tmp, &path)?;
+                policy::checkpoint::write_atomic(&path, &serde_json::to_vec_pretty(&doc)?)?;
                 let mut log = std::fs::OpenOptions::new()
                     .create(true)
                     .append(true)
-                    .open(out_dir.join("eval.jsonl"))?;
-                writeln!(log, "{doc}")?;
+                    .open(out_dir.join("eval.jsonl"))
+                    .with_context(|| format!("opening {}", out_dir.join("eval.jsonl").display()))?;
+                writeln!(log, "{doc}").with_context(|| format!("writing {}", out_dir.join("eval.jsonl").display()))?;
                 publish(&bus, version, env_steps_of.get(&version).copied().unwrap_or(0), doc)?;
                 tracing::info!(
                     "v{version}: timeouts {:.2}, tracking {:.3} m/s",

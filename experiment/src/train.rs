@@ -182,8 +182,9 @@ fn train(
         );
         line.randomization_scale = Some(randomization_scale);
         randomization_scale = agg.next_randomization_scale(cfg, randomization_scale);
-        writeln!(metrics, "{}", line.to_json())?;
-        metrics.flush()?;
+        let path = || format!("writing {}", dir.join("metrics.jsonl").display());
+        writeln!(metrics, "{}", line.to_json()).with_context(path)?;
+        metrics.flush().with_context(path)?;
         bar.set_position(iteration);
         bar.set_message(progress_message(&line));
         let out_of_time = cfg.train.minutes > 0.0 && start.elapsed().as_secs_f64() > cfg.train.minutes * 60.0;

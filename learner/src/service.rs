@@ -19,6 +19,7 @@ use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
 use proto::{CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, TrajectoryChunk};
 use serde_json::json;
 
+use anyhow::Context;
 use bus::{Bus, Shutdown, announce_ready};
 use proto::keys::Keys;
 use spec::RunConfig;
@@ -160,7 +161,8 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         .append(at.resume)
         .write(true)
         .truncate(!at.resume)
-        .open(dir.join("metrics.jsonl"))?;
+        .open(dir.join("metrics.jsonl"))
+        .with_context(|| format!("opening {}", dir.join("metrics.jsonl").display()))?;
     let epoch = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
@@ -546,8 +548,9 @@ impl Learner {
             actors_live: self.gate.actors().values().filter(|a| !a.lost).count(),
         });
         let line = line.to_json();
-        writeln!(self.metrics, "{line}")?;
-        self.metrics.flush()?;
+        let path = || format!("writing {}", self.dir.join("metrics.jsonl").display());
+        writeln!(self.metrics, "{line}").with_context(path)?;
+        self.metrics.flush().with_context(path)?;
         self.publish_metrics(&line)?;
         Ok(())
     }
