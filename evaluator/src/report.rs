@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use crate::stats::{TTest, holm, paired_t, summarize};
-use crate::suite::{MagnitudeRow, RepresentationResult, SuiteReport, fixed_opt};
+use crate::suite::{MagnitudeRow, RepresentationResult, SuiteReport, fixed, fixed_opt};
 use crate::walking::WalkingEval;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -160,7 +160,7 @@ impl From<&TTest> for Effect {
 struct LevelResult {
     label: String,
     mean_return: f64,
-    fall_rate: Option<f64>,
+    fall_rate: f64,
     tracking_error: Option<f64>,
 }
 
@@ -178,7 +178,7 @@ fn levels_of(suite: &SuiteReport) -> Levels {
                     LevelResult {
                         label: l.label.clone(),
                         mean_return: m,
-                        fall_rate: Some(l.fall_rate),
+                        fall_rate: l.fall_rate,
                         tracking_error: l.tracking_error_xy,
                     },
                 );
@@ -203,7 +203,7 @@ fn endpoint(levels: &Levels, sweep: &str, endpoint: &str) -> Option<f64> {
     };
     match endpoint {
         "mean_return" => mean(of_sweep.iter().map(|l| Some(l.mean_return)).collect()),
-        "severe_fall_rate" => mean(severe.iter().map(|l| l.fall_rate).collect()),
+        "severe_fall_rate" => mean(severe.iter().map(|l| Some(l.fall_rate)).collect()),
         _ => mean(severe.iter().map(|l| l.tracking_error).collect()),
     }
 }
@@ -494,12 +494,7 @@ impl SeedStats {
     /// `mean [t-interval]` with three decimals.
     pub fn with_ci(&self) -> String {
         match self.ci95 {
-            Some([lo, hi]) => format!(
-                "{} [{}, {}]",
-                fixed_opt(self.mean, 3),
-                fixed_opt(Some(lo), 3),
-                fixed_opt(Some(hi), 3)
-            ),
+            Some([lo, hi]) => format!("{} [{}, {}]", fixed_opt(self.mean, 3), fixed(lo, 3), fixed(hi, 3)),
             None => fixed_opt(self.mean, 3),
         }
     }
@@ -507,7 +502,7 @@ impl SeedStats {
     /// The bootstrap interval, `[lo, hi]` (`-` without one).
     pub fn bootstrap(&self) -> String {
         match self.bootstrap95 {
-            Some([lo, hi]) => format!("[{}, {}]", fixed_opt(Some(lo), 3), fixed_opt(Some(hi), 3)),
+            Some([lo, hi]) => format!("[{}, {}]", fixed(lo, 3), fixed(hi, 3)),
             None => "-".into(),
         }
     }
@@ -655,7 +650,7 @@ pub fn representation_summary<'a>(
             by_model.entry(model.to_string()).or_default().push(rep);
         }
     }
-    let finite = |x: f64| x.is_finite().then_some(x);
+    let finite = spec::json::finite;
     by_model
         .into_iter()
         .map(|(model, reps)| {
