@@ -2,6 +2,13 @@
 //! actor processes and the evaluator, each its own process of this binary on loopback — with a
 //! live view, a complete run directory, and a clean shutdown on Ctrl-C (the learner writes a
 //! final checkpoint, the evaluator finishes, then the router stops).
+//!
+//! `up` supervises its children: a service that exits before the run is over is started again
+//! after a backoff (1 s, doubling to 30 s), at most `--max-restarts` times each, as RLlib
+//! restarts failed env runners. A crashed learner restarts from its newest checkpoint
+//! (`--resume`), and the actors and the evaluator it told to stop start again with it. Every
+//! restart is printed and shown in the live view. The time budget is `up`'s: a restarted
+//! learner is stopped when it is spent.
 
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -48,17 +55,62 @@ pub struct UpArgs {
     /// Directory holding run directories.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
+    /// How many times each service is restarted after it exits before the run is over.
+    #[arg(long, default_value_t = 5)]
+    max_restarts: u32,
 }
 
-/// A child service with its log file.
+/// What a child service does in the run (how it is restarted and when it is done).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Router,
+    Learner,
+    Actor,
+    Evaluator,
+}
+
+/// A child service: how it was started, its process, and its restarts.
 struct Service {
     name: String,
+    role: Role,
+    args: Vec<String>,
     child: Child,
+    /// Times it was started again.
+    restarts: u32,
+    /// When its exited process is due to start again.
+    restart_at: Option<Instant>,
+    /// It exited successfully: its part of the run is over (an actor or the evaluator told by
+    /// the learner that the run finished).
+    done: bool,
 }
 
-fn spawn(name: &str, args: &[String], logs: &Path) -> anyhow::Result<(Service, std::sync::mpsc::Receiver<String>)> {
+/// The first wait before a restart; each further restart of the same service doubles it.
+const FIRST_BACKOFF: Duration = Duration::from_secs(1);
+/// The longest wait before a restart.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+
+/// The wait before restart number `n` (1-based) of a service.
+fn backoff(n: u32) -> Duration {
+    FIRST_BACKOFF
+        .saturating_mul(1 << n.saturating_sub(1).min(5))
+        .min(MAX_BACKOFF)
+}
+
+/// Starts `dynamite <args>` with stdout copied to `logs/<name>.log` and to the returned channel
+/// (stderr goes to the log).
+fn start_process(
+    name: &str,
+    args: &[String],
+    logs: &Path,
+) -> anyhow::Result<(Child, std::sync::mpsc::Receiver<String>)> {
     let exe = std::env::current_exe().context("locating the dynamite binary")?;
-    let log = std::fs::File::create(logs.join(format!("{name}.log")))?;
+    let path = logs.join(format!("{name}.log"));
+    // Appending: a restarted service's log follows the one of the process it replaces.
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
     let mut child = Command::new(exe)
         .args(args)
         .stdout(Stdio::piped())
@@ -74,13 +126,39 @@ fn spawn(name: &str, args: &[String], logs: &Path) -> anyhow::Result<(Service, s
             let _ = tx.send(line);
         }
     });
-    Ok((
-        Service {
-            name: name.to_string(),
-            child,
-        },
-        rx,
-    ))
+    println!("up: started {name} (pid {})", child.id());
+    Ok((child, rx))
+}
+
+fn spawn(
+    name: &str,
+    role: Role,
+    args: &[String],
+    logs: &Path,
+) -> anyhow::Result<(Service, std::sync::mpsc::Receiver<String>)> {
+    let (child, rx) = start_process(name, args, logs)?;
+    let service = Service {
+        name: name.to_string(),
+        role,
+        args: args.to_vec(),
+        child,
+        restarts: 0,
+        restart_at: None,
+        done: false,
+    };
+    Ok((service, rx))
+}
+
+impl Service {
+    /// Starts the service again with its arguments and `extra`.
+    fn restart(&mut self, logs: &Path, extra: &[String]) -> anyhow::Result<()> {
+        let args = [self.args.as_slice(), extra].concat();
+        (self.child, _) = start_process(&self.name, &args, logs)?;
+        self.restarts += 1;
+        self.restart_at = None;
+        self.done = false;
+        Ok(())
+    }
 }
 
 fn wait_ready(
@@ -196,19 +274,24 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
     let runs_dir = args.runs_dir.display().to_string();
     let mut services: Vec<Service> = Vec::new();
     let result = (|| -> anyhow::Result<()> {
-        let (mut router, rx) = spawn("router", &["router".into(), "--listen".into(), endpoint.clone()], &logs)?;
+        let (mut router, rx) = spawn(
+            "router",
+            Role::Router,
+            &["router".into(), "--listen".into(), endpoint.clone()],
+            &logs,
+        )?;
         wait_ready(&mut router, &rx, Duration::from_secs(30), stop)?;
         services.push(router);
         let mut learner_args = common("learner");
         learner_args.extend(["--runs-dir".into(), runs_dir.clone()]);
         learner_args.extend(config_flags(&config));
-        let (mut learner, rx) = spawn("learner", &learner_args, &logs)?;
+        let (mut learner, rx) = spawn("learner", Role::Learner, &learner_args, &logs)?;
         wait_ready(&mut learner, &rx, Duration::from_secs(120), stop)?;
         services.push(learner);
         for i in 0..args.actors {
             let mut a = common("actor");
             a.extend(["--index".into(), i.to_string()]);
-            let (s, rx) = spawn(&format!("actor{i}"), &a, &logs)?;
+            let (s, rx) = spawn(&format!("actor{i}"), Role::Actor, &a, &logs)?;
             services.push(s);
             let k = services.len() - 1;
             wait_ready(&mut services[k], &rx, Duration::from_secs(120), stop)?;
@@ -222,7 +305,7 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
                 "--suite-episodes".into(),
                 args.eval_suite_episodes.to_string(),
             ]);
-            let (s, rx) = spawn("evaluator", &e, &logs)?;
+            let (s, rx) = spawn("evaluator", Role::Evaluator, &e, &logs)?;
             services.push(s);
             let k = services.len() - 1;
             wait_ready(&mut services[k], &rx, Duration::from_secs(120), stop)?;
@@ -233,7 +316,14 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
             if args.no_evaluator { "" } else { ", evaluator" },
             logs.display()
         );
-        follow(args, &endpoint, &mut services, stop)
+        let supervisor = Supervisor {
+            logs: logs.clone(),
+            ckpt_dir: dir.join("ckpt"),
+            max_restarts: args.max_restarts,
+            // The learner keeps the same budget itself; this only cuts a restarted one short.
+            deadline: Instant::now() + Duration::from_secs_f64(args.minutes * 60.0 + 5.0),
+        };
+        follow(args, &endpoint, &mut services, &supervisor, stop)
     })();
     shutdown(&mut services);
     result?;
@@ -246,8 +336,94 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Shows the live view until the learner exits or Ctrl-C.
-fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service], stop: &bus::Shutdown) -> anyhow::Result<()> {
+/// What supervising the services needs to know.
+struct Supervisor {
+    logs: PathBuf,
+    /// The run's checkpoints, which a restarted learner resumes from.
+    ckpt_dir: PathBuf,
+    max_restarts: u32,
+    /// When the run's time budget is spent.
+    deadline: Instant,
+}
+
+impl Supervisor {
+    /// Notices services that exited, restarts those whose backoff has passed, and says whether
+    /// the learner finished the run.
+    fn check(&self, services: &mut [Service], view: &mut LiveView) -> anyhow::Result<bool> {
+        let now = Instant::now();
+        let mut learner_restarted = false;
+        for s in services.iter_mut() {
+            if s.restart_at.is_none()
+                && !s.done
+                && let Some(status) = s.child.try_wait()?
+            {
+                if status.success() && s.role == Role::Learner {
+                    return Ok(true);
+                }
+                if status.success() && matches!(s.role, Role::Actor | Role::Evaluator) {
+                    s.done = true;
+                    continue;
+                }
+                if s.restarts >= self.max_restarts {
+                    anyhow::bail!(
+                        "{} exited with {status} after {} restarts: giving up (see {})",
+                        s.name,
+                        s.restarts,
+                        self.logs.join(format!("{}.log", s.name)).display()
+                    );
+                }
+                let wait = backoff(s.restarts + 1);
+                println!(
+                    "up: {} exited with {status}; restarting it in {:.0} s (restart {} of at most {})",
+                    s.name,
+                    wait.as_secs_f64(),
+                    s.restarts + 1,
+                    self.max_restarts
+                );
+                s.restart_at = Some(now + wait);
+            }
+            if s.restart_at.is_some_and(|at| now >= at) {
+                self.restart(s, view)?;
+                learner_restarted |= s.role == Role::Learner;
+            }
+        }
+        if learner_restarted {
+            // A learner that stopped on an error told the actors and the evaluator that the run
+            // was over: they start again with it.
+            for s in services.iter_mut().filter(|s| s.done) {
+                self.restart(s, view)?;
+            }
+        }
+        Ok(false)
+    }
+
+    fn restart(&self, s: &mut Service, view: &mut LiveView) -> anyhow::Result<()> {
+        let resume = s.role == Role::Learner && learner::latest_checkpoint(&self.ckpt_dir)?.is_some();
+        let extra = if resume {
+            vec!["--resume".to_string()]
+        } else {
+            Vec::new()
+        };
+        s.restart(&self.logs, &extra)?;
+        view.restarts.insert(s.name.clone(), s.restarts);
+        println!(
+            "up: restarted {} (restart {}){}",
+            s.name,
+            s.restarts,
+            if resume { ", from its newest checkpoint" } else { "" }
+        );
+        Ok(())
+    }
+}
+
+/// Shows the live view and supervises the services until the learner finishes or Ctrl-C.
+fn follow(
+    args: &UpArgs,
+    endpoint: &str,
+    services: &mut [Service],
+    supervisor: &Supervisor,
+    stop: &bus::Shutdown,
+) -> anyhow::Result<()> {
     let bus_args = BusArgs {
         run: args.run.clone(),
         connect: vec![endpoint.to_string()],
@@ -263,6 +439,7 @@ fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service], stop: &bus::S
     let plain = args.plain || !std::io::stdout().is_terminal();
     let mut view = LiveView::default();
     let (mut last_draw, mut last_iteration) = (Instant::now(), 0u64);
+    let mut budget_spent = false;
     loop {
         while let Some(m) = heartbeats.try_recv() {
             view.ingest(&m);
@@ -280,16 +457,20 @@ fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service], stop: &bus::S
             let _ = std::io::stdout().flush();
             last_draw = Instant::now();
         }
-        let learner = services.iter_mut().find(|s| s.name == "learner");
-        if let Some(l) = learner
-            && l.child.try_wait()?.is_some()
-        {
-            println!("{}", view.render(&args.run));
-            return Ok(());
-        }
         if stop.requested() {
             println!("stopping: waiting for the learner's final checkpoint");
             return Ok(());
+        }
+        if supervisor.check(services, &mut view)? {
+            println!("{}", view.render(&args.run));
+            return Ok(());
+        }
+        if !budget_spent && Instant::now() > supervisor.deadline {
+            budget_spent = true;
+            println!("up: the time budget is spent: asking the learner for its final checkpoint");
+            for s in services.iter().filter(|s| s.role == Role::Learner) {
+                interrupt(s);
+            }
         }
     }
 }
@@ -297,18 +478,18 @@ fn follow(args: &UpArgs, endpoint: &str, services: &mut [Service], stop: &bus::S
 /// Stops every service: learner first (final checkpoint), then evaluator and actors, then the
 /// router.
 fn shutdown(services: &mut [Service]) {
-    let order = |name: &str| match name {
-        "learner" => 0,
-        "router" => 2,
-        _ => 1,
+    let order = |role: Role| match role {
+        Role::Learner => 0,
+        Role::Router => 2,
+        Role::Actor | Role::Evaluator => 1,
     };
     for rank in 0..3 {
-        for s in services.iter_mut().filter(|s| order(&s.name) == rank) {
+        for s in services.iter_mut().filter(|s| order(s.role) == rank) {
             if let Ok(None) = s.child.try_wait() {
                 interrupt(s);
             }
         }
-        for s in services.iter_mut().filter(|s| order(&s.name) == rank) {
+        for s in services.iter_mut().filter(|s| order(s.role) == rank) {
             wait_exit(s, Duration::from_secs(if rank == 0 { 120 } else { 60 }));
         }
     }

@@ -32,6 +32,8 @@ pub struct LiveView {
     pub undecodable: u64,
     /// The learner reported this many iterations.
     pub iteration: u64,
+    /// Services restarted by `dynamite up`, by name (empty elsewhere).
+    pub restarts: BTreeMap<String, u32>,
 }
 
 impl LiveView {
@@ -134,6 +136,9 @@ impl LiveView {
                 counters.join(" | ")
             }
         );
+        if !self.restarts.is_empty() {
+            let _ = writeln!(s, "restarts: {}", self.restarts_text());
+        }
         if !self.evaluator.is_empty() {
             let e = |k: &str| {
                 self.evaluator
@@ -156,7 +161,7 @@ impl LiveView {
 
     /// One line per iteration (for logs and non-terminals).
     pub fn line(&self) -> String {
-        format!(
+        let mut line = format!(
             "it {} | steps {} | {} steps/s | ret {} | len {} | kl {} | actors {}",
             self.iteration,
             self.get("env_steps"),
@@ -165,7 +170,16 @@ impl LiveView {
             self.get("episode/length"),
             self.get("loss/kl"),
             self.get("bus/actors_live"),
-        )
+        );
+        if !self.restarts.is_empty() {
+            line.push_str(&format!(" | restarts {}", self.restarts_text()));
+        }
+        line
+    }
+
+    fn restarts_text(&self) -> String {
+        let parts: Vec<String> = self.restarts.iter().map(|(name, n)| format!("{name} {n}")).collect();
+        parts.join(", ")
     }
 }
 

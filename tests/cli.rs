@@ -67,6 +67,23 @@ fn training_writes_metrics_and_checkpoints_and_resume_continues_the_run() {
         "training state is saved beside the weights"
     );
 
+    // A flipped bit in any file of the checkpoint is refused, naming the file; the intact
+    // checkpoint then resumes (below).
+    let resume_3 = [&common[..], &["--set", "train.iterations=3", "--resume"]].concat();
+    for file in ["v000002.safetensors", "v000002.train.safetensors", "v000002.envs"] {
+        let path = run.join("ckpt").join(file);
+        let good = std::fs::read(&path).expect("checkpoint file");
+        let mut flipped = good.clone();
+        let at = flipped.len() - 3;
+        flipped[at] ^= 0x10;
+        std::fs::write(&path, &flipped).expect("flip a bit");
+        let out = dynamite(&dir, &resume_3);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{file} with a flipped bit was accepted");
+        assert!(err.contains("CRC-32") && err.contains(file), "{file}: {err}");
+        std::fs::write(&path, &good).expect("restore");
+    }
+
     let changed = dynamite(
         &dir,
         &[

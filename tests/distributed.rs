@@ -8,6 +8,8 @@
 //!   checkpoint's iteration, and the running actor follows it;
 //! - the router killed and restarted: every service reconnects, the gap is counted, training
 //!   goes on;
+//! - `up` with an actor and then the learner killed: it restarts both, the learner from its
+//!   newest checkpoint;
 //! - malformed bytes, wrong shapes, another run id, another configuration and an oversized
 //!   message on the bus: each rejected and counted, nothing crashes, no sample is accepted.
 
@@ -293,6 +295,11 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
     });
     assert_eq!(it, saved + 1);
     assert_eq!(batch(&m), 64.0, "both running actors follow the restarted learner");
+    // The counters are run totals: they start from the checkpoint's, and count the resume.
+    let saved_joins = state["extra"]["bus_counters"]["actors_joined"].as_f64();
+    assert_eq!(saved_joins, Some(2.0), "the checkpoint saved the counters: {state}");
+    assert_eq!(counter(&m, "learner_resumes"), 1.0, "{m:?}");
+    assert!(counter(&m, "actors_joined") >= 2.0, "{m:?}");
     metrics.wait("training goes on", |it, _| it >= saved + 3);
     // The killed learner's lines past its checkpoint were set aside: each iteration once.
     let run_dir = c.dir.join("runs").join(&c.run);
@@ -547,6 +554,155 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
         Some(7),
         "push recovery at every magnitude: {suite}"
     );
+}
+
+/// A `dynamite up` process whose stdout lines arrive on a channel; asked to stop (SIGINT, so
+/// that it stops its children) when dropped.
+struct Up {
+    child: Child,
+    lines: Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl Drop for Up {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = Command::new("kill")
+                .args(["-INT", &self.child.id().to_string()])
+                .status();
+            let start = Instant::now();
+            while start.elapsed() < Duration::from_secs(60) && matches!(self.child.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let _ = self.child.kill();
+        }
+    }
+}
+
+impl Up {
+    fn start(dir: &Path, args: &[String]) -> Up {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dynamite"))
+            .current_dir(dir)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(std::fs::File::create(dir.join("up.log")).expect("log")))
+            .spawn()
+            .expect("up starts");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, rx) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        Up {
+            child,
+            lines: rx,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Waits for a line for which `pred` holds; returns it.
+    fn wait_line(&mut self, what: &str, pred: impl Fn(&str) -> bool) -> String {
+        let start = Instant::now();
+        while start.elapsed() < PATIENCE {
+            match self.lines.recv_timeout(Duration::from_millis(100)) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if pred(&line) {
+                        return line;
+                    }
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            }
+        }
+        panic!("up printed no line with {what}:\n{}", self.seen.join("\n"));
+    }
+
+    /// The pid `up` printed for service `name`'s latest start (waiting for the first).
+    fn pid_of(&mut self, name: &str) -> String {
+        let prefix = format!("up: started {name} (pid ");
+        let seen = self.seen.iter().rev().find(|l| l.starts_with(&prefix)).cloned();
+        let line = seen.unwrap_or_else(|| self.wait_line(&prefix, |l| l.starts_with(&prefix)));
+        line[prefix.len()..].trim_end_matches(')').to_string()
+    }
+
+    /// Waits for a per-iteration line at iteration `at_least` or later.
+    fn wait_iteration(&mut self, at_least: u64) -> u64 {
+        let line = self.wait_line(&format!("iteration >= {at_least}"), |l| {
+            iteration_of(l).is_some_and(|it| it >= at_least)
+        });
+        iteration_of(&line).unwrap_or(0)
+    }
+}
+
+fn iteration_of(line: &str) -> Option<u64> {
+    line.strip_prefix("it ")?.split_whitespace().next()?.parse().ok()
+}
+
+fn sigkill(pid: &str) {
+    let status = Command::new("kill").args(["-KILL", pid]).status().expect("kill runs");
+    assert!(status.success(), "kill -KILL {pid}");
+}
+
+/// `up` heals its run: an actor killed with SIGKILL is started again, then the learner killed
+/// with SIGKILL is started again from its newest checkpoint; each restart is printed and shown
+/// in the live view, training goes on, and the run ends at its budget with every iteration
+/// once in its metrics.
+#[test]
+fn up_restarts_a_killed_actor_and_a_killed_learner_from_its_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("dynamite-dist-heal-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    let mut args: Vec<String> = ["up", "--run", "heal", "--minutes", "1.0", "--plain", "--no-evaluator"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    args.extend(CONFIG.iter().map(|s| s.to_string()));
+    let mut up = Up::start(&dir, &args);
+    let learner_pid = up.pid_of("learner");
+    let actor_pid = up.pid_of("actor0");
+    let before = up.wait_iteration(3);
+    sigkill(&actor_pid);
+    up.wait_line("actor0's restart", |l| {
+        l.starts_with("up: restarted actor0 (restart 1)")
+    });
+    let new_actor = up.pid_of("actor0");
+    assert_ne!(new_actor, actor_pid);
+    // Long enough for the restarted actor's chunks to be in and a checkpoint to count them.
+    let line = up.wait_line("both actors training again", |l| {
+        iteration_of(l).is_some_and(|it| it >= before + 5) && l.contains("actors 2")
+    });
+    let trained = iteration_of(&line).unwrap_or(0);
+    sigkill(&learner_pid);
+    up.wait_line("the learner's restart from its checkpoint", |l| {
+        l.starts_with("up: restarted learner (restart 1), from its newest checkpoint")
+    });
+    let line = up.wait_line("an iteration after the learner's restart", |l| {
+        iteration_of(l).is_some() && l.contains("restarts actor0 1, learner 1")
+    });
+    assert!(iteration_of(&line) >= Some(2), "{line}");
+    let status = up.child.wait().expect("up exits");
+    assert!(status.success(), "up: {status}\n{}", up.seen.join("\n"));
+    let metrics = std::fs::read_to_string(dir.join("runs/heal/metrics.jsonl")).expect("metrics");
+    let iterations: Vec<u64> = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64())
+        .collect();
+    let n = iterations.len() as u64;
+    assert_eq!(iterations, (1..=n).collect::<Vec<_>>(), "each iteration once");
+    assert!(
+        n > trained,
+        "training went on after the learner's restart: {n} <= {trained}"
+    );
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().expect("a line")).expect("json");
+    assert_eq!(last["batch_env_steps"], 64, "the batch is whole again: {last}");
+    // Run totals: the restarted learner went on from its checkpoint's counters, which only
+    // the first learner can have seen (actor0's sequence starting again).
+    let counters = &last["bus"]["counters"];
+    assert_eq!(counters["learner_resumes"], 1, "{counters}");
+    assert!(counters["actor_restarts"].as_u64() >= Some(1), "{counters}");
 }
 
 /// The randomization curriculum over the bus: the learner widens the scale after qualifying

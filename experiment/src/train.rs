@@ -21,7 +21,9 @@ use spec::RunConfig;
 pub struct TrainRun {
     /// Presets and overrides of the run's configuration.
     pub layers: spec::Layers,
-    /// Run name (directory `runs/<name>`).
+    /// The directory holding run directories (`runs`).
+    pub runs_dir: PathBuf,
+    /// Run name (directory `<runs_dir>/<name>`).
     pub run: String,
     /// Continue the run from its latest checkpoint: weights, normalizer, optimizer moments,
     /// learning rate, iteration, env steps, RNG streams and the envs' full state, so the next
@@ -67,7 +69,7 @@ fn prune_collector_states(ckpt: &Path, newest: &Path) {
 /// Runs training.
 pub fn run(args: &TrainRun) -> anyhow::Result<()> {
     let cfg = args.layers.resolve_run()?;
-    let dir = spec::run_dir(Path::new("runs"), &args.run)?;
+    let dir = spec::run_dir(&args.runs_dir, &args.run)?;
     let sim_id = args.layers.sim_identity();
     let setup = TrainerSetup::for_run(&cfg, &sim_id);
     let mut collector = Collector::new(
@@ -88,6 +90,7 @@ pub fn run(args: &TrainRun) -> anyhow::Result<()> {
         let envs = collector_state_path(&stem);
         if envs.exists() {
             let bytes = std::fs::read(&envs).with_context(|| format!("reading {}", envs.display()))?;
+            check_envs_crc32(&extra, &bytes).with_context(|| format!("restoring {}", envs.display()))?;
             collector
                 .restore_state(&bytes)
                 .with_context(|| format!("restoring {}", envs.display()))?;
@@ -104,6 +107,18 @@ pub fn run(args: &TrainRun) -> anyhow::Result<()> {
         learner::trainer::start_run(&cfg, &dir, setup)?
     };
     train(&cfg, &dir, trainer, collector, randomization_scale, &args.build)
+}
+
+/// Checks the env state's bytes against the CRC-32 its checkpoint recorded (checkpoints written
+/// before it was recorded carry none and restore unverified).
+fn check_envs_crc32(extra: &serde_json::Value, bytes: &[u8]) -> anyhow::Result<()> {
+    match extra.get("envs_crc32").and_then(serde_json::Value::as_u64) {
+        Some(expected) if u64::from(policy::checkpoint::crc32(bytes)) != expected => anyhow::bail!(
+            "the CRC-32 is {:08x}, the training state says {expected:08x}: the file is corrupt",
+            policy::checkpoint::crc32(bytes)
+        ),
+        _ => Ok(()),
+    }
 }
 
 /// A progress bar over iterations.
@@ -192,13 +207,15 @@ fn train(
             // The envs' state first: the model file, written last, marks the checkpoint complete.
             let ckpt = dir.join("ckpt");
             std::fs::create_dir_all(&ckpt)?;
-            learner::trainer::write_atomic(
-                &collector_state_path(&trainer.checkpoint_stem(&ckpt)),
-                &collector.state_bytes()?,
-            )?;
+            let envs = collector.state_bytes()?;
+            learner::trainer::write_atomic(&collector_state_path(&trainer.checkpoint_stem(&ckpt)), &envs)?;
             let stem = trainer.save(
                 &ckpt,
-                json!({ "action_rngs": collector.rngs(), "randomization_scale": randomization_scale }),
+                json!({
+                    "action_rngs": collector.rngs(),
+                    "randomization_scale": randomization_scale,
+                    "envs_crc32": policy::checkpoint::crc32(&envs),
+                }),
             )?;
             prune_collector_states(&ckpt, &stem);
         }

@@ -150,9 +150,19 @@ pub struct UpdateStats {
     pub learning_rate: f64,
     /// Mean auxiliary loss per target (empty without a factor latent).
     pub aux_per_target: Vec<f32>,
+    /// Minibatches whose loss or gradient was not finite: skipped, the weights, the optimizer
+    /// and the learning rate left as they were (the means above leave them out).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub skipped_nonfinite: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// Runs the epochs x minibatches of one PPO update; returns the stats and the new learning rate.
+/// A minibatch with a non-finite loss or gradient norm is skipped and counted, so that one bad
+/// batch (a diverged reward, a poisoned chunk) cannot turn the weights into NaN.
 pub fn ppo_update(
     model: &ActorCritic,
     adam: &mut Adam,
@@ -177,8 +187,15 @@ pub fn ppo_update(
         for chunk in perm.chunks_exact(unit_mb.max(1)) {
             let (shards, weights) = shard_minibatch(batch, chunk, cfg.grad_shards)?;
             let (terms, grads) = sharded_gradients(model, adam.vars(), &shards, &weights, cfg)?;
-            lr = adapt_lr(lr, terms.kl as f64, cfg);
             let norm = adam.grad_norm(&grads)?;
+            let finite = [terms.surrogate, terms.value, terms.entropy]
+                .iter()
+                .all(|x| x.is_finite());
+            if !finite || !norm.is_finite() {
+                stats.skipped_nonfinite += 1;
+                continue;
+            }
+            lr = adapt_lr(lr, terms.kl as f64, cfg);
             let scale = if norm > cfg.max_grad_norm {
                 cfg.max_grad_norm / (norm + 1e-6)
             } else {

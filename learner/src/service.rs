@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prost::Message;
-use proto::counter::Counter;
+use proto::counter::{Counter, Counters};
 use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
 use proto::{CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, TrajectoryChunk};
 use serde_json::json;
@@ -119,11 +119,14 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
     let sim_id = at.sim_identity.clone();
     let setup = TrainerSetup::for_run(&cfg, &sim_id);
     let mut randomization_scale = cfg.sim.task.randomization_curriculum.initial_scale();
+    let mut counters = Counters::default();
     let trainer = if at.resume {
         let resumed = crate::trainer::resume_run(&cfg, &dir, setup)?;
         if let Some(scale) = crate::trainer::saved_randomization_scale(&resumed.extra) {
             randomization_scale = scale;
         }
+        counters = saved_counters(&resumed.extra);
+        counters.add(Counter::LearnerResumes, 1);
         resumed.trainer
     } else {
         crate::trainer::start_run(&cfg, &dir, setup)?
@@ -169,7 +172,8 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         .unwrap_or(1);
     // The routers reached at start-up: a router lost before the first link check is a loss.
     let router_link = RouterLink::starting_with(bus.router_ids());
-    let gate = IterationGate::new(admission_rules(&cfg), Instant::now());
+    let mut gate = IterationGate::new(admission_rules(&cfg), Instant::now());
+    *gate.counters_mut() = counters;
     let mut learner = Learner {
         randomization_scale,
         expect: cfg.expect(&at.run)?,
@@ -199,6 +203,20 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         learner.announce_finished();
     }
     result
+}
+
+/// The run-total counters a checkpoint saved (`bus_counters`; none in checkpoints written before
+/// they were saved, whose totals then start again from zero).
+fn saved_counters(extra: &serde_json::Value) -> Counters {
+    let names: BTreeMap<String, u64> = extra
+        .get("bus_counters")
+        .and_then(|v| serde_json::from_value(v.clone()).ok())
+        .unwrap_or_default();
+    let (counters, unknown) = Counters::from_names(&names);
+    if !unknown.is_empty() {
+        tracing::warn!("the checkpoint's counters {unknown:?} are unknown to this build: left out");
+    }
+    counters
 }
 
 /// A checkpoint's files as a `CheckpointBytes` message.
@@ -571,7 +589,12 @@ impl Learner {
     }
 
     fn checkpoint(&mut self) -> anyhow::Result<()> {
-        let extra = json!({ "randomization_scale": self.randomization_scale });
+        // The counters are run totals: saved with the state they count up to, so that a
+        // restarted learner goes on from them.
+        let extra = json!({
+            "randomization_scale": self.randomization_scale,
+            "bus_counters": self.gate.counters().by_name(),
+        });
         let stem = self.trainer.save(&self.dir.join("ckpt"), extra)?;
         let bytes = std::fs::read(policy::checkpoint::model_paths(&stem).0)?;
         let announce = CheckpointAnnounce {

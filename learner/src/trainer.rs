@@ -62,6 +62,10 @@ pub struct TrainState {
     pub adam_step: u64,
     /// The update's shuffling stream.
     pub rng: ChaCha8Rng,
+    /// CRC-32 of the optimizer moments file (`None` in files written before it was recorded:
+    /// they load unverified).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moments_crc32: Option<u32>,
     /// State owned by the caller (e.g. the single-process trainer's action stream).
     #[serde(default)]
     pub extra: serde_json::Value,
@@ -198,7 +202,18 @@ impl Trainer {
                 meta.policy_version
             );
         }
-        let moments: HashMap<String, Tensor> = candle_core::safetensors::load(&tensors, &Device::Cpu)?;
+        let bytes = std::fs::read(&tensors).with_context(|| format!("reading {}", tensors.display()))?;
+        if let Some(expected) = state.moments_crc32
+            && policy::checkpoint::crc32(&bytes) != expected
+        {
+            anyhow::bail!(
+                "{}: the CRC-32 is {:08x}, {} says {expected:08x}: the file is corrupt",
+                tensors.display(),
+                policy::checkpoint::crc32(&bytes),
+                json.display()
+            );
+        }
+        let moments: HashMap<String, Tensor> = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let mut adam = Adam::new(model.named_vars(), AdamParams::default())?;
         adam.load_state(&moments, state.adam_step)?;
         let trainer = Self {
@@ -248,6 +263,8 @@ impl Trainer {
             normalizer: self.normalizer.clone(),
             obs_layout: self.setup.obs_layout.clone(),
             sim_preset: self.setup.sim_preset.clone(),
+            // Set by `save_model` from the bytes it writes.
+            weights_crc32: None,
         }
     }
 
@@ -278,6 +295,12 @@ impl Trainer {
             self.learning_rate,
             &mut self.rng,
         )?;
+        if stats.skipped_nonfinite > 0 {
+            tracing::warn!(
+                "iteration {iteration}: {} minibatches with a non-finite loss or gradient skipped",
+                stats.skipped_nonfinite
+            );
+        }
         self.learning_rate = stats.learning_rate;
         self.normalizer.update(&storage.obs);
         self.iteration = iteration;
@@ -305,15 +328,16 @@ impl Trainer {
         let stem = self.checkpoint_stem(ckpt_dir);
         // Training state first: a model file only counts once its state is complete.
         let (tensors, json) = train_state_paths(&stem);
-        let tmp = tensors.with_extension("tmp");
-        candle_core::safetensors::save(&self.adam.state_tensors()?.into_iter().collect(), &tmp)?;
-        std::fs::rename(&tmp, &tensors)?;
+        let moments = safetensors::serialize(self.adam.state_tensors()?, None)
+            .map_err(|e| anyhow::anyhow!("serializing the optimizer moments: {e}"))?;
+        write_atomic(&tensors, &moments)?;
         let state = TrainState {
             iteration: self.iteration,
             env_steps: self.env_steps,
             learning_rate: self.learning_rate,
             adam_step: self.adam.step,
             rng: self.rng.clone(),
+            moments_crc32: Some(policy::checkpoint::crc32(&moments)),
             extra,
         };
         write_atomic(&json, &serde_json::to_vec(&state)?)?;

@@ -153,3 +153,52 @@ fn ppo_learns_to_drive_a_point_mass_to_the_origin_and_bootstraps_time_outs() {
          are not bootstrapped"
     );
 }
+
+/// A rollout whose rewards are finite but huge (3e38: their returns overflow) makes every
+/// minibatch's loss non-finite: each is skipped and counted, and the weights stay finite and
+/// unchanged, so that a poisoned batch cannot ruin the run.
+#[test]
+fn a_batch_with_a_non_finite_loss_is_skipped_and_counted_and_leaves_the_weights_alone() {
+    let cfg = PpoConfig {
+        n_envs: N,
+        rollout_len: ROLLOUT,
+        minibatches: 2,
+        epochs: 3,
+        ..Default::default()
+    };
+    let pcfg = PolicyConfig {
+        obs_dim: 1,
+        act_dim: 1,
+        hidden: vec![8],
+        ..Default::default()
+    };
+    let model = ActorCritic::new(&pcfg, 1, &Device::Cpu).expect("model");
+    let mut adam = Adam::new(model.named_vars(), AdamParams::default()).expect("adam");
+    let weights = |m: &ActorCritic| -> Vec<Vec<f32>> {
+        m.named_vars()
+            .into_iter()
+            .map(|(_, v)| v.as_tensor().flatten_all().and_then(|t| t.to_vec1()).expect("weights"))
+            .collect()
+    };
+    let before = weights(&model);
+    let mut storage = RolloutStorage::new(ROLLOUT, N, 1, 1);
+    let obs = vec![0.5; N];
+    let (mean, values, _) = forward(&model, &obs);
+    for _ in 0..ROLLOUT {
+        storage.push_step(&obs, &mean, &vec![0.0; N], &values, &mean);
+        for i in 0..N {
+            storage.set_outcome(i, 3e38, false, false, 0.0);
+        }
+    }
+    let last = forward(&model, &obs).1;
+    let log_std: Vec<f32> = model.log_std().to_vec1().expect("log std");
+    let batch = to_batch(&storage, &ObsNormalizer::new(1), &last, &log_std, &cfg).expect("batch");
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let stats = ppo_update(&model, &mut adam, &batch, &cfg, cfg.learning_rate, &mut rng).expect("update");
+    assert_eq!(stats.skipped_nonfinite, 6, "3 epochs x 2 minibatches skipped");
+    assert_eq!(
+        stats.learning_rate, cfg.learning_rate,
+        "the rate did not adapt to a NaN KL"
+    );
+    assert_eq!(weights(&model), before, "no step was taken");
+}

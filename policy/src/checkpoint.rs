@@ -13,10 +13,17 @@ use crate::normalizer::ObsNormalizer;
 
 /// Version of the model-file format.
 ///
+/// * 3: the sidecar carries the CRC-32 of the weights file (`weights_crc32`), checked on load.
 /// * 2: `policy.heads` says what the heads of a history model read (`HeadInput`).
 /// * 1: `policy.heads_use_latent`; DynaMITE's heads read `[h ; z]` (as in the study's code) or,
 ///   when false, `h`. Read by migrating to 2 with exactly that meaning, never as the new default.
-pub const MODEL_FORMAT_VERSION: u32 = 2;
+pub const MODEL_FORMAT_VERSION: u32 = 3;
+
+/// The CRC-32 (IEEE) of a file's bytes: what a sidecar records and a reader checks, so that a
+/// flipped bit is an error rather than a different policy.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    crc32fast::hash(bytes)
+}
 
 /// Errors reading or writing model files.
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +43,14 @@ pub enum CheckpointError {
         /// The file.
         path: PathBuf,
         /// What is wrong.
+        message: String,
+    },
+    /// The file's bytes are not the ones its sidecar's checksum was computed from.
+    #[error("{path}: {message}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// The checksums.
         message: String,
     },
     /// The file does not fit what the caller runs.
@@ -61,21 +76,34 @@ pub struct ModelMeta {
     pub obs_layout: Vec<String>,
     /// Simulation identity: task, gains and reward presets, e.g. `flat/train/isaaclab`.
     pub sim_preset: String,
+    /// CRC-32 of the weights file, set by [`save_model`]. `None` in a format-2 file (written
+    /// before checksums; such files load unverified) and in the metadata of a bus message,
+    /// whose bytes carry their own checksum.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_crc32: Option<u32>,
 }
 
 impl ModelMeta {
     /// Parses a sidecar, migrating older format versions to the current one.
     pub fn from_json(bytes: &[u8]) -> Result<Self, String> {
         let mut value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
-        if value.get("format_version").and_then(serde_json::Value::as_u64) == Some(1) {
+        let version = value.get("format_version").and_then(serde_json::Value::as_u64);
+        if version == Some(1) {
             migrate_v1(&mut value)?;
+        } else if version == Some(2) {
+            // Format 2 differs only in having no checksum: it reads as unverified.
+            value["format_version"] = MODEL_FORMAT_VERSION.into();
+        } else if version == Some(u64::from(MODEL_FORMAT_VERSION)) && value.get("weights_crc32").is_none() {
+            return Err(format!(
+                "format {MODEL_FORMAT_VERSION} metadata without `weights_crc32`"
+            ));
         }
         serde_json::from_value(value).map_err(|e| e.to_string())
     }
 }
 
-/// Format 1 → 2: `policy.heads_use_latent` becomes the head input it meant, `[h ; z]` or `h`
-/// (models without a latent read `h` either way).
+/// Format 1 → 3: `policy.heads_use_latent` becomes the head input it meant, `[h ; z]` or `h`
+/// (models without a latent read `h` either way); like format 2, no checksum.
 fn migrate_v1(value: &mut serde_json::Value) -> Result<(), String> {
     let policy = value
         .get_mut("policy")
@@ -128,11 +156,17 @@ pub fn weights_bytes(model: &ActorCritic) -> Result<Vec<u8>, CheckpointError> {
     safetensors::serialize(tensors, None).map_err(|e| CheckpointError::Mismatch(format!("serializing weights: {e}")))
 }
 
-/// Writes `model` and `meta` (weights first, then the sidecar that makes them visible).
+/// Writes `model` and `meta` (weights first, then the sidecar that makes them visible, with the
+/// weights' checksum).
 pub fn save_model(stem: &Path, model: &ActorCritic, meta: &ModelMeta) -> Result<(), CheckpointError> {
     let (weights, sidecar) = model_paths(stem);
-    write_atomic(&weights, &weights_bytes(model)?)?;
-    let json = serde_json::to_vec_pretty(meta).map_err(|e| CheckpointError::Metadata {
+    let bytes = weights_bytes(model)?;
+    write_atomic(&weights, &bytes)?;
+    let meta = ModelMeta {
+        weights_crc32: Some(crc32(&bytes)),
+        ..meta.clone()
+    };
+    let json = serde_json::to_vec_pretty(&meta).map_err(|e| CheckpointError::Metadata {
         path: sidecar.clone(),
         message: e.to_string(),
     })?;
@@ -159,8 +193,29 @@ pub fn load_model(
         path: weights.clone(),
         source,
     })?;
+    if meta.weights_crc32.is_none() {
+        tracing::warn!(
+            "{}: written before model files carried a checksum: loaded unverified",
+            sidecar.display()
+        );
+    }
+    check_crc32(&bytes, &meta).map_err(|message| CheckpointError::Corrupt {
+        path: weights.clone(),
+        message,
+    })?;
     let model = model_from_bytes(&bytes, &meta, expected_layout, expected_sim, device)?;
     Ok((model, meta))
+}
+
+/// Checks weights against the checksum their metadata records (if it records one).
+fn check_crc32(bytes: &[u8], meta: &ModelMeta) -> Result<(), String> {
+    match meta.weights_crc32 {
+        Some(expected) if crc32(bytes) != expected => Err(format!(
+            "the weights' CRC-32 is {:08x}, the metadata says {expected:08x}: corrupt",
+            crc32(bytes)
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// Builds the model `meta` describes from a safetensors buffer, checking it against the
@@ -178,6 +233,7 @@ pub fn model_from_bytes(
             meta.format_version
         )));
     }
+    check_crc32(bytes, meta).map_err(CheckpointError::Mismatch)?;
     if meta.obs_layout != expected_layout {
         return Err(CheckpointError::Mismatch(format!(
             "observation layout {:?}, expected {:?}",
@@ -239,6 +295,7 @@ mod tests {
             normalizer: ObsNormalizer::new(48),
             obs_layout: vec!["a".into(), "b".into()],
             sim_preset: "flat/train/isaaclab".into(),
+            weights_crc32: None,
         }
     }
 
@@ -327,6 +384,30 @@ mod tests {
         assert!(err.to_string().contains("observation layout"), "{err}");
         let err = load_model(&stem, &layout, Some("randomized/train/isaaclab"), &Device::Cpu).expect_err("sim differs");
         assert!(err.to_string().contains("trained on"), "{err}");
+        // One flipped bit in a tensor's data: a well-formed file with other weights.
+        let weights = stem.with_extension("safetensors");
+        let good = std::fs::read(&weights).expect("weights");
+        let mut flipped = good.clone();
+        let last = flipped.len() - 1;
+        flipped[last] ^= 0x04;
+        std::fs::write(&weights, &flipped).expect("overwrite");
+        let err = load_model(&stem, &layout, None, &Device::Cpu).expect_err("bit flip");
+        assert!(err.to_string().contains("CRC-32"), "{err}");
+        std::fs::write(&weights, &good).expect("restore");
+        load_model(&stem, &layout, None, &Device::Cpu)?;
+        // A format-3 sidecar must carry the checksum; a format-2 one loads unverified.
+        let sidecar = stem.with_extension("json");
+        let mut value: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&sidecar).expect("sidecar")).expect("json");
+        value.as_object_mut().expect("object").remove("weights_crc32");
+        std::fs::write(&sidecar, value.to_string()).expect("overwrite");
+        let err = load_model(&stem, &layout, None, &Device::Cpu).expect_err("no checksum");
+        assert!(err.to_string().contains("weights_crc32"), "{err}");
+        value["format_version"] = 2.into();
+        std::fs::write(&sidecar, value.to_string()).expect("overwrite");
+        std::fs::write(&weights, &flipped).expect("overwrite");
+        let (_, m) = load_model(&stem, &layout, None, &Device::Cpu)?;
+        assert_eq!((m.format_version, m.weights_crc32), (MODEL_FORMAT_VERSION, None));
         std::fs::write(stem.with_extension("safetensors"), b"garbage").expect("overwrite");
         assert!(
             load_model(&stem, &layout, None, &Device::Cpu).is_err(),

@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 
 use crate::DecodeError;
 
-/// One counter.
+/// One counter. A new variant needs a name in [`Counter::name`] and a place in `FIXED`, so that
+/// run totals saved in a checkpoint read back.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Counter {
     /// A message that failed validation, by reason (`rejected_<kind>`, see [`DecodeError::kind`]).
@@ -45,7 +46,31 @@ pub enum Counter {
     CheckpointsSkipped,
     /// Checkpoints the evaluator could not evaluate.
     CheckpointsFailed,
+    /// Times the learner resumed the run from a checkpoint (a restart or a continued run).
+    LearnerResumes,
 }
+
+/// The counters with fixed names (every variant but `Rejected`), for reading names back.
+const FIXED: [Counter; 18] = [
+    Counter::RejectedFutureVersion,
+    Counter::RejectedWeights,
+    Counter::ActorsJoined,
+    Counter::ActorsRejoined,
+    Counter::ActorsLost,
+    Counter::ChunksLost,
+    Counter::ActorRestarts,
+    Counter::ChunksStale,
+    Counter::ChunksCarried,
+    Counter::ChunksSurplus,
+    Counter::IterationsShort,
+    Counter::IterationsTimedOut,
+    Counter::WeightsResent,
+    Counter::BusDisconnects,
+    Counter::BusReconnects,
+    Counter::CheckpointsSkipped,
+    Counter::CheckpointsFailed,
+    Counter::LearnerResumes,
+];
 
 impl Counter {
     /// The counter for a message dropped with `err`.
@@ -74,8 +99,19 @@ impl Counter {
             Self::BusReconnects => "bus_reconnects",
             Self::CheckpointsSkipped => "checkpoints_skipped",
             Self::CheckpointsFailed => "checkpoints_failed",
+            Self::LearnerResumes => "learner_resumes",
         };
         fixed.to_string()
+    }
+
+    /// The counter named `name` in metrics ([`name`](Self::name) read back), if there is one.
+    pub fn from_name(name: &str) -> Option<Self> {
+        if let Some(kind) = name.strip_prefix("rejected_")
+            && let Some(kind) = DecodeError::KINDS.iter().find(|k| **k == kind)
+        {
+            return Some(Self::Rejected(kind));
+        }
+        FIXED.iter().copied().find(|c| c.name() == name)
     }
 }
 
@@ -98,6 +134,20 @@ impl Counters {
     pub fn by_name(&self) -> BTreeMap<String, u64> {
         self.0.iter().map(|(c, n)| (c.name(), *n)).collect()
     }
+
+    /// Counters read back from [`by_name`](Self::by_name) (e.g. a checkpoint's run totals),
+    /// with the names this build does not know, which are left out.
+    pub fn from_names(names: &BTreeMap<String, u64>) -> (Self, Vec<String>) {
+        let mut counters = Self::default();
+        let mut unknown = Vec::new();
+        for (name, n) in names {
+            match Counter::from_name(name) {
+                Some(c) => counters.add(c, *n),
+                None => unknown.push(name.clone()),
+            }
+        }
+        (counters, unknown)
+    }
 }
 
 #[cfg(test)]
@@ -115,5 +165,52 @@ mod tests {
         let names = c.by_name();
         assert_eq!(names["chunks_stale"], 3);
         assert_eq!(names["rejected_foreign_run"], 1);
+    }
+
+    /// Run totals survive a restart through their names: every counter reads back as itself,
+    /// and a name this build does not know is reported, not guessed.
+    #[test]
+    fn every_counter_reads_back_from_its_name() {
+        let mut all: Vec<Counter> = FIXED.to_vec();
+        all.extend(DecodeError::KINDS.iter().map(|k| Counter::Rejected(k)));
+        for c in &all {
+            assert_eq!(Counter::from_name(&c.name()), Some(*c), "{}", c.name());
+        }
+        let mut c = Counters::default();
+        for (i, counter) in all.iter().enumerate() {
+            c.add(*counter, i as u64 + 1);
+        }
+        let mut names = c.by_name();
+        names.insert("rejected_made_up".into(), 4);
+        names.insert("from_the_future".into(), 1);
+        let (back, unknown) = Counters::from_names(&names);
+        assert_eq!(back, c);
+        assert_eq!(unknown, ["from_the_future", "rejected_made_up"]);
+    }
+
+    /// Each decode error's counter kind is one that reads back.
+    #[test]
+    fn every_decode_error_kind_is_listed() {
+        let errors = [
+            DecodeError::Oversized { size: 2, limit: 1 },
+            DecodeError::Malformed("x".into()),
+            DecodeError::MissingHeader,
+            DecodeError::ForeignRun {
+                got: "a".into(),
+                want: "b".into(),
+            },
+            DecodeError::ForeignConfig { got: 1, want: 2 },
+            DecodeError::Shape {
+                field: "f",
+                got: vec![1],
+                want: vec![2],
+            },
+            DecodeError::Invalid {
+                field: "f",
+                why: "x".into(),
+            },
+        ];
+        let kinds: Vec<&str> = errors.iter().map(DecodeError::kind).collect();
+        assert_eq!(kinds, DecodeError::KINDS);
     }
 }

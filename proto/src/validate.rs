@@ -63,6 +63,17 @@ pub enum DecodeError {
 }
 
 impl DecodeError {
+    /// Every [`kind`](Self::kind), so that a counter's name can be read back.
+    pub const KINDS: [&'static str; 7] = [
+        "oversized",
+        "malformed",
+        "no_header",
+        "foreign_run",
+        "foreign_config",
+        "shape",
+        "invalid",
+    ];
+
     /// A short label for counters (`rejected_<kind>`).
     pub fn kind(&self) -> &'static str {
         match self {

@@ -53,6 +53,8 @@ pub fn policy_from_weights(w: &Weights, obs_layout: &[String], sim_preset: &str)
         normalizer: serde_json::from_str(&w.normalizer_json).context("weights: normalizer")?,
         obs_layout: obs_layout.to_vec(),
         sim_preset: sim_preset.to_string(),
+        // The message's own checksum covers these bytes (checked when it was decoded).
+        weights_crc32: None,
     };
     let model = model_from_bytes(&w.safetensors, &meta, obs_layout, Some(sim_preset), &Device::Cpu)?;
     Ok(ReceivedPolicy { model, meta })

@@ -124,8 +124,11 @@ impl PpoConfig {
         if self.minibatches == 0 || self.minibatches > self.rollout_len * self.n_envs {
             return bad("minibatches", "1..=rollout_len * n_envs");
         }
-        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.lambda) {
-            return bad("gamma/lambda", "[0, 1]");
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad("gamma", "[0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return bad("lambda", "[0, 1]");
         }
         if self.grad_shards == 0 || self.grad_shards > 64 {
             return bad("grad_shards", "1..=64");

@@ -256,6 +256,7 @@ fn train_cell(p: &Preset, cell: &Cell, build: &str) -> anyhow::Result<PathBuf> {
     println!("{name}: {}", if resume { "resuming" } else { "training" });
     crate::train::run(&crate::train::TrainRun {
         layers: config_layers(p, cell),
+        runs_dir: PathBuf::from("runs"),
         run: name.clone(),
         resume,
         build: build.into(),
