@@ -8,6 +8,8 @@
 //!   checkpoint's iteration, and the running actor follows it;
 //! - the router killed and restarted: every service reconnects, the gap is counted, training
 //!   goes on;
+//! - 20,000 made-up actors' heartbeats: the learner tracks a bounded number, refuses the rest;
+//! - a chunk with huge rewards: its update is skipped, the next checkpoint loads;
 //! - `up` with an actor and then the learner killed: it restarts both, the learner from its
 //!   newest checkpoint;
 //! - malformed bytes, wrong shapes, another run id, another configuration and an oversized
@@ -554,6 +556,98 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
         Some(7),
         "push recovery at every magnitude: {suite}"
     );
+}
+
+/// The run's header, as the learner serves it with its spec.
+fn served_header(bus: &bus::Bus, keys: &proto::keys::Keys) -> proto::Header {
+    let spec = RunSpec::decode(
+        bus.get(&keys.spec(), Duration::from_secs(10))
+            .expect("get")
+            .expect("the learner serves its spec")
+            .as_slice(),
+    )
+    .expect("spec decodes");
+    spec.header.expect("header")
+}
+
+/// Made-up actors cannot grow the learner: heartbeats from 20,000 ids with the run's header
+/// leave it tracking at most its bound of actors (4 here: twice the two the batch needs), the
+/// rest counted as refused; training goes on with whole batches and the metrics lines stay
+/// small (the flood made them 2.3 MB each before the bound).
+#[test]
+fn a_flood_of_made_up_actors_is_bounded_and_training_goes_on() {
+    let c = Cluster::new("flood");
+    let _router = c.router();
+    let bus = c.client();
+    let keys = c.keys();
+    let mut metrics = LearnerMetrics::new(&bus, &keys);
+    let mut learner = c.learner("learner", &[]);
+    let mut a0 = c.actor(0);
+    let mut a1 = c.actor(1);
+    metrics.wait("2 iterations", |it, _| it >= 2);
+    let header = served_header(&bus, &keys);
+    for i in 0..20_000 {
+        let id = format!("f{i}");
+        let hb = proto::Heartbeat {
+            header: Some(header.clone()),
+            actor_id: id.clone(),
+            n_envs: 4,
+            ..Default::default()
+        };
+        bus.put(&keys.heartbeat(&id), hb.encode_to_vec()).expect("put");
+    }
+    let (it, _) = metrics.wait("the flood refused", |_, m| counter(m, "actors_refused") >= 100.0);
+    let (_, m) = metrics.wait("more iterations", |i, _| i >= it + 2);
+    assert_eq!(batch(&m), 64.0, "whole batches from the real actors");
+    let tracked = m
+        .keys()
+        .filter(|k| k.starts_with("bus/actors/") && k.ends_with("/envs"))
+        .count();
+    assert!(tracked <= 4, "{tracked} actors tracked");
+    let lines = std::fs::read_to_string(c.dir.join("runs").join(&c.run).join("metrics.jsonl")).expect("metrics");
+    let longest = lines.lines().map(str::len).max().unwrap_or(0);
+    assert!(longest < 16_000, "a metrics line of {longest} bytes");
+    assert!(learner.alive() && a0.alive() && a1.alive(), "nothing crashed");
+}
+
+/// A chunk with finite but huge rewards (3e38: its returns overflow) from a made-up actor, for
+/// the columns no real actor sends: every minibatch of that update is skipped and counted, the
+/// weights stay finite, and the next checkpoint loads (before, the NaN weights were saved,
+/// announced and could not be loaded by `eval` or `--resume`).
+#[test]
+fn a_poisoned_chunk_is_skipped_and_the_next_checkpoint_loads() {
+    let c = Cluster::new("poison");
+    let _router = c.router();
+    let bus = c.client();
+    let keys = c.keys();
+    let mut metrics = LearnerMetrics::new(&bus, &keys);
+    let traj = bus.subscribe(&keys.traj_all(), 256).expect("subscribe");
+    // One actor for the batch's 8 columns: each iteration goes ahead at its timeout with 4.
+    let mut learner = c.learner("learner", &["--set", "dist.iteration_timeout_s=3"]);
+    let _a0 = c.actor(0);
+    metrics.wait("an iteration", |it, _| it >= 1);
+    while traj.try_recv().is_some() {}
+    let real = traj.recv_timeout(PATIENCE).expect("a fresh chunk of actor 0");
+    let mut forged = TrajectoryChunk::decode(real.bytes.as_slice()).expect("decodes");
+    let steps = forged.steps as usize * forged.n_envs as usize;
+    forged.actor_id = "evil".into();
+    forged.seq = 0;
+    forged.env_offset = 4;
+    forged.rewards = Some(Tensor::from_f32(
+        &[forged.steps as usize, forged.n_envs as usize],
+        &vec![3e38; steps],
+    ));
+    bus.put(&keys.traj("evil"), forged.encode_to_vec()).expect("put");
+    let (poisoned, _) = metrics.wait("the poisoned update skipped", |_, m| {
+        m.get("loss/skipped_nonfinite").copied().unwrap_or(0.0) > 0.0
+    });
+    metrics.wait("a checkpoint after it", |it, _| it >= poisoned + 2);
+    let ckpt = learner::latest_checkpoint(&c.dir.join("runs").join(&c.run).join("ckpt"))
+        .expect("read")
+        .expect("a checkpoint");
+    policy::checkpoint::load_model(&ckpt, &spec::obs_layout(), None, &candle_core::Device::Cpu)
+        .expect("the checkpoint after the poisoned update loads (its weights are finite)");
+    assert!(learner.alive(), "the learner is still training");
 }
 
 /// A `dynamite up` process whose stdout lines arrive on a channel; asked to stop (SIGINT, so

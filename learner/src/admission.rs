@@ -19,6 +19,10 @@
 //!   (`iterations_short`); or after `iteration_timeout` with at least one chunk
 //!   (`iterations_timed_out`).
 //! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`).
+//! - The learner knows at most `max_actors` actors: a newcomer to a full table takes the place
+//!   of the actor lost longest ago (`actors_evicted`), or is refused with its chunks
+//!   (`actors_refused`) while every known actor is live, so that a flood of made-up ids cannot
+//!   grow the learner's state or its metrics.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -39,6 +43,8 @@ pub struct AdmissionRules {
     pub iteration_timeout: Duration,
     /// Wait between re-sends of the weights (`dist.resend_after_s`).
     pub resend_after: Duration,
+    /// The most actors the learner keeps track of (twice the actors the batch needs).
+    pub max_actors: usize,
 }
 
 /// What the learner knows of one actor.
@@ -92,6 +98,8 @@ pub enum Admission {
     Stale,
     /// Dropped: a version the learner has not reached.
     FutureVersion,
+    /// Dropped: from an actor the full table has no place for.
+    Refused,
 }
 
 /// Why a batch is ready.
@@ -185,6 +193,9 @@ impl IterationGate {
             self.counters.add(Counter::RejectedFutureVersion, 1);
             return Admission::FutureVersion;
         }
+        if !self.make_room_for(&c.actor_id) {
+            return Admission::Refused;
+        }
         let a = self
             .actors
             .entry(c.actor_id.clone())
@@ -229,10 +240,38 @@ impl IterationGate {
                 a.heartbeat = hb;
             }
             None => {
+                if !self.make_room_for(&hb.actor_id) {
+                    return;
+                }
                 self.counters.add(Counter::ActorsJoined, 1);
                 let mut a = ActorRecord::heard(now);
                 a.heartbeat = hb.clone();
                 self.actors.insert(hb.actor_id, a);
+            }
+        }
+    }
+
+    /// Whether actor `id` has (or now gets) a place in the table: a known actor, a free place,
+    /// or the place of the actor lost longest ago. Otherwise it is refused and counted.
+    fn make_room_for(&mut self, id: &str) -> bool {
+        if self.actors.contains_key(id) || self.actors.len() < self.rules.max_actors {
+            return true;
+        }
+        let longest_lost = self
+            .actors
+            .iter()
+            .filter(|(_, a)| a.lost)
+            .min_by_key(|(_, a)| a.last_heard)
+            .map(|(id, _)| id.clone());
+        match longest_lost {
+            Some(old) => {
+                self.actors.remove(&old);
+                self.counters.add(Counter::ActorsEvicted, 1);
+                true
+            }
+            None => {
+                self.counters.add(Counter::ActorsRefused, 1);
+                false
             }
         }
     }
@@ -316,6 +355,7 @@ mod tests {
             actor_timeout: Duration::from_secs(3),
             iteration_timeout: Duration::from_secs(60),
             resend_after: Duration::from_secs(10),
+            max_actors: 4,
         }
     }
 
@@ -421,6 +461,37 @@ mod tests {
         g.offer(chunk("a", 0, 3, 8, 4), t0);
         assert_eq!(g.counters().get(Counter::ActorRestarts), 1);
         assert_eq!(g.counters().get(Counter::ChunksLost), 2);
+    }
+
+    /// A flood of made-up actor ids fills the table to its bound and no further: the newcomers
+    /// and their chunks are refused while every known actor is live; once one is lost, a
+    /// newcomer takes its place.
+    #[test]
+    fn the_actor_table_is_bounded_and_a_lost_actor_makes_room() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
+        for i in 0..1000 {
+            g.on(Event::Heartbeat(heartbeat(&format!("fake{i}"))), secs(t0, 0.5));
+        }
+        assert_eq!(g.actors().len(), 4, "the bound of the rules");
+        assert_eq!(g.counters().get(Counter::ActorsRefused), 998);
+        assert_eq!(g.counters().get(Counter::ActorsJoined), 4);
+        assert_eq!(
+            g.offer(chunk("intruder", 0, 3, 4, 4), secs(t0, 0.6)),
+            Admission::Refused,
+            "a chunk from an id without a place is dropped"
+        );
+        assert_eq!(g.pending_envs(), 0);
+        // Everyone but a and the newest fake goes silent and is lost; a newcomer takes the
+        // place of the one lost longest ago.
+        g.on(Event::Heartbeat(heartbeat("a")), secs(t0, 3.0));
+        g.on(Event::Heartbeat(heartbeat("fake1")), secs(t0, 3.0));
+        g.on(Event::Tick, secs(t0, 3.7));
+        assert!(g.actors()["b"].lost && g.actors()["fake0"].lost);
+        g.on(Event::Heartbeat(heartbeat("b2")), secs(t0, 3.8));
+        assert!(g.actors().contains_key("b2"), "{:?}", g.actors().keys());
+        assert_eq!(g.actors().len(), 4);
+        assert_eq!(g.counters().get(Counter::ActorsEvicted), 1);
     }
 
     #[test]

@@ -77,6 +77,9 @@ fn admission_rules(cfg: &RunConfig) -> AdmissionRules {
         actor_timeout: Duration::from_secs_f64(d.heartbeat_s * f64::from(d.missed_heartbeats)),
         iteration_timeout: Duration::from_secs_f64(d.iteration_timeout_s),
         resend_after: Duration::from_secs_f64(d.resend_after_s),
+        // Room for every actor the batch needs and as many again (restarts under new ids,
+        // spares), and no more.
+        max_actors: 2 * cfg.ppo.n_envs.div_ceil(d.envs_per_actor(cfg.ppo.n_envs)),
     }
 }
 
@@ -111,6 +114,51 @@ struct Learner {
     /// The randomization curriculum's scale for the next rollouts: sent with the weights, widened
     /// after each qualifying iteration, saved with every checkpoint.
     randomization_scale: f32,
+    /// Bounds the warnings about dropped messages (every drop is counted regardless).
+    rejection_log: LogBudget,
+}
+
+/// A bounded rate of log lines: at most `PER_WINDOW` per `WINDOW`, then one line saying how
+/// many were left out, so that a flood of bad messages cannot flood the log.
+#[derive(Debug)]
+struct LogBudget {
+    window_start: Instant,
+    logged: u32,
+    suppressed: u64,
+}
+
+impl LogBudget {
+    const WINDOW: Duration = Duration::from_secs(10);
+    const PER_WINDOW: u32 = 20;
+
+    fn new(now: Instant) -> Self {
+        Self {
+            window_start: now,
+            logged: 0,
+            suppressed: 0,
+        }
+    }
+
+    /// Whether a line may be logged at `now` (each refusal is remembered for the summary).
+    fn allow(&mut self, now: Instant) -> bool {
+        if now.saturating_duration_since(self.window_start) >= Self::WINDOW {
+            if self.suppressed > 0 {
+                tracing::warn!(
+                    "{} more dropped messages in the last {} s were not logged (the counters have them all)",
+                    self.suppressed,
+                    Self::WINDOW.as_secs()
+                );
+            }
+            *self = Self::new(now);
+        }
+        if self.logged < Self::PER_WINDOW {
+            self.logged += 1;
+            true
+        } else {
+            self.suppressed += 1;
+            false
+        }
+    }
 }
 
 /// Runs the learner of `cfg` on `bus` until its budget is spent or `shutdown` is requested.
@@ -194,6 +242,7 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         build: at.build,
         last_liveness_check: Instant::now(),
         ingest: (0.0, 0, 0),
+        rejection_log: LogBudget::new(Instant::now()),
     };
     let result = learner.run_loop();
     if let Err(e) = &result {
@@ -330,7 +379,9 @@ impl Learner {
 
     fn reject(&mut self, what: &str, err: &proto::DecodeError) {
         self.gate.counters_mut().add(Counter::rejected(err), 1);
-        tracing::warn!("rejected {what}: {err}");
+        if self.rejection_log.allow(Instant::now()) {
+            tracing::warn!("rejected {what}: {err}");
+        }
     }
 
     fn on_heartbeat(&mut self, msg: &bus::Message) {
@@ -340,16 +391,25 @@ impl Learner {
         };
         if !proto::keys::valid_id(&hb.actor_id) || !msg.key.ends_with(&format!("/{}", hb.actor_id)) {
             self.gate.counters_mut().add(Counter::Rejected("invalid"), 1);
-            tracing::warn!("rejected heartbeat: actor id {:?} on {}", hb.actor_id, msg.key);
+            if self.rejection_log.allow(Instant::now()) {
+                tracing::warn!("rejected heartbeat: actor id {:?} on {}", hb.actor_id, msg.key);
+            }
             return;
         }
         let known = self.gate.actors().get(&hb.actor_id).map(|a| a.lost);
-        match known {
-            Some(true) => tracing::info!("actor {} is back", hb.actor_id),
-            None => tracing::info!("actor {} joined ({} envs)", hb.actor_id, hb.n_envs),
-            Some(false) => {}
-        }
+        let id = hb.actor_id.clone();
+        let envs = hb.n_envs;
         self.gate.heartbeat(hb, Instant::now());
+        match (known, self.gate.actors().contains_key(&id)) {
+            (Some(true), _) => tracing::info!("actor {id} is back"),
+            (None, true) => tracing::info!("actor {id} joined ({envs} envs)"),
+            (None, false) => {
+                if self.rejection_log.allow(Instant::now()) {
+                    tracing::warn!("refused actor {id}: the learner already tracks its maximum of actors, all live");
+                }
+            }
+            (Some(false), _) => {}
+        }
     }
 
     /// Marks silent actors lost and logs every actor the gate has marked lost since the last
@@ -385,9 +445,16 @@ impl Learner {
         let (actor, seq, version) = (c.actor_id.clone(), c.seq, c.policy_version);
         let last_seq = self.gate.actors().get(&actor).and_then(|a| a.last_seq);
         let now = Instant::now();
-        if self.gate.offer(c, now) == Admission::FutureVersion {
+        let admission = self.gate.offer(c, now);
+        if admission == Admission::FutureVersion {
             let current = self.trainer.iteration();
-            tracing::warn!("chunk {seq} from {actor} claims version {version} > {current}");
+            if self.rejection_log.allow(now) {
+                tracing::warn!("chunk {seq} from {actor} claims version {version} > {current}");
+            }
+        } else if admission == Admission::Refused {
+            if self.rejection_log.allow(now) {
+                tracing::warn!("refused chunk {seq} of actor {actor}: no place for it among the actors tracked");
+            }
         } else {
             match last_seq {
                 Some(last) if seq > last + 1 => {
@@ -418,7 +485,9 @@ impl Learner {
             }
             Ok(c) if !m.key.ends_with(&format!("/{}", c.actor_id)) => {
                 self.gate.counters_mut().add(Counter::Rejected("invalid"), 1);
-                tracing::warn!("rejected chunk: actor id {:?} published on {}", c.actor_id, m.key);
+                if self.rejection_log.allow(Instant::now()) {
+                    tracing::warn!("rejected chunk: actor id {:?} published on {}", c.actor_id, m.key);
+                }
                 self.gate.on(Event::Tick, Instant::now())
             }
             Ok(c) => self.offer(c),
@@ -652,6 +721,17 @@ impl RouterLink {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_log_budget_allows_a_bounded_number_of_lines_per_window() {
+        let t0 = std::time::Instant::now();
+        let mut b = super::LogBudget::new(t0);
+        let allowed = (0..1000).filter(|_| b.allow(t0)).count();
+        assert_eq!(allowed, super::LogBudget::PER_WINDOW as usize);
+        assert_eq!(b.suppressed, 1000 - allowed as u64);
+        assert!(b.allow(t0 + super::LogBudget::WINDOW), "a new window");
+        assert_eq!(b.suppressed, 0);
+    }
+
     use super::*;
 
     fn ids(v: &[&str]) -> Vec<String> {

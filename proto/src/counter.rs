@@ -48,10 +48,14 @@ pub enum Counter {
     CheckpointsFailed,
     /// Times the learner resumed the run from a checkpoint (a restart or a continued run).
     LearnerResumes,
+    /// A new actor id the learner's full table had no place for (its messages dropped).
+    ActorsRefused,
+    /// A lost actor forgotten to make a place for a new one.
+    ActorsEvicted,
 }
 
 /// The counters with fixed names (every variant but `Rejected`), for reading names back.
-const FIXED: [Counter; 18] = [
+const FIXED: [Counter; 20] = [
     Counter::RejectedFutureVersion,
     Counter::RejectedWeights,
     Counter::ActorsJoined,
@@ -70,6 +74,8 @@ const FIXED: [Counter; 18] = [
     Counter::CheckpointsSkipped,
     Counter::CheckpointsFailed,
     Counter::LearnerResumes,
+    Counter::ActorsRefused,
+    Counter::ActorsEvicted,
 ];
 
 impl Counter {
@@ -100,6 +106,8 @@ impl Counter {
             Self::CheckpointsSkipped => "checkpoints_skipped",
             Self::CheckpointsFailed => "checkpoints_failed",
             Self::LearnerResumes => "learner_resumes",
+            Self::ActorsRefused => "actors_refused",
+            Self::ActorsEvicted => "actors_evicted",
         };
         fixed.to_string()
     }
