@@ -7,6 +7,7 @@ mod bench_policy;
 mod config;
 mod eval;
 mod evaluator_svc;
+mod export;
 mod learner_svc;
 mod net;
 mod render;
@@ -64,6 +65,8 @@ enum Command {
     Train(train::TrainArgs),
     /// In-distribution evaluation of a checkpoint (the walking criterion).
     Eval(eval::EvalArgs),
+    /// A checkpoint's policy as ONNX (normalizer folded in) with its deployment spec.
+    Export(export::ExportArgs),
     /// Policy inference and PPO minibatch timings per model.
     BenchPolicy(bench_policy::BenchPolicyArgs),
     /// A whole experiment on this machine: router, learner, actors and evaluator processes.
@@ -126,6 +129,7 @@ fn main() -> ExitCode {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Export(args) => export::run(&args),
         Command::BenchPolicy(args) => bench_policy::run(&args),
         Command::Up(args) => up::run(&args, &shutdown),
         Command::Router(args) => router::run(&args, &shutdown),
