@@ -89,14 +89,24 @@ EPISODE_PANELS = [("return", "mean episode return"), ("length", "mean episode le
                   ("timeout_fraction", "fraction of episodes reaching the 20 s limit")]
 
 
+TOP_LEVEL_PANELS = [("randomization_scale", "randomization curriculum scale"),
+                    ("action_std", "mean action std (exploration noise)")]
+
+
 def compare(out, runs):
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
-    for spec in runs:
-        label, path = spec.split("=", 1)
-        rows = load(path)
-        for ax, (key, _) in zip(axes.flat, EPISODE_PANELS):
-            ax.plot(*series(rows, key), lw=1, label=label)
-    for ax, (_, title) in zip(axes.flat, EPISODE_PANELS):
+    # With curriculum runs, the scale and the policy's noise are drawn too.
+    loaded = [(spec.split("=", 1)[0], load(spec.split("=", 1)[1])) for spec in runs]
+    curriculum = any("randomization_scale" in r for _, rows in loaded for r in rows)
+    panels = EPISODE_PANELS + (TOP_LEVEL_PANELS if curriculum else [])
+    fig, axes = plt.subplots(2, 3 if curriculum else 2, figsize=(16 if curriculum else 11, 7))
+    for label, rows in loaded:
+        for ax, (key, _) in zip(axes.flat, panels):
+            if any(key == k for k, _ in TOP_LEVEL_PANELS):
+                pts = [(r["env_steps"] / 1e6, r[key]) for r in rows if key in r]
+                ax.plot([x for x, _ in pts], [y for _, y in pts], lw=1, label=label)
+            else:
+                ax.plot(*series(rows, key), lw=1, label=label)
+    for ax, (_, title) in zip(axes.flat, panels):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("env steps (millions)")
         ax.grid(alpha=0.3)
