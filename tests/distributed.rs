@@ -439,14 +439,7 @@ fn garbage_on_the_bus_is_rejected_counted_and_never_trained_on() {
     let mut a0 = c.actor(0);
     let mut a1 = c.actor(1);
     metrics.wait("2 iterations", |it, _| it >= 2);
-    let spec = RunSpec::decode(
-        bus.get(&keys.spec(), Duration::from_secs(10))
-            .expect("get")
-            .expect("the learner serves its spec")
-            .as_slice(),
-    )
-    .expect("spec decodes");
-    let header = spec.header.expect("header");
+    let header = served_header(&bus, &keys);
     let evil = keys.traj("evil");
     let chunk = |header: proto::Header, obs_dim: usize| TrajectoryChunk {
         header: Some(header),

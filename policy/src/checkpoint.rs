@@ -203,7 +203,7 @@ pub fn load_model(
         path: weights.clone(),
         message,
     })?;
-    let model = model_from_bytes(&bytes, &meta, expected_layout, expected_sim, device)?;
+    let model = build_model(&bytes, &meta, expected_layout, expected_sim, device)?;
     Ok((model, meta))
 }
 
@@ -227,13 +227,24 @@ pub fn model_from_bytes(
     expected_sim: Option<&str>,
     device: &Device,
 ) -> Result<ActorCritic, CheckpointError> {
+    check_crc32(bytes, meta).map_err(CheckpointError::Mismatch)?;
+    build_model(bytes, meta, expected_layout, expected_sim, device)
+}
+
+/// [`model_from_bytes`] after the checksum: the checks of the metadata, then the tensors.
+fn build_model(
+    bytes: &[u8],
+    meta: &ModelMeta,
+    expected_layout: &[String],
+    expected_sim: Option<&str>,
+    device: &Device,
+) -> Result<ActorCritic, CheckpointError> {
     if meta.format_version != MODEL_FORMAT_VERSION {
         return Err(CheckpointError::Mismatch(format!(
             "format version {} (this build reads {MODEL_FORMAT_VERSION})",
             meta.format_version
         )));
     }
-    check_crc32(bytes, meta).map_err(CheckpointError::Mismatch)?;
     if meta.obs_layout != expected_layout {
         return Err(CheckpointError::Mismatch(format!(
             "observation layout {:?}, expected {:?}",
