@@ -34,5 +34,10 @@ pub fn run(args: &ActorArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
         sim_threads: args.sim_threads,
         wait: Duration::from_secs_f64(args.wait_s),
     };
-    actor::service::run(args.bus.open()?, args.bus.keys()?, &at, shutdown)
+    actor::service::run(
+        args.bus.open(bus::secure::Role::Actor)?,
+        args.bus.keys()?,
+        &at,
+        shutdown,
+    )
 }

@@ -49,5 +49,10 @@ pub fn run(args: &EvaluatorArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()>
         suite_episodes: args.suite_episodes,
         wait: Duration::from_secs_f64(args.wait_s),
     };
-    evaluator::service::run(args.bus.open()?, args.bus.keys()?, &at, shutdown)
+    evaluator::service::run(
+        args.bus.open(bus::secure::Role::Evaluator)?,
+        args.bus.keys()?,
+        &at,
+        shutdown,
+    )
 }

@@ -32,5 +32,11 @@ pub fn run(args: &LearnerArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
         watch_router: args.bus.mode == bus::Mode::Client,
         build: env!("DYNAMITE_BUILD").to_string(),
     };
-    learner::service::run(args.bus.open()?, args.bus.keys()?, cfg, at, shutdown)
+    learner::service::run(
+        args.bus.open(bus::secure::Role::Learner)?,
+        args.bus.keys()?,
+        cfg,
+        at,
+        shutdown,
+    )
 }

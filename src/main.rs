@@ -5,6 +5,7 @@ mod actor_svc;
 mod bench_bus;
 mod bench_policy;
 mod config;
+mod credentials;
 mod eval;
 mod evaluator_svc;
 mod export;
@@ -73,6 +74,8 @@ enum Command {
     Up(up::UpArgs),
     /// A zenoh router for the run's services.
     Router(router::RouterArgs),
+    /// A run's certificate authority and a certificate per role, for a secure bus.
+    Credentials(credentials::CredentialsArgs),
     /// The learner service: PPO + aux updates on chunks from the bus, weights, checkpoints.
     Learner(learner_svc::LearnerArgs),
     /// An actor service: a batch of envs acting with the latest weights, publishing chunks.
@@ -133,6 +136,7 @@ fn main() -> ExitCode {
         Command::BenchPolicy(args) => bench_policy::run(&args),
         Command::Up(args) => up::run(&args, &shutdown),
         Command::Router(args) => router::run(&args, &shutdown),
+        Command::Credentials(args) => credentials::run(&args),
         Command::Learner(args) => learner_svc::run(&args, &shutdown),
         Command::Actor(args) => actor_svc::run(&args, &shutdown),
         Command::Evaluator(args) => evaluator_svc::run(&args, &shutdown),

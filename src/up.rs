@@ -9,6 +9,11 @@
 //! (`--resume`), and the actors and the evaluator it told to stop start again with it. Every
 //! restart is printed and shown in the live view. The time budget is `up`'s: a restarted
 //! learner is stopped when it is spent.
+//!
+//! The bus is secure unless `--insecure` is given: `up` makes the run's credentials in
+//! `runs/<run>/bus/` (a new authority, a certificate per role), the router listens on loopback
+//! with TLS, client certificates required and zenoh's access control (`bus::secure`), and each
+//! service presents its role's certificate.
 
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -58,6 +63,10 @@ pub struct UpArgs {
     /// How many times each service is restarted after it exits before the run is over.
     #[arg(long, default_value_t = 5)]
     max_restarts: u32,
+    /// Plain TCP with no access control instead of the secure bus (anyone who can reach the
+    /// loopback port can then read and write the run).
+    #[arg(long)]
+    insecure: bool,
 }
 
 /// What a child service does in the run (how it is restarted and when it is done).
@@ -259,9 +268,19 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
     } else {
         args.port
     };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let secure = if args.insecure {
+        None
+    } else {
+        let creds = bus::secure::Credentials::generate(&dir.join("bus"), &[])?;
+        Some(creds.dir().to_path_buf())
+    };
+    let endpoint = format!("{}/127.0.0.1:{port}", if secure.is_some() { "tls" } else { "tcp" });
+    let secure_flag: Vec<String> = match &secure {
+        Some(d) => vec!["--secure".into(), d.display().to_string()],
+        None => Vec::new(),
+    };
     let common = |role: &str| -> Vec<String> {
-        vec![
+        let mut v: Vec<String> = vec![
             "--tensor-threads".into(),
             "1".into(),
             role.into(),
@@ -269,7 +288,9 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
             args.run.clone(),
             "--connect".into(),
             endpoint.clone(),
-        ]
+        ];
+        v.extend(secure_flag.iter().cloned());
+        v
     };
     let runs_dir = args.runs_dir.display().to_string();
     let mut services: Vec<Service> = Vec::new();
@@ -277,7 +298,11 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
         let (mut router, rx) = spawn(
             "router",
             Role::Router,
-            &["router".into(), "--listen".into(), endpoint.clone()],
+            &[
+                vec!["router".into(), "--listen".into(), endpoint.clone()],
+                secure_flag.clone(),
+            ]
+            .concat(),
             &logs,
         )?;
         wait_ready(&mut router, &rx, Duration::from_secs(30), stop)?;
@@ -323,7 +348,8 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
             // The learner keeps the same budget itself; this only cuts a restarted one short.
             deadline: Instant::now() + Duration::from_secs_f64(args.minutes * 60.0 + 5.0),
         };
-        follow(args, &endpoint, &mut services, &supervisor, stop)
+        let watch = BusArgs::client(&args.run, &endpoint, secure.clone());
+        follow(args, &watch, &mut services, &supervisor, stop)
     })();
     shutdown(&mut services);
     result?;
@@ -419,21 +445,13 @@ impl Supervisor {
 /// Shows the live view and supervises the services until the learner finishes or Ctrl-C.
 fn follow(
     args: &UpArgs,
-    endpoint: &str,
+    watch: &BusArgs,
     services: &mut [Service],
     supervisor: &Supervisor,
     stop: &bus::Shutdown,
 ) -> anyhow::Result<()> {
-    let bus_args = BusArgs {
-        run: args.run.clone(),
-        connect: vec![endpoint.to_string()],
-        listen: Vec::new(),
-        mode: bus::Mode::Client,
-        multicast: false,
-        connect_timeout_s: 10.0,
-    };
-    let keys = bus_args.keys()?;
-    let bus = bus_args.open()?;
+    let keys = watch.keys()?;
+    let bus = watch.open(bus::secure::Role::Watch)?;
     let metrics = bus.subscribe(&keys.metrics_all(), 1024)?;
     let heartbeats = bus.subscribe(&keys.heartbeat_all(), 1024)?;
     let plain = args.plain || !std::io::stdout().is_terminal();

@@ -200,7 +200,7 @@ fn format_value(v: f64) -> String {
 /// Runs the view until Ctrl-C.
 pub fn run(args: &WatchArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let keys = args.bus.keys()?;
-    let bus = args.bus.open()?;
+    let bus = args.bus.open(bus::secure::Role::Watch)?;
     let metrics = bus.subscribe(&keys.metrics_all(), 1024)?;
     let heartbeats = bus.subscribe(&keys.heartbeat_all(), 1024)?;
     let mut view = LiveView::default();

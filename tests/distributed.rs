@@ -13,7 +13,10 @@
 //! - `up` with an actor and then the learner killed: it restarts both, the learner from its
 //!   newest checkpoint;
 //! - malformed bytes, wrong shapes, another run id, another configuration and an oversized
-//!   message on the bus: each rejected and counted, nothing crashes, no sample is accepted.
+//!   message on the bus: each rejected and counted, nothing crashes, no sample is accepted;
+//! - a secure run (credentials from `dynamite credentials`, TLS, access control): sessions
+//!   without its certificates cannot join, and an actor's certificate can neither stop the run,
+//!   replace its weights nor fetch its checkpoints.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
@@ -125,6 +128,8 @@ struct Cluster {
     dir: PathBuf,
     endpoint: String,
     run: String,
+    /// The run's credentials directory on a secure bus.
+    secure: Option<PathBuf>,
 }
 
 impl Cluster {
@@ -137,7 +142,37 @@ impl Cluster {
             dir,
             endpoint: format!("tcp/127.0.0.1:{port}"),
             run: name.to_string(),
+            secure: None,
         }
+    }
+
+    /// A cluster on the secure bus, with credentials made by `dynamite credentials`.
+    fn secure(name: &str) -> Cluster {
+        let mut c = Cluster::new(name);
+        let creds = c.dir.join("bus");
+        let out = Command::new(env!("CARGO_BIN_EXE_dynamite"))
+            .args(["credentials", "--out"])
+            .arg(&creds)
+            .output()
+            .expect("dynamite credentials runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        c.endpoint = c.endpoint.replacen("tcp/", "tls/", 1);
+        c.secure = Some(creds);
+        c
+    }
+
+    /// A test session presenting `role`'s certificate of this cluster's run.
+    fn client_as(&self, role: bus::secure::Role) -> bus::Bus {
+        let dir = self.secure.as_ref().expect("a secure cluster");
+        bus::Bus::open(&bus::BusConfig {
+            connect: vec![self.endpoint.clone()],
+            secure: Some(bus::Secure {
+                credentials: bus::secure::Credentials::open(dir, role).expect("credentials"),
+                role,
+            }),
+            ..bus::BusConfig::default()
+        })
+        .expect("test client joins the secure bus")
     }
 
     fn args(&self, role: &str, extra: &[&str]) -> Vec<String> {
@@ -151,6 +186,9 @@ impl Cluster {
                 "--connect".into(),
                 self.endpoint.clone(),
             ]);
+        }
+        if let Some(dir) = &self.secure {
+            v.extend(["--secure".into(), dir.display().to_string()]);
         }
         v.extend(extra.iter().map(|s| s.to_string()));
         v
@@ -845,4 +883,96 @@ fn the_curriculum_scale_widens_and_travels_with_the_weights() {
     }
     let sent = seen.expect("weights after the widened iteration");
     assert!(f64::from(sent) >= scale - 1e-6, "broadcast {sent} < logged {scale}");
+}
+
+/// The attacks an open bus allowed, against a secure run: each fails at the router, and the run
+/// trains on as if nothing happened.
+#[test]
+fn a_secure_run_is_closed_to_outsiders_and_an_actor_certificate_cannot_steer_it() {
+    use bus::secure::Role;
+    let c = Cluster::secure("secure");
+    let _router = c.router();
+    let mut learner = c.learner("learner", &[]);
+    let mut a0 = c.actor(0);
+    let mut a1 = c.actor(1);
+    let watch = c.client_as(Role::Watch);
+    let keys = c.keys();
+    let mut metrics = LearnerMetrics::new(&watch, &keys);
+    metrics.wait("2 iterations", |it, _| it >= 2);
+
+    // No credentials of the run: plain TCP to the TLS port, and another run's certificates.
+    let quick = Duration::from_secs(3);
+    let plain = bus::Bus::open(&bus::BusConfig {
+        connect: vec![c.endpoint.replacen("tls/", "tcp/", 1)],
+        connect_timeout: quick,
+        ..bus::BusConfig::default()
+    });
+    assert!(plain.is_err(), "a plain TCP session joined");
+    let other = bus::secure::Credentials::generate(&c.dir.join("other-run"), &[]).expect("credentials");
+    let foreign = bus::Bus::open(&bus::BusConfig {
+        connect: vec![c.endpoint.clone()],
+        connect_timeout: quick,
+        secure: Some(bus::Secure {
+            credentials: other,
+            role: Role::Learner,
+        }),
+        ..bus::BusConfig::default()
+    });
+    assert!(foreign.is_err(), "another run's learner certificate joined");
+
+    // An actor's certificate: stop the run, replace the weights with a far-future version,
+    // announce a checkpoint, fetch one.
+    let intruder = c.client_as(Role::Actor);
+    let header = served_header(&intruder, &keys);
+    let latest = intruder
+        .get(&keys.weights_latest(), Duration::from_secs(5))
+        .expect("get")
+        .expect("actors may fetch weights");
+    let mut forged = proto::Weights::decode(latest.as_slice()).expect("weights");
+    forged.version = 1_000_000;
+    for _ in 0..5 {
+        let finished = proto::RunControl {
+            header: Some(header.clone()),
+            kind: proto::run_control::Kind::Finished as i32,
+            final_version: 1,
+        };
+        intruder.put(&keys.control(), finished.encode_to_vec()).expect("put");
+        intruder.put(&keys.weights(), forged.encode_to_vec()).expect("put");
+        intruder.put(&keys.ckpt_announce(), vec![1, 2, 3]).expect("put");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (it, _) = metrics.wait("training goes on", |it, _| it >= 2);
+    let (_, after) = metrics.wait("3 more iterations", |i, _| i >= it + 3);
+    assert_eq!(batch(&after), 64.0, "both actors still collect");
+    assert_eq!(
+        counter(&after, "rejected_future_version"),
+        0.0,
+        "the forged weights never reached an actor"
+    );
+    assert!(
+        learner.alive() && a0.alive() && a1.alive(),
+        "no service was told to stop"
+    );
+    let ckpt = learner::latest_checkpoint(&c.dir.join("runs").join(&c.run).join("ckpt"))
+        .expect("read")
+        .expect("a checkpoint");
+    let version: u64 = ckpt
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n[1..].parse().ok())
+        .expect("v<version>");
+    assert_eq!(
+        intruder
+            .get(&keys.ckpt_bytes(version), Duration::from_secs(2))
+            .expect("get"),
+        None,
+        "an actor fetched a checkpoint"
+    );
+    assert!(
+        watch
+            .get(&keys.ckpt_bytes(version), Duration::from_secs(5))
+            .expect("get")
+            .is_some(),
+        "watch reads checkpoints"
+    );
 }

@@ -62,6 +62,72 @@ fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
     })
 }
 
+/// What to do with weights that differ from the policy's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    /// Newer, from the learner epoch the policy came from.
+    Adopt,
+    /// Not newer within that epoch.
+    Refuse,
+    /// Another epoch (a restarted learner, or a forgery): ask the learner.
+    Confirm,
+}
+
+/// Judges weights of identity `(epoch, version, round)` against the policy's `current` one.
+fn judge(current: (u64, u64, u32), w: &Weights) -> Verdict {
+    let (epoch, version, round) = current;
+    if w.learner_epoch != epoch {
+        Verdict::Confirm
+    } else if (w.version, w.round) > (version, round) {
+        Verdict::Adopt
+    } else {
+        Verdict::Refuse
+    }
+}
+
+/// The weights to act with next, if `w` may replace the policy of identity `current`: newer
+/// weights of the same learner epoch are taken; weights of another epoch only when the
+/// latest-weights query, which only the learner answers (the secure bus's rules), returns that
+/// epoch too, and then its answer is taken. Everything else is refused and counted.
+fn accept_weights(
+    bus: &Bus,
+    keys: &Keys,
+    expect: &Expect,
+    current: (u64, u64, u32),
+    w: Weights,
+    counters: &mut Counters,
+) -> anyhow::Result<Option<Weights>> {
+    let refuse = |counters: &mut Counters, why: &str| {
+        counters.add(Counter::WeightsRefused, 1);
+        let n = counters.get(Counter::WeightsRefused);
+        // The first refusal, then one line per hundred: a flood must not flood the log.
+        if n == 1 || n % 100 == 0 {
+            tracing::warn!(
+                "refused weights v{} (epoch {:016x}): {why} ({n} refused so far)",
+                w.version,
+                w.learner_epoch
+            );
+        }
+    };
+    match judge(current, &w) {
+        Verdict::Adopt => Ok(Some(w)),
+        Verdict::Refuse => {
+            refuse(counters, "not newer than the policy");
+            Ok(None)
+        }
+        Verdict::Confirm => {
+            let answer = bus.get(&keys.weights_latest(), Duration::from_secs(2))?;
+            match answer.map(|b| decode_weights(&b, expect)) {
+                Some(Ok(latest)) if latest.learner_epoch == w.learner_epoch => Ok(Some(latest)),
+                _ => {
+                    refuse(counters, "an epoch the learner does not confirm");
+                    Ok(None)
+                }
+            }
+        }
+    }
+}
+
 /// Shared with the heartbeat thread.
 #[derive(Debug, Default)]
 struct Status {
@@ -193,9 +259,13 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
                 }
             }
         }
-        if let Some(w) = newest
-            && (w.learner_epoch, w.version, w.round) != policy.identity
-        {
+        let newest = match newest {
+            Some(w) if (w.learner_epoch, w.version, w.round) != policy.identity => {
+                accept_weights(&bus, &keys, &expect, policy.identity, w, &mut counters)?
+            }
+            _ => None,
+        };
+        if let Some(w) = newest {
             status.newest_seen.store(w.version, Ordering::SeqCst);
             match policy_from(&w, &spec.sim_preset) {
                 Ok(p) => policy = p,
@@ -306,6 +376,27 @@ fn spawn_heartbeat(
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn within_an_epoch_only_newer_weights_are_taken_and_another_epoch_is_confirmed_first() {
+        let w = |epoch, version, round| Weights {
+            learner_epoch: epoch,
+            version,
+            round,
+            ..Default::default()
+        };
+        let current = (7, 10, 0);
+        assert_eq!(judge(current, &w(7, 11, 0)), Verdict::Adopt);
+        assert_eq!(judge(current, &w(7, 10, 1)), Verdict::Adopt, "a re-send round");
+        assert_eq!(judge(current, &w(7, 9, 5)), Verdict::Refuse, "older");
+        assert_eq!(judge(current, &w(7, 10, 0)), Verdict::Refuse, "the same");
+        assert_eq!(
+            judge(current, &w(8, 1, 0)),
+            Verdict::Confirm,
+            "a restarted learner, even at an old version"
+        );
+        assert_eq!(judge(current, &w(8, 1_000_000, 0)), Verdict::Confirm, "or a forgery");
+    }
 
     /// The weights contract: what an actor rebuilds from a `Weights` message acts exactly like
     /// the learner's model, with the learner's normalizer for that version.

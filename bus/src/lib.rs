@@ -4,7 +4,14 @@
 //!
 //! The payloads are opaque bytes here; `proto` gives them meaning. Zenoh's types stay inside
 //! this crate so the services read as message handling, not transport plumbing.
+//!
+//! A session may be [`Secure`]: mutual TLS with its role's certificate from the run's
+//! credentials, and, for the router, zenoh's access control ([`secure`]). A zenoh
+//! configuration file can be the base of any session, so operators keep zenoh's own knobs.
 
+pub mod secure;
+
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -64,6 +71,19 @@ pub struct BusConfig {
     pub multicast_scouting: bool,
     /// How long to keep trying to reach the `connect` endpoints at start-up.
     pub connect_timeout: Duration,
+    /// Mutual TLS with a role's credentials (and the access-control rules on a router).
+    pub secure: Option<Secure>,
+    /// A zenoh configuration file (json5) to start from; the fields above are set on top.
+    pub zenoh_config: Option<PathBuf>,
+}
+
+/// A session's credentials and the role it joins as.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Secure {
+    /// The run's credentials.
+    pub credentials: secure::Credentials,
+    /// Whose certificate the session presents.
+    pub role: secure::Role,
 }
 
 impl Default for BusConfig {
@@ -74,6 +94,8 @@ impl Default for BusConfig {
             listen: Vec::new(),
             multicast_scouting: false,
             connect_timeout: Duration::from_secs(30),
+            secure: None,
+            zenoh_config: None,
         }
     }
 }
@@ -100,7 +122,13 @@ fn zerr(e: impl std::fmt::Display) -> BusError {
 
 impl BusConfig {
     fn to_zenoh(&self) -> Result<zenoh::Config, BusError> {
-        let mut c = zenoh::Config::default();
+        let mut c = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| BusError::Config {
+                key: "zenoh_config",
+                why: format!("{}: {e}", path.display()),
+            })?,
+            None => zenoh::Config::default(),
+        };
         let set = |c: &mut zenoh::Config, key: &'static str, value: String| {
             c.insert_json5(key, &value).map_err(|e| BusError::Config {
                 key,
@@ -125,7 +153,39 @@ impl BusConfig {
                 self.connect_timeout.as_millis().to_string(),
             )?;
         }
+        if let Some(secure) = &self.secure {
+            self.set_secure(&mut c, secure)?;
+        }
         Ok(c)
+    }
+
+    /// TLS on every link with the role's certificate, client certificates required; on a
+    /// router also the access-control rules.
+    fn set_secure(&self, c: &mut zenoh::Config, s: &Secure) -> Result<(), BusError> {
+        if let Some(ep) = self.connect.iter().chain(&self.listen).find(|e| !e.starts_with("tls/")) {
+            return Err(BusError::Config {
+                key: "endpoints",
+                why: format!("{ep}: a secure session uses tls/ endpoints only"),
+            });
+        }
+        let set = |c: &mut zenoh::Config, key: &'static str, value: String| {
+            c.insert_json5(key, &value).map_err(|e| BusError::Config {
+                key,
+                why: e.to_string(),
+            })
+        };
+        let file = |p: PathBuf| format!("{:?}", p.display().to_string());
+        let creds = &s.credentials;
+        set(c, "transport/link/tls/root_ca_certificate", file(creds.ca()))?;
+        set(c, "transport/link/tls/enable_mtls", "true".into())?;
+        set(c, "transport/link/tls/connect_certificate", file(creds.cert(s.role)))?;
+        set(c, "transport/link/tls/connect_private_key", file(creds.key(s.role)))?;
+        if s.role == secure::Role::Router {
+            set(c, "transport/link/tls/listen_certificate", file(creds.cert(s.role)))?;
+            set(c, "transport/link/tls/listen_private_key", file(creds.key(s.role)))?;
+            set(c, "access_control", secure::access_control().to_string())?;
+        }
+        Ok(())
     }
 }
 

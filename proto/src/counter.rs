@@ -52,10 +52,13 @@ pub enum Counter {
     ActorsRefused,
     /// A lost actor forgotten to make a place for a new one.
     ActorsEvicted,
+    /// Weights an actor refused: not newer than its policy within the learner's epoch, or of an
+    /// epoch the learner's own latest-weights answer does not confirm.
+    WeightsRefused,
 }
 
 /// The counters with fixed names (every variant but `Rejected`), for reading names back.
-const FIXED: [Counter; 20] = [
+const FIXED: [Counter; 21] = [
     Counter::RejectedFutureVersion,
     Counter::RejectedWeights,
     Counter::ActorsJoined,
@@ -76,6 +79,7 @@ const FIXED: [Counter; 20] = [
     Counter::LearnerResumes,
     Counter::ActorsRefused,
     Counter::ActorsEvicted,
+    Counter::WeightsRefused,
 ];
 
 impl Counter {
@@ -108,6 +112,7 @@ impl Counter {
             Self::LearnerResumes => "learner_resumes",
             Self::ActorsRefused => "actors_refused",
             Self::ActorsEvicted => "actors_evicted",
+            Self::WeightsRefused => "weights_refused",
         };
         fixed.to_string()
     }
