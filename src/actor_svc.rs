@@ -9,13 +9,12 @@ use crate::net::BusArgs;
 pub struct ActorArgs {
     #[command(flatten)]
     bus: BusArgs,
-    /// This actor's index: its id is `a<index>` and its env columns start at
-    /// `index * envs` (env seeds derive from the column), so indices must be distinct.
-    #[arg(long, default_value_t = 0)]
-    index: usize,
-    /// Envs to simulate (default: the run's `dist.actor_envs`).
+    /// The slot of env columns to ask the learner for: id `a<index>`, columns from
+    /// `index * dist.actor_envs` (env seeds derive from the column). Without it, or when it is
+    /// held by a live actor, the learner gives the lowest free slot; with none free the actor is
+    /// a spare that takes over the first slot whose holder falls silent.
     #[arg(long)]
-    envs: Option<usize>,
+    index: Option<usize>,
     /// Simulation threads (default: the run's `train.sim_threads`).
     #[arg(long)]
     sim_threads: Option<usize>,
@@ -30,7 +29,6 @@ pub fn run(args: &ActorArgs, shutdown: &bus::Shutdown) -> anyhow::Result<()> {
     let at = actor::service::ActorRun {
         run: args.bus.run.clone(),
         index: args.index,
-        envs: args.envs,
         sim_threads: args.sim_threads,
         wait: Duration::from_secs_f64(args.wait_s),
     };

@@ -8,8 +8,12 @@
 //!   checkpoint's iteration, and the running actor follows it;
 //! - the router killed and restarted: every service reconnects, the gap is counted, training
 //!   goes on;
-//! - 20,000 made-up actors' heartbeats: the learner tracks a bounded number, refuses the rest;
-//! - a chunk with huge rewards: its update is skipped, the next checkpoint loads;
+//! - 20,000 made-up actors' heartbeats: none is from a slot's holder, all are dropped and
+//!   counted, the learner's state does not grow;
+//! - a spare actor takes over the env columns of a killed one; a chunk for another actor's
+//!   columns without its token is dropped and counted;
+//! - a chunk with huge rewards from an admitted actor: its update is skipped, the next
+//!   checkpoint loads;
 //! - `up` with an actor and then the learner killed: it restarts both, the learner from its
 //!   newest checkpoint;
 //! - malformed bytes, wrong shapes, another run id, another configuration and an oversized
@@ -78,6 +82,11 @@ impl Drop for Proc {
 
 impl Proc {
     fn start(dir: &Path, name: &str, args: &[String]) -> Proc {
+        Self::start_until(dir, name, args, "ready ")
+    }
+
+    /// Starts the process and waits for a stdout line starting with `prefix`.
+    fn start_until(dir: &Path, name: &str, args: &[String], prefix: &str) -> Proc {
         let log = std::fs::File::create(dir.join(format!("{name}.log"))).expect("log file");
         let mut child = Command::new(env!("CARGO_BIN_EXE_dynamite"))
             .current_dir(dir)
@@ -98,7 +107,7 @@ impl Proc {
             child,
             lines: rx,
         };
-        p.wait_line("ready ", dir);
+        p.wait_line(prefix, dir);
         p
     }
 
@@ -589,6 +598,72 @@ fn up_runs_a_whole_experiment_and_leaves_a_complete_run_directory() {
     );
 }
 
+/// Joins the run as an actor process with token `instance`, asking for slot `wanted`.
+fn join(
+    bus: &bus::Bus,
+    keys: &proto::keys::Keys,
+    header: &proto::Header,
+    instance: u64,
+    wanted: Option<usize>,
+) -> proto::JoinReply {
+    let request = proto::JoinRequest {
+        header: Some(header.clone()),
+        instance,
+        wanted_index: wanted.map_or(-1, |k| k as i64),
+    };
+    let reply = bus
+        .request(&keys.join(instance), request.encode_to_vec(), Duration::from_secs(5))
+        .expect("request")
+        .expect("the learner answers a join");
+    proto::JoinReply::decode(reply.as_slice()).expect("a join reply")
+}
+
+/// A spare actor (started with every slot held) waits, then takes over the env columns of a
+/// killed actor once it falls silent, and batches are whole again. A chunk for actor a1's
+/// columns with another token, as any holder of an actor certificate could send, is dropped
+/// and counted.
+#[test]
+fn a_spare_actor_takes_over_a_killed_actors_columns_and_a_forged_slot_is_refused() {
+    let c = Cluster::new("spare");
+    let _router = c.router();
+    let bus = c.client();
+    let keys = c.keys();
+    let mut metrics = LearnerMetrics::new(&bus, &keys);
+    let traj = bus.subscribe(&keys.traj("a1"), 256).expect("subscribe");
+    let mut learner = c.learner("learner", &[]);
+    let mut a0 = c.actor(0);
+    let a1 = c.actor(1);
+    metrics.wait("2 iterations", |it, _| it >= 2);
+    let mut spare = Proc::start_until(&c.dir, "spare", &c.args("actor", &[]), "spare actor");
+    let header = served_header(&bus, &keys);
+    let refused = join(&bus, &keys, &header, 0xfeed, Some(1));
+    assert!(!refused.admitted, "a held slot was given away: {refused:?}");
+    let real = traj.recv_timeout(PATIENCE).expect("a chunk of a1");
+    let mut forged = TrajectoryChunk::decode(real.bytes.as_slice()).expect("decodes");
+    forged.instance ^= 1;
+    forged.seq += 1000;
+    bus.put(&keys.traj("a1"), forged.encode_to_vec()).expect("put");
+    let (it, _) = metrics.wait("the forged chunk dropped", |_, m| {
+        counter(m, "chunks_unassigned") >= 1.0
+    });
+    let (_, m) = metrics.wait("more iterations", |i, _| i > it);
+    assert_eq!(batch(&m), 64.0);
+    assert_eq!(
+        counter(&m, "chunks_lost"),
+        0.0,
+        "the forged sequence number never reached the gate"
+    );
+    drop(a1);
+    spare.wait_line("ready actor a1", &c.dir);
+    let (it, _) = metrics.wait("a1 lost", |_, m| counter(m, "actors_lost") >= 1.0);
+    let (_, m) = metrics.wait("whole batches again", |i, m| i >= it + 2 && batch(m) == 64.0);
+    assert!(
+        counter(&m, "joins_refused") >= 2.0,
+        "the spare and the test were refused first"
+    );
+    assert!(learner.alive() && a0.alive() && spare.alive(), "nothing crashed");
+}
+
 /// The run's header, as the learner serves it with its spec.
 fn served_header(bus: &bus::Bus, keys: &proto::keys::Keys) -> proto::Header {
     let spec = RunSpec::decode(
@@ -601,10 +676,10 @@ fn served_header(bus: &bus::Bus, keys: &proto::keys::Keys) -> proto::Header {
     spec.header.expect("header")
 }
 
-/// Made-up actors cannot grow the learner: heartbeats from 20,000 ids with the run's header
-/// leave it tracking at most its bound of actors (4 here: twice the two the batch needs), the
-/// rest counted as refused; training goes on with whole batches and the metrics lines stay
-/// small (the flood made them 2.3 MB each before the bound).
+/// Made-up actors cannot grow the learner: heartbeats from 20,000 ids with the run's header,
+/// none from the holder of a slot, are dropped and counted; the learner tracks only its two
+/// actors, training goes on with whole batches and the metrics lines stay small (the flood made
+/// them 2.3 MB each before actors were bounded).
 #[test]
 fn a_flood_of_made_up_actors_is_bounded_and_training_goes_on() {
     let c = Cluster::new("flood");
@@ -627,24 +702,24 @@ fn a_flood_of_made_up_actors_is_bounded_and_training_goes_on() {
         };
         bus.put(&keys.heartbeat(&id), hb.encode_to_vec()).expect("put");
     }
-    let (it, _) = metrics.wait("the flood refused", |_, m| counter(m, "actors_refused") >= 100.0);
+    let (it, _) = metrics.wait("the flood dropped", |_, m| counter(m, "heartbeats_unassigned") >= 100.0);
     let (_, m) = metrics.wait("more iterations", |i, _| i >= it + 2);
     assert_eq!(batch(&m), 64.0, "whole batches from the real actors");
     let tracked = m
         .keys()
         .filter(|k| k.starts_with("bus/actors/") && k.ends_with("/envs"))
         .count();
-    assert!(tracked <= 4, "{tracked} actors tracked");
+    assert_eq!(tracked, 2, "only the real actors are tracked");
     let lines = std::fs::read_to_string(c.dir.join("runs").join(&c.run).join("metrics.jsonl")).expect("metrics");
     let longest = lines.lines().map(str::len).max().unwrap_or(0);
     assert!(longest < 16_000, "a metrics line of {longest} bytes");
     assert!(learner.alive() && a0.alive() && a1.alive(), "nothing crashed");
 }
 
-/// A chunk with finite but huge rewards (3e38: its returns overflow) from a made-up actor, for
-/// the columns no real actor sends: every minibatch of that update is skipped and counted, the
-/// weights stay finite, and the next checkpoint loads (before, the NaN weights were saved,
-/// announced and could not be loaded by `eval` or `--resume`).
+/// A chunk with finite but huge rewards (3e38: its returns overflow) from an admitted actor (the
+/// test joins for the slot no real actor holds): every minibatch of that update is skipped and
+/// counted, the weights stay finite, and the next checkpoint loads (before, the NaN weights were
+/// saved, announced and could not be loaded by `eval` or `--resume`).
 #[test]
 fn a_poisoned_chunk_is_skipped_and_the_next_checkpoint_loads() {
     let c = Cluster::new("poison");
@@ -661,14 +736,18 @@ fn a_poisoned_chunk_is_skipped_and_the_next_checkpoint_loads() {
     let real = traj.recv_timeout(PATIENCE).expect("a fresh chunk of actor 0");
     let mut forged = TrajectoryChunk::decode(real.bytes.as_slice()).expect("decodes");
     let steps = forged.steps as usize * forged.n_envs as usize;
-    forged.actor_id = "evil".into();
+    let header = served_header(&bus, &keys);
+    let slot = join(&bus, &keys, &header, 0xbad, Some(1));
+    assert!(slot.admitted && slot.index == 1 && slot.env_offset == 4, "{slot:?}");
+    forged.actor_id = "a1".into();
+    forged.instance = 0xbad;
     forged.seq = 0;
     forged.env_offset = 4;
     forged.rewards = Some(Tensor::from_f32(
         &[forged.steps as usize, forged.n_envs as usize],
         &vec![3e38; steps],
     ));
-    bus.put(&keys.traj("evil"), forged.encode_to_vec()).expect("put");
+    bus.put(&keys.traj("a1"), forged.encode_to_vec()).expect("put");
     let (poisoned, _) = metrics.wait("the poisoned update skipped", |_, m| {
         m.get("loss/skipped_nonfinite").copied().unwrap_or(0.0) > 0.0
     });
@@ -799,7 +878,10 @@ fn up_restarts_a_killed_actor_and_a_killed_learner_from_its_checkpoint() {
     let line = up.wait_line("both actors training again", |l| {
         iteration_of(l).is_some_and(|it| it >= before + 5) && l.contains("actors 2")
     });
-    let trained = iteration_of(&line).unwrap_or(0);
+    // Three iterations later (each needs actor0's chunk again, since it is live) a checkpoint
+    // holds the count of its restart: iterations here take milliseconds, and the restarted
+    // actor's first chunk can follow its first heartbeat by less than one.
+    let trained = up.wait_iteration(iteration_of(&line).unwrap_or(0) + 3);
     sigkill(&learner_pid);
     up.wait_line("the learner's restart from its checkpoint", |l| {
         l.starts_with("up: restarted learner (restart 1), from its newest checkpoint")

@@ -2,6 +2,12 @@
 //! steps its batch of envs with them, publishes trajectory chunks and heartbeats, and follows
 //! new weights without restarting. In synchronous mode it collects one chunk per weights
 //! version (and round); in asynchronous mode it keeps collecting with the newest it has.
+//!
+//! Its env columns are the learner's to give: it joins with a random token (`join/<token>`),
+//! asking for `--index` if given, and acts as the slot it is given (`a<index>`, the columns and
+//! seeds of that slot). With every slot held by a live actor it is a spare: it asks again every
+//! few seconds and takes over the first slot whose holder falls silent. It joins again when the
+//! learner restarts, and stops if its slot was given to another process.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -13,7 +19,7 @@ use policy::{ActorCritic, ObsNormalizer};
 use prost::Message;
 use proto::counter::{Counter, Counters};
 use proto::validate::{Expect, decode_for_run, decode_spec, decode_weights};
-use proto::{Header, Heartbeat, RunControl, Weights};
+use proto::{Header, Heartbeat, JoinReply, JoinRequest, RunControl, Weights};
 
 use proto::keys::Keys;
 use spec::RunConfig;
@@ -26,11 +32,9 @@ use crate::chunk::{ChunkOrigin, to_chunk};
 pub struct ActorRun {
     /// The run id.
     pub run: String,
-    /// This actor's index: its id is `a<index>` and its env columns start at `index * envs`
-    /// (env seeds derive from the column), so indices must be distinct.
-    pub index: usize,
-    /// Envs to simulate (default: the run's `dist.actor_envs`).
-    pub envs: Option<usize>,
+    /// The slot to ask the learner for (its id `a<index>`, its env columns and their seeds);
+    /// `None`: any free one.
+    pub index: Option<usize>,
     /// Simulation threads (default: the run's `train.sim_threads`).
     pub sim_threads: Option<usize>,
     /// How long to wait for the learner's configuration and weights.
@@ -60,6 +64,103 @@ fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
         sent_unix_ns: w.sent_unix_ns,
         randomization_scale: w.randomization_scale,
     })
+}
+
+/// How often an actor asks the learner whether it still holds its slot.
+const SLOT_CHECK: Duration = Duration::from_secs(10);
+
+/// A random token for this actor process: the standard library's hasher keys, which are drawn
+/// from the operating system's randomness for each process.
+fn instance_token() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.finish().max(1)
+}
+
+/// Whether the learner announced the run's end (invalid control messages are counted).
+fn finished(control: &bus::Subscription, expect: &Expect, counters: &mut Counters) -> bool {
+    while let Some(m) = control.try_recv() {
+        match decode_for_run::<RunControl>(&m.bytes, expect) {
+            Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => return true,
+            Ok(_) => {}
+            Err(e) => {
+                counters.add(Counter::rejected(&e), 1);
+                tracing::warn!("rejected control message: {e}");
+            }
+        }
+    }
+    false
+}
+
+/// An actor process asking the learner for env columns.
+struct Joining<'a> {
+    bus: &'a Bus,
+    keys: &'a Keys,
+    header: &'a Header,
+    expect: &'a Expect,
+    instance: u64,
+    wait: Duration,
+    shutdown: &'a Shutdown,
+}
+
+/// The wait between two joins of a spare.
+const SPARE_RETRY: Duration = Duration::from_secs(2);
+
+impl Joining<'_> {
+    /// One join query, asking for slot `wanted`; `None` if the learner did not answer.
+    fn ask(&self, wanted: Option<usize>) -> anyhow::Result<Option<JoinReply>> {
+        let request = JoinRequest {
+            header: Some(self.header.clone()),
+            instance: self.instance,
+            wanted_index: wanted.map_or(-1, |k| k as i64),
+        };
+        let key = self.keys.join(self.instance);
+        let Some(bytes) = self
+            .bus
+            .request(&key, request.encode_to_vec(), Duration::from_secs(2))?
+        else {
+            return Ok(None);
+        };
+        match decode_for_run::<JoinReply>(&bytes, self.expect) {
+            Ok(r) => Ok(Some(r)),
+            Err(e) => {
+                tracing::warn!("rejected join reply: {e}");
+                Ok(None)
+            }
+        }
+    }
+
+    /// Joins until a slot is given (a spare asks every `SPARE_RETRY`); `None` if the run
+    /// finished or a stop was asked for first; an error if the learner is silent for `wait`.
+    fn join(
+        &self,
+        wanted: Option<usize>,
+        control: &bus::Subscription,
+        counters: &mut Counters,
+    ) -> anyhow::Result<Option<JoinReply>> {
+        let mut heard = Instant::now();
+        let mut said_spare = false;
+        while !self.shutdown.requested() && !finished(control, self.expect, counters) {
+            match self.ask(wanted)? {
+                Some(r) if r.admitted => return Ok(Some(r)),
+                Some(r) => {
+                    heard = Instant::now();
+                    if !said_spare {
+                        said_spare = true;
+                        println!("spare actor: {}", r.refusal);
+                    }
+                }
+                None if heard.elapsed() > self.wait => anyhow::bail!(
+                    "no learner answered the join request for {:.0} s (`--wait-s`)",
+                    self.wait.as_secs_f64()
+                ),
+                None => {}
+            }
+            std::thread::sleep(SPARE_RETRY);
+        }
+        Ok(None)
+    }
 }
 
 /// What to do with weights that differ from the policy's.
@@ -101,7 +202,7 @@ fn accept_weights(
         counters.add(Counter::WeightsRefused, 1);
         let n = counters.get(Counter::WeightsRefused);
         // The first refusal, then one line per hundred: a flood must not flood the log.
-        if n == 1 || n % 100 == 0 {
+        if n == 1 || n.is_multiple_of(100) {
             tracing::warn!(
                 "refused weights v{} (epoch {:016x}): {why} ({n} refused so far)",
                 w.version,
@@ -155,9 +256,25 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         config_hash: header.config_hash,
         limits: cfg.limits(),
     };
-    let n_envs = args.envs.unwrap_or_else(|| cfg.dist.envs_per_actor(cfg.ppo.n_envs));
-    let env_offset = args.index * n_envs;
-    let actor_id = format!("a{}", args.index);
+    let control_sub = bus.subscribe(&keys.control(), 16)?;
+    let mut counters = Counters::default();
+    let instance = instance_token();
+    let joining = Joining {
+        bus: &bus,
+        keys: &keys,
+        header: &header,
+        expect: &expect,
+        instance,
+        wait,
+        shutdown,
+    };
+    let Some(slot) = joining.join(args.index, &control_sub, &mut counters)? else {
+        println!("finished actor (never given env columns)");
+        return Ok(());
+    };
+    let index = slot.index as usize;
+    let (n_envs, env_offset) = (slot.n_envs as usize, slot.env_offset as usize);
+    let actor_id = format!("a{index}");
     let threads = args.sim_threads.unwrap_or(cfg.train.sim_threads);
     let mut collector = Collector::new(
         cfg.sim.clone(),
@@ -169,19 +286,23 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         threads,
     )?;
     let weights_sub = bus.subscribe(&keys.weights(), 64)?;
-    let control_sub = bus.subscribe(&keys.control(), 16)?;
-    let mut counters = Counters::default();
     let latest = get_until(&bus, &keys.weights_latest(), wait, shutdown)?.context("no weights from the learner")?;
     let mut policy = policy_from(&decode_weights(&latest, &expect)?, &spec.sim_preset)?;
     let status = Arc::new(Status::default());
     status.version.store(policy.version, Ordering::SeqCst);
     status.newest_seen.store(policy.version, Ordering::SeqCst);
+    let who = Heartbeat {
+        header: Some(header.clone()),
+        actor_id: actor_id.clone(),
+        n_envs: n_envs as u32,
+        pid: std::process::id(),
+        instance,
+        ..Default::default()
+    };
     let heartbeat = spawn_heartbeat(
         bus.clone(),
         keys.heartbeat(&actor_id),
-        header.clone(),
-        actor_id.clone(),
-        n_envs,
+        who,
         status.clone(),
         Duration::from_secs_f64(cfg.dist.heartbeat_s),
     );
@@ -196,22 +317,21 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
     // for ever (a restarted learner within that time is followed).
     let mut learner_heard = Instant::now();
     let mut last_status = Instant::now();
-    let finished = |counters: &mut Counters| -> bool {
-        while let Some(m) = control_sub.try_recv() {
-            match decode_for_run::<RunControl>(&m.bytes, &expect) {
-                Ok(c) if c.kind == proto::run_control::Kind::Finished as i32 => return true,
-                Ok(_) => {}
-                Err(e) => {
-                    counters.add(Counter::rejected(&e), 1);
-                    tracing::warn!("rejected control message: {e}");
-                }
-            }
-        }
-        false
-    };
+    let mut slot_checked = Instant::now();
     while !shutdown.requested() {
-        if finished(&mut counters) {
+        if finished(&control_sub, &expect, &mut counters) {
             break;
+        }
+        if slot_checked.elapsed() > SLOT_CHECK {
+            // A slot whose holder looked silent may have gone to a spare: stop rather than
+            // send chunks the learner drops.
+            slot_checked = Instant::now();
+            if let Some(r) = joining.ask(Some(index))?
+                && (!r.admitted || r.index as usize != index)
+            {
+                heartbeat.stop();
+                anyhow::bail!("actor {actor_id} lost its env columns to another process: it stops after {seq} chunks");
+            }
         }
         // Follow the newest weights on the bus (and the one a wait below may have received).
         let mut received: Vec<Vec<u8>> = waited.take().into_iter().collect();
@@ -268,6 +388,20 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         if let Some(w) = newest {
             status.newest_seen.store(w.version, Ordering::SeqCst);
             match policy_from(&w, &spec.sim_preset) {
+                Ok(p) if p.identity.0 != policy.identity.0 => {
+                    // A restarted learner: it knows no slots yet, so join again for the same one.
+                    match joining.join(Some(index), &control_sub, &mut counters)? {
+                        Some(r) if r.index as usize == index => policy = p,
+                        Some(r) => {
+                            heartbeat.stop();
+                            anyhow::bail!(
+                                "the restarted learner gave actor {actor_id} slot {} instead of its own: it stops (started again, it joins afresh)",
+                                r.index
+                            );
+                        }
+                        None => break,
+                    }
+                }
                 Ok(p) => policy = p,
                 Err(e) => {
                     counters.add(Counter::RejectedWeights, 1);
@@ -302,7 +436,8 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         } else {
             0
         };
-        let chunk = to_chunk(&rollout, &origin, history_len);
+        let mut chunk = to_chunk(&rollout, &origin, history_len);
+        chunk.instance = instance;
         bus.put(&keys.traj(&actor_id), chunk.encode_to_vec())?;
         seq += 1;
         last_collected = Some(policy.identity);
@@ -332,12 +467,12 @@ impl HeartbeatThread {
     }
 }
 
+/// Publishes heartbeats on `key` every `period`: `who`'s fixed fields (header, id, token, envs,
+/// pid) with the current status.
 fn spawn_heartbeat(
     bus: Arc<bus::Bus>,
     key: String,
-    header: Header,
-    actor_id: String,
-    n_envs: usize,
+    who: Heartbeat,
     status: Arc<Status>,
     period: Duration,
 ) -> HeartbeatThread {
@@ -350,15 +485,12 @@ fn spawn_heartbeat(
             }
             let version = status.version.load(Ordering::SeqCst);
             let hb = Heartbeat {
-                header: Some(header.clone()),
-                actor_id: actor_id.clone(),
-                n_envs: n_envs as u32,
                 env_steps_per_s: status.steps_per_s_milli.load(Ordering::SeqCst) as f64 / 1000.0,
                 policy_version: version,
                 lag: status.newest_seen.load(Ordering::SeqCst).saturating_sub(version),
                 chunks_sent: status.chunks_sent.load(Ordering::SeqCst),
-                pid: std::process::id(),
                 weights_latency_ms: status.weights_latency_us.load(Ordering::SeqCst) as f64 / 1000.0,
+                ..who.clone()
             };
             if let Err(e) = bus.put(&key, hb.encode_to_vec()) {
                 tracing::warn!("heartbeat: {e}");

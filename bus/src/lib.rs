@@ -265,12 +265,22 @@ impl Bus {
     where
         F: Fn(&str) -> Option<Vec<u8>> + Send + Sync + 'static,
     {
+        self.serve_requests(key, move |k, _| answer(k))
+    }
+
+    /// Answers queries on `key` with `answer(query key, query payload)` (empty without one);
+    /// `None` sends no reply.
+    pub fn serve_requests<F>(&self, key: &str, answer: F) -> Result<Served, BusError>
+    where
+        F: Fn(&str, &[u8]) -> Option<Vec<u8>> + Send + Sync + 'static,
+    {
         let queryable = self
             .session
             .declare_queryable(key)
             .callback(move |query| {
                 let k = query.key_expr().as_str().to_string();
-                if let Some(bytes) = answer(&k)
+                let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                if let Some(bytes) = answer(&k, &payload)
                     && let Err(e) = query.reply(k.clone(), bytes).wait()
                 {
                     tracing::warn!("reply on {k} failed: {e}");
@@ -283,13 +293,21 @@ impl Bus {
 
     /// Queries `key` and returns the first successful reply within `timeout`.
     pub fn get(&self, key: &str, timeout: Duration) -> Result<Option<Vec<u8>>, BusError> {
-        let replies = self
+        self.request(key, Vec::new(), timeout)
+    }
+
+    /// Queries `key` with `payload` (none if empty) and returns the first successful reply
+    /// within `timeout`.
+    pub fn request(&self, key: &str, payload: Vec<u8>, timeout: Duration) -> Result<Option<Vec<u8>>, BusError> {
+        let mut get = self
             .session
             .get(key)
             .consolidation(ConsolidationMode::None)
-            .timeout(timeout)
-            .wait()
-            .map_err(zerr)?;
+            .timeout(timeout);
+        if !payload.is_empty() {
+            get = get.payload(payload);
+        }
+        let replies = get.wait().map_err(zerr)?;
         while let Ok(reply) = replies.recv() {
             if let Ok(sample) = reply.result() {
                 return Ok(Some(sample.payload().to_bytes().into_owned()));

@@ -74,7 +74,7 @@ pub fn grants() -> [Grant; 4] {
         Grant {
             role: Role::Learner,
             publishes: &["weights", "control", "ckpt", "metrics/learner"],
-            serves: &["spec", "weights/latest", "ckpt/*"],
+            serves: &["spec", "weights/latest", "ckpt/*", "join/*"],
             subscribes: &["traj/*", "heartbeat/*", "metrics/evaluator"],
             queries: &[],
         },
@@ -83,7 +83,7 @@ pub fn grants() -> [Grant; 4] {
             publishes: &["traj/*", "heartbeat/*"],
             serves: &[],
             subscribes: &["weights", "control"],
-            queries: &["spec", "weights/latest"],
+            queries: &["spec", "weights/latest", "join/*"],
         },
         Grant {
             role: Role::Evaluator,
@@ -366,6 +366,7 @@ mod tests {
             "ckpt",
             "ckpt/*",
             "metrics/learner",
+            "join/*",
         ];
         for g in grants() {
             for key in trusted {

@@ -15,6 +15,7 @@ pub mod ingest;
 pub mod metrics;
 pub mod ppo;
 pub mod service;
+pub mod slots;
 pub mod trainer;
 
 pub use adam::{Adam, AdamParams};

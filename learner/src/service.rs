@@ -6,17 +6,24 @@
 //! produced by the current weights; an actor that misses `dist.missed_heartbeats` heartbeats is
 //! dropped from the iteration, and after `dist.iteration_timeout_s` the iteration proceeds with
 //! what arrived. Every rejected, stale, surplus or lost chunk is counted.
+//!
+//! Actor processes join on `join/<token>` and are given a slot of env columns
+//! ([`crate::slots`]); chunks and heartbeats count only from a slot's holder.
 
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prost::Message;
 use proto::counter::{Counter, Counters};
 use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
-use proto::{CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, TrajectoryChunk};
+use proto::{
+    CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, JoinReply, JoinRequest, Metrics, RunControl, RunSpec,
+    TrajectoryChunk,
+};
 use serde_json::json;
 
 use anyhow::Context;
@@ -26,6 +33,7 @@ use spec::RunConfig;
 
 use crate::admission::{Admission, AdmissionRules, Completion, Event, IterationGate, Step};
 use crate::metrics::{ActorReport, BusReport, EpisodeAgg, Ingest, metrics_line};
+use crate::slots::{Join, Slots, slot_of};
 use crate::{Trainer, TrainerSetup};
 use proto::scalars::scalars;
 
@@ -95,6 +103,10 @@ struct Learner {
     dir: PathBuf,
     epoch: u64,
     latest_weights: Arc<Mutex<Vec<u8>>>,
+    /// Which actor process holds which env columns (shared with the join queryable).
+    slots: Arc<Mutex<Slots>>,
+    /// Joins refused since the metrics last took them (counted by the join queryable).
+    joins_refused: Arc<AtomicU64>,
     /// Which chunks make each iteration (the admission rules, with the actors and counters).
     gate: IterationGate,
     /// Set when the service is asked to stop.
@@ -197,6 +209,30 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
     let _weights_served = bus.serve(&keys.weights_latest(), move |_| {
         lw.lock().ok().map(|w| w.clone()).filter(|w| !w.is_empty())
     })?;
+    let epoch = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(1);
+    let rules = admission_rules(&cfg);
+    let slots = Arc::new(Mutex::new(Slots::new(
+        cfg.ppo.n_envs,
+        cfg.dist.envs_per_actor(cfg.ppo.n_envs),
+        rules.actor_timeout,
+    )));
+    let joins_refused = Arc::new(AtomicU64::new(0));
+    let (js, jr, jexpect, jheader) = (
+        slots.clone(),
+        joins_refused.clone(),
+        cfg.expect(&at.run)?,
+        header.clone(),
+    );
+    let _join_served = bus.serve_requests(&keys.join_all(), move |key, payload| {
+        let reply = join_reply(&js, &jexpect, &jheader, epoch, key, payload);
+        if !reply.admitted {
+            jr.fetch_add(1, Ordering::Relaxed);
+        }
+        Some(reply.encode_to_vec())
+    })?;
     let (ckpt_dir, ckpt_header) = (dir.join("ckpt"), header.clone());
     let _ckpt_served = bus.serve(&keys.ckpt_bytes_all(), move |key| {
         let version: u64 = key.rsplit('/').next()?.parse().ok()?;
@@ -214,13 +250,9 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         .truncate(!at.resume)
         .open(dir.join("metrics.jsonl"))
         .with_context(|| format!("opening {}", dir.join("metrics.jsonl").display()))?;
-    let epoch = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(1);
     // The routers reached at start-up: a router lost before the first link check is a loss.
     let router_link = RouterLink::starting_with(bus.router_ids());
-    let mut gate = IterationGate::new(admission_rules(&cfg), Instant::now());
+    let mut gate = IterationGate::new(rules, Instant::now());
     *gate.counters_mut() = counters;
     let mut learner = Learner {
         randomization_scale,
@@ -234,6 +266,8 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         dir,
         epoch,
         latest_weights,
+        slots,
+        joins_refused,
         gate,
         shutdown: shutdown.clone(),
         metrics: std::io::BufWriter::new(metrics_file),
@@ -252,6 +286,51 @@ pub fn run(bus: Bus, keys: Keys, cfg: RunConfig, at: LearnerRun, shutdown: &Shut
         learner.announce_finished();
     }
     result
+}
+
+/// The answer to an actor's join query on `key` with `payload` (a `JoinRequest` whose token
+/// the key names): a slot, or a refusal saying why.
+fn join_reply(
+    slots: &Mutex<Slots>,
+    expect: &Expect,
+    header: &Header,
+    epoch: u64,
+    key: &str,
+    payload: &[u8],
+) -> JoinReply {
+    let refuse = |why: String| JoinReply {
+        header: Some(header.clone()),
+        admitted: false,
+        learner_epoch: epoch,
+        refusal: why,
+        ..Default::default()
+    };
+    let request = match decode_for_run::<JoinRequest>(payload, expect) {
+        Ok(r) => r,
+        Err(e) => return refuse(format!("join request: {e}")),
+    };
+    if !key.ends_with(&format!("/{:016x}", request.instance)) {
+        return refuse(format!("the request's token is not the one {key} names"));
+    }
+    let Ok(mut slots) = slots.lock() else {
+        return refuse("the learner's slot table is unavailable".into());
+    };
+    let wanted = usize::try_from(request.wanted_index).ok();
+    match slots.join(request.instance, wanted, Instant::now()) {
+        Join::Admitted(k) => JoinReply {
+            header: Some(header.clone()),
+            admitted: true,
+            index: k as u32,
+            env_offset: slots.env_offset(k) as u32,
+            n_envs: slots.envs_of(k) as u32,
+            learner_epoch: epoch,
+            refusal: String::new(),
+        },
+        Join::Full => refuse(format!(
+            "all {} slots of env columns are held by live actors: a spare, asking again",
+            slots.len()
+        )),
+    }
 }
 
 /// The run-total counters a checkpoint saved (`bus_counters`; none in checkpoints written before
@@ -396,6 +475,22 @@ impl Learner {
             }
             return;
         }
+        let holder = slot_of(&hb.actor_id).is_some_and(|k| {
+            self.slots
+                .lock()
+                .map(|mut s| s.heard(k, hb.instance, Instant::now()))
+                .unwrap_or(false)
+        });
+        if !holder {
+            self.gate.counters_mut().add(Counter::HeartbeatsUnassigned, 1);
+            if self.rejection_log.allow(Instant::now()) {
+                tracing::warn!(
+                    "dropped heartbeat of {}: not from the holder of its env columns",
+                    hb.actor_id
+                );
+            }
+            return;
+        }
         let known = self.gate.actors().get(&hb.actor_id).map(|a| a.lost);
         let id = hb.actor_id.clone();
         let envs = hb.n_envs;
@@ -490,8 +585,38 @@ impl Learner {
                 }
                 self.gate.on(Event::Tick, Instant::now())
             }
+            Ok(c) if !self.sent_by_holder(&c) => {
+                self.gate.counters_mut().add(Counter::ChunksUnassigned, 1);
+                if self.rejection_log.allow(Instant::now()) {
+                    tracing::warn!(
+                        "dropped chunk {} of {}: not from the holder of env columns {}..{}",
+                        c.seq,
+                        c.actor_id,
+                        c.env_offset,
+                        c.env_offset + c.n_envs
+                    );
+                }
+                self.gate.on(Event::Tick, Instant::now())
+            }
             Ok(c) => self.offer(c),
         }
+    }
+
+    /// Whether chunk `c` comes from the actor process that holds its actor id's slot, with that
+    /// process's token, for exactly the slot's columns.
+    fn sent_by_holder(&self, c: &TrajectoryChunk) -> bool {
+        self.slots
+            .lock()
+            .map(|mut s| {
+                s.admits(
+                    &c.actor_id,
+                    c.instance,
+                    c.env_offset as usize,
+                    c.n_envs as usize,
+                    Instant::now(),
+                )
+            })
+            .unwrap_or(false)
     }
 
     /// Waits for one iteration's chunks; `None` if stopped, or if the time budget ran out,
@@ -570,6 +695,8 @@ impl Learner {
     }
 
     fn update(&mut self, batch: &[TrajectoryChunk], t_iter: Instant, start: Instant) -> anyhow::Result<()> {
+        let refused = self.joins_refused.swap(0, Ordering::Relaxed);
+        self.gate.counters_mut().add(Counter::JoinsRefused, refused);
         let refs: Vec<&TrajectoryChunk> = batch.iter().collect();
         let history_len = self.shape.history_len;
         let assembled = crate::ingest::assemble(&refs, history_len, self.cfg.model.obs_dim, self.cfg.model.act_dim);

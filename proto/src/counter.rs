@@ -55,10 +55,16 @@ pub enum Counter {
     /// Weights an actor refused: not newer than its policy within the learner's epoch, or of an
     /// epoch the learner's own latest-weights answer does not confirm.
     WeightsRefused,
+    /// A chunk not from the holder of its env columns (another token, other columns, no slot).
+    ChunksUnassigned,
+    /// A heartbeat not from the holder of its actor id's slot.
+    HeartbeatsUnassigned,
+    /// A join answered with a refusal: every slot held by a live actor (a spare asks again).
+    JoinsRefused,
 }
 
 /// The counters with fixed names (every variant but `Rejected`), for reading names back.
-const FIXED: [Counter; 21] = [
+const FIXED: [Counter; 24] = [
     Counter::RejectedFutureVersion,
     Counter::RejectedWeights,
     Counter::ActorsJoined,
@@ -80,6 +86,9 @@ const FIXED: [Counter; 21] = [
     Counter::ActorsRefused,
     Counter::ActorsEvicted,
     Counter::WeightsRefused,
+    Counter::ChunksUnassigned,
+    Counter::HeartbeatsUnassigned,
+    Counter::JoinsRefused,
 ];
 
 impl Counter {
@@ -113,6 +122,9 @@ impl Counter {
             Self::ActorsRefused => "actors_refused",
             Self::ActorsEvicted => "actors_evicted",
             Self::WeightsRefused => "weights_refused",
+            Self::ChunksUnassigned => "chunks_unassigned",
+            Self::HeartbeatsUnassigned => "heartbeats_unassigned",
+            Self::JoinsRefused => "joins_refused",
         };
         fixed.to_string()
     }

@@ -11,6 +11,7 @@
 //! | `dynamite/<run>/ckpt` | `CheckpointAnnounce` | learner → evaluator |
 //! | `dynamite/<run>/ckpt/<version>` | `CheckpointBytes` (queryable) | learner → evaluator |
 //! | `dynamite/<run>/control` | `RunControl` | learner → everyone |
+//! | `dynamite/<run>/join/<instance>` | `JoinRequest` → `JoinReply` (queryable) | actor → learner |
 
 /// The key expressions of one run.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -91,6 +92,14 @@ impl Keys {
     /// Run control (finish notices).
     pub fn control(&self) -> String {
         format!("{}/control", self.root)
+    }
+    /// The join query of the actor process with token `instance`.
+    pub fn join(&self, instance: u64) -> String {
+        format!("{}/join/{instance:016x}", self.root)
+    }
+    /// Every join query (the learner's queryable).
+    pub fn join_all(&self) -> String {
+        format!("{}/join/*", self.root)
     }
 }
 

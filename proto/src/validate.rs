@@ -5,8 +5,8 @@
 use prost::Message;
 
 use crate::v1::{
-    CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, Metrics, RunControl, RunSpec, Tensor, TrajectoryChunk,
-    Weights,
+    CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, JoinReply, JoinRequest, Metrics, RunControl, RunSpec,
+    Tensor, TrajectoryChunk, Weights,
 };
 
 /// Why a message was rejected.
@@ -183,7 +183,9 @@ headed!(
     CheckpointAnnounce,
     CheckpointBytes,
     Metrics,
-    RunControl
+    RunControl,
+    JoinRequest,
+    JoinReply
 );
 
 /// Decodes a message and checks that it belongs to the expected run and configuration.
