@@ -4,8 +4,9 @@
 #   MINUTES=10 docker-compose -f deploy/docker-compose.yml up
 # (without registry access: `cargo build --release && deploy/local-image.sh` builds the image
 # from the local binary instead.)
-# Scale out by adding actor services with distinct --index (env columns and seeds derive from
-# it) and matching dist.actor_envs; on other machines point --connect at the router's address.
+# The learner gives each actor a slot of dist.actor_envs env columns (seeds derive from it); an
+# actor beyond the slots waits as a spare. The services speak plain TCP on the private network
+# here; across machines use the secure recipe of the README (dynamite credentials, --secure).
 x-service: &service
   image: dynamite
   volumes:
