@@ -113,14 +113,24 @@ fn up_run(args: &BenchBusArgs, budget: &[String], secure: bool, round: usize) ->
     figures(&args.runs_dir.join(&run).join("metrics.jsonl"), args.warmup)
 }
 
+impl Figures {
+    /// What the bus adds to an iteration: the learner's wait beyond the slowest actor's
+    /// simulation and inference (transfer of weights and chunks, through the router). Unlike
+    /// env steps/s it does not move with the machine's speed, which drifts between runs.
+    fn bus_s(&self) -> f64 {
+        self.waiting_s - self.sim_s - self.inference_s
+    }
+}
+
 fn print_up(label: &str, actors: usize, f: &Figures) {
     println!(
-        "{label} ({actors} actors): {:>8.0} env steps/s | sim {:.3} s, inference {:.3} s (slowest actor), update {:.3} s, waiting {:.3} s | weights latency {:.2} ms (slowest actor) | ingest {:.0} MB/s, {:.1} chunks, {:.2} MB per iteration",
+        "{label} ({actors} actors): {:>8.0} env steps/s | sim {:.3} s, inference {:.3} s (slowest actor), update {:.3} s, waiting {:.3} s, bus {:.1} ms | weights latency {:.2} ms (slowest actor) | ingest {:.0} MB/s, {:.1} chunks, {:.2} MB per iteration",
         f.env_steps_per_s,
         f.sim_s,
         f.inference_s,
         f.update_s,
         f.waiting_s,
+        f.bus_s() * 1e3,
         f.latency_ms,
         f.ingest_mb_per_s,
         f.chunks,
@@ -168,5 +178,11 @@ pub fn run(args: &BenchBusArgs) -> anyhow::Result<()> {
         r_tcp / one.env_steps_per_s
     );
     println!("ratio (secure bus / plain TCP bus): {:.3}", r_tls / r_tcp);
+    let bus = |v: &[Figures]| mean(v.iter().map(Figures::bus_s)) * 1e3;
+    println!(
+        "bus time per iteration (learner waiting beyond the actors' simulation and inference): plain TCP {:.1} ms, secure {:.1} ms",
+        bus(&tcp),
+        bus(&tls)
+    );
     Ok(())
 }

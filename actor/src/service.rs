@@ -237,6 +237,8 @@ struct Status {
     chunks_sent: AtomicU64,
     steps_per_s_milli: AtomicU64,
     weights_latency_us: AtomicU64,
+    /// Set by the heartbeat thread when the learner says the slot is another process's.
+    slot_lost: std::sync::atomic::AtomicBool,
 }
 
 /// Runs the actor until the learner finishes the run or it is stopped.
@@ -299,12 +301,30 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         instance,
         ..Default::default()
     };
+    let still_holds = {
+        let (bus, key, expect) = (bus.clone(), keys.join(instance), expect.clone());
+        let request = JoinRequest {
+            header: Some(header.clone()),
+            instance,
+            wanted_index: index as i64,
+        }
+        .encode_to_vec();
+        move || match bus.request(&key, request.clone(), Duration::from_secs(2)) {
+            Ok(Some(bytes)) => match decode_for_run::<JoinReply>(&bytes, &expect) {
+                Ok(r) => r.admitted && r.index as usize == index,
+                Err(_) => true,
+            },
+            // No answer: the learner's silence is the main loop's to judge.
+            _ => true,
+        }
+    };
     let heartbeat = spawn_heartbeat(
         bus.clone(),
         keys.heartbeat(&actor_id),
         who,
         status.clone(),
         Duration::from_secs_f64(cfg.dist.heartbeat_s),
+        still_holds,
     );
     announce_ready("actor", &format!("{actor_id} envs {n_envs} offset {env_offset}"));
     let sync = cfg.dist.max_policy_lag == 0;
@@ -317,21 +337,15 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
     // for ever (a restarted learner within that time is followed).
     let mut learner_heard = Instant::now();
     let mut last_status = Instant::now();
-    let mut slot_checked = Instant::now();
     while !shutdown.requested() {
         if finished(&control_sub, &expect, &mut counters) {
             break;
         }
-        if slot_checked.elapsed() > SLOT_CHECK {
+        if status.slot_lost.load(Ordering::SeqCst) {
             // A slot whose holder looked silent may have gone to a spare: stop rather than
             // send chunks the learner drops.
-            slot_checked = Instant::now();
-            if let Some(r) = joining.ask(Some(index))?
-                && (!r.admitted || r.index as usize != index)
-            {
-                heartbeat.stop();
-                anyhow::bail!("actor {actor_id} lost its env columns to another process: it stops after {seq} chunks");
-            }
+            heartbeat.stop();
+            anyhow::bail!("actor {actor_id} lost its env columns to another process: it stops after {seq} chunks");
         }
         // Follow the newest weights on the bus (and the one a wait below may have received).
         let mut received: Vec<Vec<u8>> = waited.take().into_iter().collect();
@@ -468,20 +482,30 @@ impl HeartbeatThread {
 }
 
 /// Publishes heartbeats on `key` every `period`: `who`'s fixed fields (header, id, token, envs,
-/// pid) with the current status.
+/// pid) with the current status. Every `SLOT_CHECK` it also asks `still_holds` whether the
+/// learner still gives this process its slot (off the collection path: an answer that is slow to
+/// come delays a heartbeat, not a chunk).
 fn spawn_heartbeat(
     bus: Arc<bus::Bus>,
     key: String,
     who: Heartbeat,
     status: Arc<Status>,
     period: Duration,
+    mut still_holds: impl FnMut() -> bool + Send + 'static,
 ) -> HeartbeatThread {
     let stop = Arc::new(Mutex::new(false));
     let stop2 = stop.clone();
     let handle = std::thread::spawn(move || {
+        let mut slot_checked = Instant::now();
         loop {
             if stop2.lock().map(|s| *s).unwrap_or(true) {
                 break;
+            }
+            if slot_checked.elapsed() > SLOT_CHECK {
+                slot_checked = Instant::now();
+                if !still_holds() {
+                    status.slot_lost.store(true, Ordering::SeqCst);
+                }
             }
             let version = status.version.load(Ordering::SeqCst);
             let hb = Heartbeat {
