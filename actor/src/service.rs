@@ -93,21 +93,23 @@ fn finished(control: &bus::Subscription, expect: &Expect, counters: &mut Counter
     false
 }
 
-/// An actor process asking the learner for env columns.
-struct Joining<'a> {
-    bus: &'a Bus,
-    keys: &'a Keys,
-    header: &'a Header,
-    expect: &'a Expect,
+/// An actor process asking the learner for env columns (cloned into the heartbeat thread,
+/// which asks whether the slot is still this process's).
+#[derive(Clone)]
+struct Joining {
+    bus: Arc<Bus>,
+    keys: Keys,
+    header: Header,
+    expect: Expect,
     instance: u64,
     wait: Duration,
-    shutdown: &'a Shutdown,
+    shutdown: Shutdown,
 }
 
 /// The wait between two joins of a spare.
 const SPARE_RETRY: Duration = Duration::from_secs(2);
 
-impl Joining<'_> {
+impl Joining {
     /// One join query, asking for slot `wanted`; `None` if the learner did not answer.
     fn ask(&self, wanted: Option<usize>) -> anyhow::Result<Option<JoinReply>> {
         let request = JoinRequest {
@@ -122,7 +124,7 @@ impl Joining<'_> {
         else {
             return Ok(None);
         };
-        match decode_for_run::<JoinReply>(&bytes, self.expect) {
+        match decode_for_run::<JoinReply>(&bytes, &self.expect) {
             Ok(r) => Ok(Some(r)),
             Err(e) => {
                 tracing::warn!("rejected join reply: {e}");
@@ -141,7 +143,7 @@ impl Joining<'_> {
     ) -> anyhow::Result<Option<JoinReply>> {
         let mut heard = Instant::now();
         let mut said_spare = false;
-        while !self.shutdown.requested() && !finished(control, self.expect, counters) {
+        while !self.shutdown.requested() && !finished(control, &self.expect, counters) {
             match self.ask(wanted)? {
                 Some(r) if r.admitted => return Ok(Some(r)),
                 Some(r) => {
@@ -262,13 +264,13 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
     let mut counters = Counters::default();
     let instance = instance_token();
     let joining = Joining {
-        bus: &bus,
-        keys: &keys,
-        header: &header,
-        expect: &expect,
+        bus: bus.clone(),
+        keys: keys.clone(),
+        header: header.clone(),
+        expect: expect.clone(),
         instance,
         wait,
-        shutdown,
+        shutdown: shutdown.clone(),
     };
     let Some(slot) = joining.join(args.index, &control_sub, &mut counters)? else {
         println!("finished actor (never given env columns)");
@@ -302,18 +304,9 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         ..Default::default()
     };
     let still_holds = {
-        let (bus, key, expect) = (bus.clone(), keys.join(instance), expect.clone());
-        let request = JoinRequest {
-            header: Some(header.clone()),
-            instance,
-            wanted_index: index as i64,
-        }
-        .encode_to_vec();
-        move || match bus.request(&key, request.clone(), Duration::from_secs(2)) {
-            Ok(Some(bytes)) => match decode_for_run::<JoinReply>(&bytes, &expect) {
-                Ok(r) => r.admitted && r.index as usize == index,
-                Err(_) => true,
-            },
+        let joining = joining.clone();
+        move || match joining.ask(Some(index)) {
+            Ok(Some(r)) => r.admitted && r.index as usize == index,
             // No answer: the learner's silence is the main loop's to judge.
             _ => true,
         }

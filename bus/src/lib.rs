@@ -120,6 +120,14 @@ fn zerr(e: impl std::fmt::Display) -> BusError {
     BusError::Zenoh(e.to_string())
 }
 
+/// Sets zenoh configuration `key` to the json5 `value`, naming the key if zenoh refuses it.
+fn set(c: &mut zenoh::Config, key: &'static str, value: String) -> Result<(), BusError> {
+    c.insert_json5(key, &value).map_err(|e| BusError::Config {
+        key,
+        why: e.to_string(),
+    })
+}
+
 impl BusConfig {
     fn to_zenoh(&self) -> Result<zenoh::Config, BusError> {
         let mut c = match &self.zenoh_config {
@@ -128,12 +136,6 @@ impl BusConfig {
                 why: format!("{}: {e}", path.display()),
             })?,
             None => zenoh::Config::default(),
-        };
-        let set = |c: &mut zenoh::Config, key: &'static str, value: String| {
-            c.insert_json5(key, &value).map_err(|e| BusError::Config {
-                key,
-                why: e.to_string(),
-            })
         };
         let list = |v: &[String]| format!("[{}]", v.iter().map(|e| format!("{e:?}")).collect::<Vec<_>>().join(","));
         set(&mut c, "mode", format!("{:?}", self.mode.as_str()))?;
@@ -168,12 +170,6 @@ impl BusConfig {
                 why: format!("{ep}: a secure session uses tls/ endpoints only"),
             });
         }
-        let set = |c: &mut zenoh::Config, key: &'static str, value: String| {
-            c.insert_json5(key, &value).map_err(|e| BusError::Config {
-                key,
-                why: e.to_string(),
-            })
-        };
         let file = |p: PathBuf| format!("{:?}", p.display().to_string());
         let creds = &s.credentials;
         set(c, "transport/link/tls/root_ca_certificate", file(creds.ca()))?;
