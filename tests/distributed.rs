@@ -12,7 +12,8 @@
 //!   counted, the learner's state does not grow;
 //! - a spare actor takes over the env columns of a killed one; a chunk for another actor's
 //!   columns without its token is dropped and counted;
-//! - a chunk with huge rewards from an admitted actor: its update is skipped, the next
+//! - a chunk with huge rewards from an admitted actor: refused as beyond the run's bounds; at the
+//!   largest admitted rewards the updates stay finite or are skipped, and the next
 //!   checkpoint loads;
 //! - `up` with an actor and then the learner killed: it restarts both, the learner from its
 //!   newest checkpoint;
@@ -325,7 +326,10 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_actors_follow() {
     let mut learner = c.learner("learner", &[]);
     let _a0 = c.actor(0);
     let _a1 = c.actor(1);
-    metrics.wait("5 iterations", |it, _| it >= 5);
+    // An actor joins with its first heartbeat from its slot, which may come after its first
+    // chunks: kill only once a checkpoint has been written after both joins were counted.
+    let (joined_at, _) = metrics.wait("both actors joined", |_, m| counter(m, "actors_joined") >= 2.0);
+    metrics.wait("a checkpoint after both joined", |it, _| it >= joined_at.max(4) + 3);
     learner.child.kill().expect("SIGKILL the learner");
     let _ = learner.child.wait();
     drop(learner);
@@ -665,6 +669,18 @@ fn a_spare_actor_takes_over_a_killed_actors_columns_and_a_forged_slot_is_refused
 }
 
 /// The run's header, as the learner serves it with its spec.
+/// The configuration the learner serves in its spec.
+fn served_config(bus: &bus::Bus, keys: &proto::keys::Keys) -> spec::RunConfig {
+    let spec = RunSpec::decode(
+        bus.get(&keys.spec(), Duration::from_secs(10))
+            .expect("get")
+            .expect("the learner serves its spec")
+            .as_slice(),
+    )
+    .expect("spec decodes");
+    spec::RunConfig::from_toml(&spec.config_toml).expect("the served config parses")
+}
+
 fn served_header(bus: &bus::Bus, keys: &proto::keys::Keys) -> proto::Header {
     let spec = RunSpec::decode(
         bus.get(&keys.spec(), Duration::from_secs(10))
@@ -716,12 +732,14 @@ fn a_flood_of_made_up_actors_is_bounded_and_training_goes_on() {
     assert!(learner.alive() && a0.alive() && a1.alive(), "nothing crashed");
 }
 
-/// A chunk with finite but huge rewards (3e38: its returns overflow) from an admitted actor (the
-/// test joins for the slot no real actor holds): every minibatch of that update is skipped and
-/// counted, the weights stay finite, and the next checkpoint loads (before, the NaN weights were
-/// saved, announced and could not be loaded by `eval` or `--resume`).
+/// Chunks with huge rewards from an admitted actor (the test joins for the slot no real actor
+/// holds). One of 3e38 (finite: its returns overflow) is beyond what the run's envs can produce
+/// (`sim::bounds`): it is rejected as `out_of_range` and counted (before bounds, its update
+/// went NaN and the NaN weights were saved, announced and could not be loaded by `eval` or
+/// `--resume`). Then chunks at the largest reward the bounds admit, every step: the updates stay
+/// finite (or are skipped), and the next checkpoint loads.
 #[test]
-fn a_poisoned_chunk_is_skipped_and_the_next_checkpoint_loads() {
+fn a_poisoned_chunk_is_refused_and_the_largest_admitted_rewards_leave_a_loadable_checkpoint() {
     let c = Cluster::new("poison");
     let _router = c.router();
     let bus = c.client();
@@ -737,21 +755,43 @@ fn a_poisoned_chunk_is_skipped_and_the_next_checkpoint_loads() {
     let mut forged = TrajectoryChunk::decode(real.bytes.as_slice()).expect("decodes");
     let steps = forged.steps as usize * forged.n_envs as usize;
     let header = served_header(&bus, &keys);
+    let largest = served_config(&bus, &keys);
+    let largest = learner::service::chunk_bounds(&largest.sim, largest.ppo.gamma).reward;
     let slot = join(&bus, &keys, &header, 0xbad, Some(1));
     assert!(slot.admitted && slot.index == 1 && slot.env_offset == 4, "{slot:?}");
     forged.actor_id = "a1".into();
     forged.instance = 0xbad;
-    forged.seq = 0;
     forged.env_offset = 4;
-    forged.rewards = Some(Tensor::from_f32(
-        &[forged.steps as usize, forged.n_envs as usize],
-        &vec![3e38; steps],
-    ));
+    let shape = [forged.steps as usize, forged.n_envs as usize];
+    forged.seq = 0;
+    forged.rewards = Some(Tensor::from_f32(&shape, &vec![3e38; steps]));
     bus.put(&keys.traj("a1"), forged.encode_to_vec()).expect("put");
-    let (poisoned, _) = metrics.wait("the poisoned update skipped", |_, m| {
-        m.get("loss/skipped_nonfinite").copied().unwrap_or(0.0) > 0.0
+    let (refused, _) = metrics.wait("the poisoned chunk refused", |_, m| {
+        counter(m, "rejected_out_of_range") >= 1.0
     });
-    metrics.wait("a checkpoint after it", |it, _| it >= poisoned + 2);
+    // Rewards at the bound, for several iterations (each waits for column 4..8 at its timeout).
+    forged.rewards = Some(Tensor::from_f32(&shape, &vec![-largest; steps]));
+    for seq in 1..=3 {
+        // As fresh as actor 0's newest chunk, so that the learner does not drop it as stale.
+        while traj.try_recv().is_some() {}
+        let fresh = std::iter::repeat_with(|| traj.recv_timeout(PATIENCE).expect("a fresh chunk"))
+            .find(|m| m.key.ends_with("/a0"))
+            .expect("a chunk of actor 0");
+        forged.policy_version = TrajectoryChunk::decode(fresh.bytes.as_slice())
+            .expect("decodes")
+            .policy_version;
+        forged.seq = seq;
+        bus.put(&keys.traj("a1"), forged.encode_to_vec()).expect("put");
+    }
+    metrics.wait("an update on the largest rewards", |it, m| {
+        it > refused && batch(m) == 64.0
+    });
+    let (_, m) = metrics.wait("a checkpoint after the largest rewards", |it, _| it >= refused + 4);
+    assert_eq!(
+        counter(&m, "rejected_out_of_range"),
+        1.0,
+        "only the poisoned chunk is refused"
+    );
     let ckpt = learner::latest_checkpoint(&c.dir.join("runs").join(&c.run).join("ckpt"))
         .expect("read")
         .expect("a checkpoint");

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use prost::Message;
 use proto::counter::{Counter, Counters};
-use proto::validate::{ChunkShape, Expect, decode_chunk, decode_for_run};
+use proto::validate::{ChunkShape, Expect, Magnitudes, decode_chunk, decode_for_run};
 use proto::{
     CheckpointAnnounce, CheckpointBytes, Header, Heartbeat, JoinReply, JoinRequest, Metrics, RunControl, RunSpec,
     TrajectoryChunk,
@@ -73,6 +73,24 @@ pub fn chunk_shape(cfg: &RunConfig) -> ChunkShape {
         hidden: if cfg.model.is_recurrent() { cfg.model.d_model } else { 0 },
         steps: cfg.ppo.rollout_len,
         max_envs: cfg.ppo.n_envs,
+        bounds: chunk_bounds(&cfg.sim, cfg.ppo.gamma),
+    }
+}
+
+/// The magnitudes a chunk of the run can carry: the envs' bounds (`sim::bounds`), and for the
+/// critic ten times the largest discounted return (a value net may overshoot its targets, never
+/// by orders of magnitude).
+pub fn chunk_bounds(sim_cfg: &sim::SimConfig, gamma: f32) -> Magnitudes {
+    let env = sim::bounds::Bounds::of(sim_cfg, &sim::robot::bundled_g1());
+    let largest_return = env.step_reward / (1.0 - gamma);
+    Magnitudes {
+        obs: env.observation.to_vec(),
+        action: env.action,
+        reward: env.step_reward,
+        value: 10.0 * largest_return,
+        target: env.target.to_vec(),
+        // The cell state moves by at most 1 a step and restarts with each episode.
+        cell: sim_cfg.episode_steps() as f32,
     }
 }
 

@@ -60,6 +60,7 @@ fn roundtrip(model_cfg: PolicyConfig) -> anyhow::Result<()> {
         hidden: if model_cfg.is_recurrent() { model_cfg.d_model } else { 0 },
         steps: t,
         max_envs: n,
+        bounds: learner::service::chunk_bounds(&sim_config(), PpoConfig::default().gamma),
     };
     let header = Header::new("r", 9);
     let expect = Expect {

@@ -234,6 +234,12 @@ mod tests {
                 field: "f",
                 why: "x".into(),
             },
+            DecodeError::OutOfRange {
+                field: "f",
+                index: 0,
+                value: 2.0,
+                bound: 1.0,
+            },
         ];
         let kinds: Vec<&str> = errors.iter().map(DecodeError::kind).collect();
         assert_eq!(kinds, DecodeError::KINDS);

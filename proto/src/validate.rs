@@ -60,11 +60,23 @@ pub enum DecodeError {
         /// What is wrong.
         why: String,
     },
+    /// A finite value larger than anything the run's envs or models can produce.
+    #[error("field {field}: |{value}| at index {index} exceeds the run's bound {bound}")]
+    OutOfRange {
+        /// Field name.
+        field: &'static str,
+        /// Flat index of the value in the field.
+        index: usize,
+        /// The value.
+        value: f32,
+        /// The bound it exceeds.
+        bound: f32,
+    },
 }
 
 impl DecodeError {
     /// Every [`kind`](Self::kind), so that a counter's name can be read back.
-    pub const KINDS: [&'static str; 7] = [
+    pub const KINDS: [&'static str; 8] = [
         "oversized",
         "malformed",
         "no_header",
@@ -72,6 +84,7 @@ impl DecodeError {
         "foreign_config",
         "shape",
         "invalid",
+        "out_of_range",
     ];
 
     /// A short label for counters (`rejected_<kind>`).
@@ -84,6 +97,7 @@ impl DecodeError {
             Self::ForeignConfig { .. } => "foreign_config",
             Self::Shape { .. } => "shape",
             Self::Invalid { .. } => "invalid",
+            Self::OutOfRange { .. } => "out_of_range",
         }
     }
 }
@@ -103,8 +117,41 @@ impl Default for Limits {
     }
 }
 
+/// The largest magnitudes a chunk's values may have: what the run's envs and models can produce,
+/// derived from its configuration (`sim::bounds` and the learner's `chunk_shape`). A finite value
+/// beyond one cannot come from the run, and the chunk is rejected as `out_of_range`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Magnitudes {
+    /// Per observation dimension (`obs`, `next_obs`, `prefix_obs`, time-outs' `final_obs`).
+    pub obs: Vec<f32>,
+    /// Actions, previous actions and the policy's means.
+    pub action: f32,
+    /// One step's reward.
+    pub reward: f32,
+    /// The critic's values (`values`, `bootstrap_values`, time-outs' `value`).
+    pub value: f32,
+    /// Per factor target (normalized dynamics parameters).
+    pub target: Vec<f32>,
+    /// The LSTM's cell state (its hidden state is within +-1 by construction).
+    pub cell: f32,
+}
+
+impl Magnitudes {
+    /// No bound beyond finiteness (tests of the shapes alone).
+    pub fn unbounded(obs_dim: usize, n_targets: usize) -> Self {
+        Self {
+            obs: vec![f32::INFINITY; obs_dim],
+            action: f32::INFINITY,
+            reward: f32::INFINITY,
+            value: f32::INFINITY,
+            target: vec![f32::INFINITY; n_targets],
+            cell: f32::INFINITY,
+        }
+    }
+}
+
 /// What the run expects of a chunk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ChunkShape {
     /// Observation size.
     pub obs_dim: usize,
@@ -120,6 +167,8 @@ pub struct ChunkShape {
     pub steps: usize,
     /// Most env columns one actor may send.
     pub max_envs: usize,
+    /// The largest magnitudes of its values.
+    pub bounds: Magnitudes,
 }
 
 /// Who a receiver is: the run and configuration it accepts.
@@ -239,7 +288,8 @@ pub fn decode_checkpoint(bytes: &[u8], expect: &Expect) -> Result<CheckpointByte
     Ok(c)
 }
 
-fn shape_of(field: &'static str, t: Option<&Tensor>, want: &[usize]) -> Result<(), DecodeError> {
+/// Checks a tensor's shape and that its values are finite; returns the values.
+fn shape_of(field: &'static str, t: Option<&Tensor>, want: &[usize]) -> Result<Vec<f32>, DecodeError> {
     let want: Vec<u32> = want.iter().map(|&d| d as u32).collect();
     let got = t.map(|t| t.shape.clone()).unwrap_or_default();
     if got != want {
@@ -260,7 +310,31 @@ fn shape_of(field: &'static str, t: Option<&Tensor>, want: &[usize]) -> Result<(
             why: "non-finite value".into(),
         });
     }
-    Ok(())
+    Ok(values)
+}
+
+/// Checks that value `i` of `values` is within `bound(i)` in magnitude.
+fn within(field: &'static str, values: &[f32], bound: impl Fn(usize) -> f32) -> Result<(), DecodeError> {
+    match values.iter().enumerate().find(|(i, v)| v.abs() > bound(*i)) {
+        Some((index, &value)) => Err(DecodeError::OutOfRange {
+            field,
+            index,
+            value,
+            bound: bound(index),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Checks a tensor's shape, and its values against one bound for all.
+fn bounded(field: &'static str, t: Option<&Tensor>, want: &[usize], bound: f32) -> Result<(), DecodeError> {
+    within(field, &shape_of(field, t, want)?, |_| bound)
+}
+
+/// Checks a tensor of observations (last dimension `obs_dim`) against the per-dimension bounds.
+fn observations(field: &'static str, t: Option<&Tensor>, want: &[usize], b: &Magnitudes) -> Result<(), DecodeError> {
+    let dim = b.obs.len().max(1);
+    within(field, &shape_of(field, t, want)?, |i| b.obs[i % dim])
 }
 
 fn flags_of(field: &'static str, bytes: &[u8], len: usize) -> Result<(), DecodeError> {
@@ -309,24 +383,32 @@ pub fn check_chunk(c: &TrajectoryChunk, s: &ChunkShape) -> Result<(), DecodeErro
             why: format!("{n} env columns, expected 1..={}", s.max_envs),
         });
     }
-    shape_of("obs", c.obs.as_ref(), &[t, n, s.obs_dim])?;
-    shape_of("actions", c.actions.as_ref(), &[t, n, s.act_dim])?;
+    let b = &s.bounds;
+    observations("obs", c.obs.as_ref(), &[t, n, s.obs_dim], b)?;
+    bounded("actions", c.actions.as_ref(), &[t, n, s.act_dim], b.action)?;
     shape_of("log_probs", c.log_probs.as_ref(), &[t, n])?;
-    shape_of("values", c.values.as_ref(), &[t, n])?;
-    shape_of("means", c.means.as_ref(), &[t, n, s.act_dim])?;
-    shape_of("rewards", c.rewards.as_ref(), &[t, n])?;
-    shape_of("prev_actions", c.prev_actions.as_ref(), &[t, n, s.act_dim])?;
+    bounded("values", c.values.as_ref(), &[t, n], b.value)?;
+    bounded("means", c.means.as_ref(), &[t, n, s.act_dim], b.action)?;
+    bounded("rewards", c.rewards.as_ref(), &[t, n], b.reward)?;
+    bounded("prev_actions", c.prev_actions.as_ref(), &[t, n, s.act_dim], b.action)?;
     flags_of("episode_start", &c.episode_start, t * n)?;
     flags_of("terminated", &c.terminated, t * n)?;
     flags_of("truncated", &c.truncated, t * n)?;
     if s.n_targets > 0 {
-        shape_of("targets", c.targets.as_ref(), &[t, n, s.n_targets])?;
+        let dim = b.target.len().max(1);
+        let targets = shape_of("targets", c.targets.as_ref(), &[t, n, s.n_targets])?;
+        within("targets", &targets, |i| b.target[i % dim])?;
         shape_of("target_mask", c.target_mask.as_ref(), &[s.n_targets])?;
     }
     if s.history_len > 0 {
         let p = s.history_len - 1;
-        shape_of("prefix_obs", c.prefix_obs.as_ref(), &[n, p, s.obs_dim])?;
-        shape_of("prefix_prev_act", c.prefix_prev_act.as_ref(), &[n, p, s.act_dim])?;
+        observations("prefix_obs", c.prefix_obs.as_ref(), &[n, p, s.obs_dim], b)?;
+        bounded(
+            "prefix_prev_act",
+            c.prefix_prev_act.as_ref(),
+            &[n, p, s.act_dim],
+            b.action,
+        )?;
         flags_of("prefix_first", &c.prefix_first, n * p)?;
         if c.prefix_len.len() != n || c.prefix_len.iter().any(|&l| l as usize > p) {
             return Err(DecodeError::Invalid {
@@ -336,11 +418,11 @@ pub fn check_chunk(c: &TrajectoryChunk, s: &ChunkShape) -> Result<(), DecodeErro
         }
     }
     if s.hidden > 0 {
-        shape_of("h0", c.h0.as_ref(), &[n, s.hidden])?;
-        shape_of("c0", c.c0.as_ref(), &[n, s.hidden])?;
+        bounded("h0", c.h0.as_ref(), &[n, s.hidden], 1.0)?;
+        bounded("c0", c.c0.as_ref(), &[n, s.hidden], b.cell)?;
     }
-    shape_of("bootstrap_values", c.bootstrap_values.as_ref(), &[n])?;
-    shape_of("next_obs", c.next_obs.as_ref(), &[n, s.obs_dim])?;
+    bounded("bootstrap_values", c.bootstrap_values.as_ref(), &[n], b.value)?;
+    observations("next_obs", c.next_obs.as_ref(), &[n, s.obs_dim], b)?;
     let truncated = crate::unflags(&c.truncated).unwrap_or_default();
     let terminated = crate::unflags(&c.terminated).unwrap_or_default();
     let mut seen = vec![false; t * n];
@@ -360,16 +442,17 @@ pub fn check_chunk(c: &TrajectoryChunk, s: &ChunkShape) -> Result<(), DecodeErro
             });
         }
         seen[i] = true;
-        shape_of("timeouts.final_obs", to.final_obs.as_ref(), &[s.obs_dim])?;
+        observations("timeouts.final_obs", to.final_obs.as_ref(), &[s.obs_dim], b)?;
         if !to.value.is_finite() {
             return Err(DecodeError::Invalid {
                 field: "timeouts.value",
                 why: "non-finite".into(),
             });
         }
+        within("timeouts.value", &[to.value], |_| b.value)?;
         if s.hidden > 0 {
-            shape_of("timeouts.h", to.h.as_ref(), &[s.hidden])?;
-            shape_of("timeouts.c", to.c.as_ref(), &[s.hidden])?;
+            bounded("timeouts.h", to.h.as_ref(), &[s.hidden], 1.0)?;
+            bounded("timeouts.c", to.c.as_ref(), &[s.hidden], b.cell)?;
         }
     }
     let n_truncations = (0..t * n).filter(|&i| truncated[i] && !terminated[i]).count();
@@ -462,6 +545,14 @@ mod fuzz {
             hidden: 0,
             steps: 2,
             max_envs: 4,
+            bounds: Magnitudes {
+                obs: vec![1.0, 2.0, 3.0],
+                action: 1.0,
+                reward: 1.0,
+                value: 1.0,
+                target: Vec::new(),
+                cell: 1.0,
+            },
         }
     }
 
@@ -537,6 +628,39 @@ mod fuzz {
                 .kind(),
             "invalid"
         );
+        // Finite values beyond the run's bounds: each field's own bound, per observation dimension.
+        for (field, mutate) in [
+            (
+                "rewards",
+                (|c: &mut TrajectoryChunk| c.rewards = Some(Tensor::from_f32(&[2, 2], &[0.0, 3e38, 0.0, 0.0])))
+                    as fn(&mut TrajectoryChunk),
+            ),
+            ("obs", |c| {
+                c.obs = Some(Tensor::from_f32(
+                    &[2, 2, 3],
+                    &[2.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                ))
+            }),
+            ("actions", |c| {
+                c.actions = Some(Tensor::from_f32(&[2, 2, 2], &[0.0, 0.0, 0.0, -1.5, 0.0, 0.0, 0.0, 0.0]))
+            }),
+            ("values", |c| c.timeouts[0].value = 2.0),
+            ("next_obs", |c| {
+                c.next_obs = Some(Tensor::from_f32(&[2, 3], &[1.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+            }),
+        ] {
+            let mut c = good.clone();
+            mutate(&mut c);
+            let err = decode_chunk(&c.encode_to_vec(), &expect(), &shape()).expect_err(field);
+            assert_eq!(err.kind(), "out_of_range", "{field}: {err}");
+        }
+        // 2.5 is within the third dimension's bound of 3, not the first's of 1.
+        let mut c = good.clone();
+        c.obs = Some(Tensor::from_f32(
+            &[2, 2, 3],
+            &[0.0, 0.0, 2.5, 0.0, 0.0, 2.9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ));
+        assert!(decode_chunk(&c.encode_to_vec(), &expect(), &shape()).is_ok());
         let mut c = good;
         c.terminated[0] = 2;
         assert_eq!(

@@ -9,6 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::{Pose, Rotation, Vector};
 
+use crate::bounds::{MAX_BASE_ANG_SPEED, MAX_JOINT_ANGLE, MAX_JOINT_SPEED, StateLimits, term_bound};
 use crate::config::{MAX_DELAY_STEPS, SimConfig, TaskName};
 use crate::dynamics::{DynamicsParams, DynamicsPins};
 use crate::episode::{EndReason, EpisodeStats, EpisodeSummary, PushEvent, StepOutcome};
@@ -37,7 +38,9 @@ pub struct G1Env {
     gains: PdGains,
     q_default: [f32; N_JOINTS],
     soft_limits: [[f32; 2]; N_JOINTS],
-    active_terms: Vec<(RewardTerm, f32)>,
+    /// The weighted terms: term, weight, and the bound its value is clamped to
+    /// (`bounds::term_bound`).
+    active_terms: Vec<(RewardTerm, f32, f32)>,
     contact_part_mask: Vec<bool>,
     foot_parts: [usize; 2],
     command: [f32; 3],
@@ -111,12 +114,13 @@ impl G1Env {
             let (mid, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0 * cfg.rewards.soft_limit_fraction);
             [mid - half, mid + half]
         });
-        let active_terms: Vec<(RewardTerm, f32)> = cfg
+        let limits = StateLimits::of(&cfg, &robot);
+        let active_terms: Vec<(RewardTerm, f32, f32)> = cfg
             .rewards
             .weights
             .iter()
             .filter(|(_, w)| **w != 0.0)
-            .map(|(t, w)| (*t, *w))
+            .map(|(t, w)| (*t, *w, term_bound(*t, &limits, &cfg)))
             .collect();
         let terrain_level = rng.random_range(0..=cfg.task.terrain.max_start_level);
         let terrain_kind = TileKind::ALL[(env_idx as usize) % TileKind::ALL.len()];
@@ -484,7 +488,9 @@ impl G1Env {
     fn state_is_sane(&self) -> bool {
         self.world.is_finite()
             && self.world.base_linvel_world().length() < self.cfg.task.terminations.max_base_speed
-            && self.world.joint_velocities().iter().all(|v| v.abs() < 1e3)
+            && self.world.base_angvel_world().length() < MAX_BASE_ANG_SPEED
+            && self.world.joint_velocities().iter().all(|v| v.abs() < MAX_JOINT_SPEED)
+            && self.world.joint_positions().iter().all(|q| q.abs() < MAX_JOINT_ANGLE)
     }
 
     fn check_termination(&self, forbidden_contact: bool) -> Option<EndReason> {
@@ -580,8 +586,10 @@ impl G1Env {
     fn book_rewards(&mut self, value: impl Fn(RewardTerm) -> f32) -> f32 {
         let dt = self.cfg.control_dt_s();
         let mut total = 0.0;
-        for (i, (term, weight)) in self.active_terms.iter().enumerate() {
-            let r = value(*term) * weight * dt;
+        for (i, (term, weight, bound)) in self.active_terms.iter().enumerate() {
+            // The clamp binds only beyond every state a walking robot reaches (`bounds`); it
+            // makes the reward's bound, which the learner checks chunks against, hold.
+            let r = value(*term).min(*bound) * weight * dt;
             self.stats.terms[i] += r;
             total += r;
         }
@@ -621,7 +629,7 @@ impl G1Env {
                 .active_terms
                 .iter()
                 .zip(&self.stats.terms)
-                .map(|((t, _), v)| (t.name(), *v))
+                .map(|((t, _, _), v)| (t.name(), *v))
                 .collect(),
             tracking_error_xy: if n > 0.0 { self.stats.track_xy_sum / n } else { f32::NAN },
             tracking_error_yaw: if n > 0.0 {
@@ -679,5 +687,29 @@ impl G1Env {
             out = [0.0; OBS_DIM];
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The clamp that makes the reward's bound hold where no state limit covers a term's inputs:
+    /// a foot sliding at 1e6 m/s (no limit bounds foot speeds) books the term's bound, not 1e12.
+    #[test]
+    fn a_term_beyond_its_bound_books_the_bound() {
+        let mut cfg = SimConfig::default();
+        cfg.rewards.weights = [(RewardTerm::ContactNoVel, -1.0)].into_iter().collect();
+        let cfg = Arc::new(cfg);
+        let robot = crate::robot::bundled_g1();
+        let mut env = G1Env::new(Arc::clone(&cfg), Arc::clone(&robot), 1, 0);
+        let inputs = RewardInputs {
+            foot_contact: [true, false],
+            foot_vel: [[1e6, 0.0, 0.0], [0.0; 3]],
+            ..Default::default()
+        };
+        let bound = crate::bounds::Bounds::of(&cfg, &robot).step_reward;
+        let r = env.accumulate_rewards(&inputs);
+        assert!((r + bound).abs() <= 1e-6 * bound, "{r} vs -{bound}");
     }
 }

@@ -9,10 +9,12 @@
 //! * `env`: one env (commands, delay FIFO, pushes, terminations, resets);
 //! * `episode`: what steps and episodes report (end reasons, summaries, outcomes);
 //! * `vec_env`: N envs on a thread pool, deterministic for any thread count;
+//! * `bounds`: the magnitudes an env of a configuration can produce (the learner's chunk check);
 //! * `config`: the typed, validated configuration all of the above reads.
 //!
 //! This crate knows nothing about policies, tensors or the message bus.
 
+pub mod bounds;
 pub mod config;
 pub mod dynamics;
 pub mod env;

@@ -330,6 +330,15 @@ impl G1World {
         v[2] += dv.z;
     }
 
+    /// Adds `dw` (world frame, rad/s) to the base's angular velocity (fault injection in tests:
+    /// a solver blow-up shows as a spin first).
+    pub fn spin(&mut self, dw: Vector) {
+        let mut v = self.multibody_mut().generalized_velocity_mut();
+        v[3] += dw.x;
+        v[4] += dw.y;
+        v[5] += dw.z;
+    }
+
     /// Base (pelvis) pose in the world.
     pub fn base_pose(&self) -> Pose {
         *self.world.bodies[self.base].position() * Pose::from_translation(-self.base_com_in_pelvis)

@@ -520,3 +520,67 @@ fn a_push_scaling_curriculum_gives_no_push_at_zero_and_half_pushes_at_half_scale
     assert!(full > 0.5, "a 1 m/s push moves the base: {full}");
     assert!((half / full - 0.5).abs() < 0.1, "half {half} vs full {full}");
 }
+
+/// Everything a randomized rollout of flailing, falling, pushed robots produces lies within the
+/// bounds its configuration implies (`sim::bounds`), which the learner checks chunks against:
+/// the bounds never reject a real env's data.
+#[test]
+fn a_flailing_randomized_rollout_stays_within_its_configs_bounds() {
+    use rand::{Rng, SeedableRng};
+    let cfg: SimConfig = toml::from_str(include_str!("../../presets/tasks/randomized.toml")).expect("preset");
+    let bounds = sim::bounds::Bounds::of(&cfg, &RobotDescription::g1().expect("robot"));
+    let n = 8;
+    let mut venv = VecEnv::new(cfg.clone(), n, 5, 0, 2).expect("vec env");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let (mut falls, mut largest) = (0, [0.0f32; sim::OBS_DIM]);
+    let mut check = |obs: &[f32]| {
+        for (i, x) in obs.iter().enumerate() {
+            let d = i % sim::OBS_DIM;
+            assert!(
+                x.abs() <= bounds.observation[d],
+                "obs {d}: {x} > {}",
+                bounds.observation[d]
+            );
+            largest[d] = largest[d].max(x.abs());
+        }
+    };
+    for step in 0..300 {
+        // Actions beyond the clip too: the env clips them.
+        let scale = if step % 50 < 5 { 300.0 } else { 3.0 };
+        let actions: Vec<f32> = (0..n * 12).map(|_| rng.random_range(-scale..scale)).collect();
+        let out = venv.step(&actions);
+        check(&out.obs);
+        for (_, final_obs) in &out.final_obs {
+            check(final_obs);
+        }
+        for r in &out.rewards {
+            assert!(r.abs() <= bounds.step_reward, "reward {r} > {}", bounds.step_reward);
+        }
+        falls += out.terminated.iter().filter(|t| **t).count();
+    }
+    assert!(falls >= n, "the robots fall ({falls} falls)");
+    assert_eq!(
+        largest[36], cfg.actuation.action_clip,
+        "the previous action is the clipped one"
+    );
+}
+
+/// A base spinning faster than any fall (a solver blow-up) ends the episode as diverged, with
+/// the termination penalty, before it is observed.
+#[test]
+fn a_base_spinning_beyond_the_limit_is_a_diverged_episode() {
+    let cfg = config(HOLD);
+    let penalty = -200.0 * cfg.control_dt_s();
+    let mut env = env_with(cfg, DynamicsPins::default());
+    run_zero(&mut env, 5);
+    env.world_mut()
+        .spin(Vector::new(0.0, 0.0, 1.2 * sim::bounds::MAX_BASE_ANG_SPEED));
+    let out = env.step(&[0.0; 12]);
+    assert_eq!(out.episode.map(|e| e.reason), Some(EndReason::Diverged));
+    assert!((out.reward - penalty).abs() < 1e-6, "{}", out.reward);
+    assert_eq!(env.n_diverged(), 1);
+    assert!(
+        env.obs()[3..6].iter().all(|w| w.abs() < 1.0),
+        "the reset env does not spin"
+    );
+}
