@@ -359,6 +359,14 @@ pub fn run(args: &UpArgs, stop: &bus::Shutdown) -> anyhow::Result<()> {
     {
         println!("last evaluation: {last}");
     }
+    if let Ok(Some(stem)) = learner::latest_checkpoint(&dir.join("ckpt")) {
+        println!(
+            "take the policy out of the project (ONNX, deploy spec, the robot as MJCF): dynamite export --ckpt {} \
+             --out {} --mjcf",
+            stem.display(),
+            dir.join("export").display()
+        );
+    }
     Ok(())
 }
 

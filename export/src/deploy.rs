@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use sim::robot::{JOINT_NAMES, RobotDescription};
 
 /// The spec's format name and version.
-pub const DEPLOY_FORMAT: &str = "dynamite-deploy/1";
+pub const DEPLOY_FORMAT: &str = "dynamite-deploy/2";
 
 /// `deploy.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,16 +33,16 @@ pub struct DeploySpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSpec {
-    /// The model kind (`mlp`, ...).
+    /// The model kind (`mlp`, `lstm`, `transformer`, `dynamite`).
     pub kind: String,
     /// The file, relative to the spec.
     pub onnx: String,
     /// ONNX operator set.
     pub opset: i64,
-    /// The input: raw observations `[batch, obs_dim]` (the normalizer is in the graph).
-    pub input: String,
-    /// The output: action means `[batch, act_dim]`; the deploy loop acts with the mean.
-    pub output: String,
+    /// The graph's inputs, in order (observations raw: the normalizer is in the graph).
+    pub inputs: Vec<TensorSpec>,
+    /// The graph's outputs, in order; the deploy loop acts with `action_mean`.
+    pub outputs: Vec<TensorSpec>,
     /// Observation size.
     pub obs_dim: usize,
     /// Action size.
@@ -51,8 +51,110 @@ pub struct ModelSpec {
     pub normalizer_in_graph: bool,
     /// History steps the model reads (0: the current observation only).
     pub history_len: usize,
+    /// What the deploy loop feeds and keeps between steps, in words.
+    pub step: String,
     /// What the deploy loop does at each episode reset (nothing for a model without state).
     pub on_reset: String,
+}
+
+/// One input or output of the graph.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TensorSpec {
+    /// Its name in the graph.
+    pub name: String,
+    /// Its shape (`batch` is symbolic).
+    pub shape: Vec<String>,
+    /// What it holds.
+    pub meaning: String,
+}
+
+fn tensor(name: &str, shape: &[String], meaning: &str) -> TensorSpec {
+    TensorSpec {
+        name: name.into(),
+        shape: shape.to_vec(),
+        meaning: meaning.into(),
+    }
+}
+
+/// The graph's interface, the step and the reset of a model of `cfg` (see `crate::graph`).
+fn interface(cfg: &policy::PolicyConfig) -> (Vec<TensorSpec>, Vec<TensorSpec>, String, String) {
+    use crate::graph::*;
+    use policy::ModelKind;
+    let dims = |d: &[usize]| -> Vec<String> {
+        std::iter::once("batch".to_string())
+            .chain(d.iter().map(usize::to_string))
+            .collect()
+    };
+    let (o, a, l, h) = (cfg.obs_dim, cfg.act_dim, cfg.history_len, cfg.d_model);
+    let mean = tensor(
+        OUTPUT_ACTION_MEAN,
+        &dims(&[a]),
+        "the action mean, before the clip; the deploy loop acts with it",
+    );
+    let obs = tensor(INPUT_OBS, &dims(&[o]), "the raw observation (see `observation`)");
+    match cfg.kind {
+        ModelKind::Mlp => (
+            vec![obs],
+            vec![mean],
+            "feed the current observation".into(),
+            "nothing: the model has no state".into(),
+        ),
+        ModelKind::Lstm => (
+            vec![
+                obs,
+                tensor(
+                    INPUT_PREV_ACTION,
+                    &dims(&[a]),
+                    "the policy's previous action before the clip (training fed its sampled action,                      a deploy loop its mean)",
+                ),
+                tensor(INPUT_H, &dims(&[h]), "the LSTM hidden state"),
+                tensor(INPUT_C, &dims(&[h]), "the LSTM cell state"),
+            ],
+            vec![
+                mean,
+                tensor(OUTPUT_H, &dims(&[h]), "the hidden state to feed at the next step"),
+                tensor(OUTPUT_C, &dims(&[h]), "the cell state to feed at the next step"),
+            ],
+            "feed the observation, the previous action and the state the previous step returned".into(),
+            "zero the hidden state, the cell state and the previous action".into(),
+        ),
+        ModelKind::Transformer | ModelKind::Dynamite => {
+            let mut outputs = vec![mean];
+            if cfg.kind == ModelKind::Dynamite {
+                outputs.push(tensor(
+                    OUTPUT_LATENT,
+                    &dims(&[cfg.latent_dim()]),
+                    "the factor latent z (friction, mass, motor, contact, delay subspaces in order)",
+                ));
+            }
+            (
+                vec![
+                    tensor(
+                        INPUT_OBS_HISTORY,
+                        &dims(&[l, o]),
+                        "the last L raw observations of the episode, oldest first, the current one last",
+                    ),
+                    tensor(
+                        INPUT_PREV_ACTION_HISTORY,
+                        &dims(&[l, a]),
+                        "for each token, the policy action taken before its observation (before the clip;                          zero for an episode's first token)",
+                    ),
+                    tensor(
+                        INPUT_MASK,
+                        &dims(&[l]),
+                        "1 for a token of the current episode, 0 for padding before its first token (the                          padding's values are ignored)",
+                    ),
+                ],
+                outputs,
+                format!(
+                    "token t = (o_t, a_(t-1)); keep the episode's last {l} tokens, pad at the front with mask 0                      while it is shorter"
+                ),
+                "clear the token window: the next token is the first of an episode, with a zero previous                  action"
+                    .into(),
+            )
+        }
+    }
 }
 
 /// Where the policy came from.
@@ -228,19 +330,25 @@ impl DeploySpec {
             .collect();
         let c = &sim.task.commands;
         let delay = sim.task.randomization.delay_steps;
+        let (inputs, outputs, step, on_reset) = interface(&meta.policy);
         Ok(Self {
             format: DEPLOY_FORMAT.into(),
             model: ModelSpec {
                 kind: format!("{:?}", meta.policy.kind).to_lowercase(),
                 onnx: onnx_file.into(),
                 opset: crate::graph::OPSET,
-                input: crate::graph::INPUT_OBS.into(),
-                output: crate::graph::OUTPUT_ACTION_MEAN.into(),
+                inputs,
+                outputs,
                 obs_dim: meta.policy.obs_dim,
                 act_dim: meta.policy.act_dim,
                 normalizer_in_graph: true,
-                history_len: 0,
-                on_reset: "nothing: the model has no state".into(),
+                history_len: if meta.policy.uses_history() {
+                    meta.policy.history_len
+                } else {
+                    0
+                },
+                step,
+                on_reset,
             },
             checkpoint: CheckpointSpec {
                 path: path.into(),

@@ -2,13 +2,14 @@
 //! graph (`policy.onnx`, the observation normalizer folded in) and the deployment spec a deploy
 //! loop needs (`deploy.json`: joints in action order with default angles, gains and limits; the
 //! action and torque laws; the observation terms with units; the command; the timing; where the
-//! policy came from).
+//! policy came from), and the project's G1 as MJCF (`mjcf`) for another simulator.
 //!
-//! So far the MLP exports; the history and recurrent models are refused with an error that says
-//! so.
+//! Every model kind exports: the MLP, the LSTM (one step, its state in and out), the
+//! Transformer and DynaMITE (the history window and its mask in; DynaMITE's latent out too).
 
 pub mod deploy;
 pub mod graph;
+pub mod mjcf;
 
 /// ONNX's message types, generated from `proto/onnx/onnx.proto3` by prost.
 #[allow(missing_docs, clippy::all, clippy::pedantic)]
@@ -97,4 +98,13 @@ pub fn export(stem: &Path, config: &Path, out: &Path) -> anyhow::Result<Exported
         spec: spec_path,
         deploy,
     })
+}
+
+/// Writes the project's G1 as MJCF, `g1_12dof.xml` in `out`, with physics step `dt_s`.
+pub fn write_mjcf(out: &Path, dt_s: f32) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("g1_12dof.xml");
+    let doc = mjcf::g1_mjcf(&sim::robot::bundled_g1(), dt_s);
+    policy::checkpoint::write_atomic(&path, doc.as_bytes())?;
+    Ok(path)
 }

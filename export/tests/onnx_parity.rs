@@ -1,5 +1,7 @@
-//! An exported policy runs in a maintained ONNX runtime (tract, pure Rust) and gives the candle
-//! model's action means; its deployment spec says what training used and reads back the same.
+//! An exported policy of every model kind runs in a maintained ONNX runtime (tract, pure Rust)
+//! and gives the candle model's action means (the history and recurrent models over 1,000-step
+//! runs with resets, fed as the deployment spec says); the spec says what training used and
+//! reads back the same.
 
 use std::path::{Path, PathBuf};
 
@@ -32,7 +34,9 @@ fn layers(model: &str) -> spec::Layers {
 /// run's `config.toml`, in `dir`; returns the stem.
 fn checkpoint(dir: &Path, model: &str) -> PathBuf {
     let layers = layers(model);
-    let cfg = layers.resolve_run().expect("config");
+    let mut cfg = layers.resolve_run().expect("config");
+    // Action means of order 1 (not the 0.01 of a fresh policy), so that the tolerance is tight.
+    cfg.model.output_gain = 1.0;
     let net = ActorCritic::new(&cfg.model, 3, &Device::Cpu).expect("model");
     let mut normalizer = ObsNormalizer::new(cfg.model.obs_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -184,11 +188,7 @@ fn the_deploy_spec_carries_the_training_facts_and_reads_back() {
 }
 
 #[test]
-fn models_not_built_yet_and_unknown_formats_are_refused_with_clear_errors() {
-    let dir = scratch("refused");
-    let stem = checkpoint(&dir, "lstm");
-    let err = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect_err("not built yet");
-    assert!(format!("{err:#}").contains("only the MLP"), "{err:#}");
+fn a_checkpoint_of_an_unknown_format_is_refused_with_a_clear_error() {
     let dir = scratch("format");
     let stem = checkpoint(&dir, "mlp");
     let sidecar = stem.with_extension("json");
@@ -197,4 +197,211 @@ fn models_not_built_yet_and_unknown_formats_are_refused_with_clear_errors() {
     std::fs::write(&sidecar, meta.to_string()).expect("write");
     let err = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect_err("unknown format");
     assert!(format!("{err:#}").contains("format version 99"), "{err:#}");
+}
+
+/// A tract plan of an exported file with the given input shapes.
+fn plan(file: &Path, shapes: &[Vec<usize>]) -> TypedRunnableModel<TypedModel> {
+    let mut model = tract_onnx::onnx().model_for_path(file).expect("tract reads the file");
+    for (i, shape) in shapes.iter().enumerate() {
+        model = model
+            .with_input_fact(i, f32::fact(shape.clone()).into())
+            .expect("input fact");
+    }
+    model
+        .into_optimized()
+        .expect("optimizes")
+        .into_runnable()
+        .expect("runnable")
+}
+
+fn tract_tensor(shape: &[usize], data: &[f32]) -> TValue {
+    tract_ndarray::ArrayD::from_shape_vec(shape.to_vec(), data.to_vec())
+        .expect("array")
+        .into_tensor()
+        .into()
+}
+
+fn values(t: &TValue) -> Vec<f32> {
+    t.to_array_view::<f32>().expect("f32").iter().copied().collect()
+}
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().and_then(|t| t.to_vec1()).expect("values")
+}
+
+/// An env of the flat task with 2 s episodes, so that a 1,000-step run crosses resets.
+fn short_episodes() -> sim::G1Env {
+    let mut cfg = layers("mlp").resolve().expect("sim config");
+    cfg.task.episode_length_s = 2.0;
+    sim::G1Env::new(std::sync::Arc::new(cfg), sim::robot::bundled_g1(), 13, 0)
+}
+
+/// An exported LSTM, stepped by tract with its own state over a 1,000-step run with resets
+/// (driven by the candle model's actions), gives the candle model's action means; the state is
+/// zeroed at each reset, as the spec says.
+#[test]
+fn an_exported_lstm_tracks_the_candle_model_over_a_thousand_steps_with_resets() {
+    let dir = scratch("lstm");
+    let stem = checkpoint(&dir, "lstm");
+    let done = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect("exports");
+    let (model, meta) = policy::checkpoint::load_model(&stem, &spec::obs_layout(), None, &Device::Cpu).expect("load");
+    let h = meta.policy.d_model;
+    let onnx = plan(&done.onnx, &[vec![1, 48], vec![1, 12], vec![1, h], vec![1, h]]);
+    let mut env = short_episodes();
+    let (mut prev, mut hc, mut tract_hc) = (
+        vec![0.0; 12],
+        (vec![0.0; h], vec![0.0; h]),
+        (vec![0.0; h], vec![0.0; h]),
+    );
+    let (mut err, mut resets) = (0.0f32, 0);
+    for _ in 0..1000 {
+        let o = env.obs().to_vec();
+        let mut x = o.clone();
+        meta.normalizer.normalize_slice(&mut x);
+        let t = |d: &[f32], shape: &[usize]| Tensor::from_vec(d.to_vec(), shape, &Device::Cpu).expect("tensor");
+        let out = model
+            .forward_input(&policy::PolicyInput::Sequence {
+                obs: t(&x, &[1, 1, 48]),
+                prev_act: t(&prev, &[1, 1, 12]),
+                first: t(&[0.0], &[1, 1]),
+                h0: t(&hc.0, &[1, h]),
+                c0: t(&hc.1, &[1, h]),
+            })
+            .expect("forward");
+        let mean = to_vec(&out.mean);
+        let (hn, cn) = out.state.expect("an LSTM returns its state");
+        hc = (to_vec(&hn), to_vec(&cn));
+        let res = onnx
+            .run(tvec!(
+                tract_tensor(&[1, 48], &o),
+                tract_tensor(&[1, 12], &prev),
+                tract_tensor(&[1, h], &tract_hc.0),
+                tract_tensor(&[1, h], &tract_hc.1)
+            ))
+            .expect("runs");
+        err = err.max(max_abs_diff(&mean, &values(&res[0])));
+        tract_hc = (values(&res[1]), values(&res[2]));
+        let step = env.step(&mean);
+        if step.episode.is_some() {
+            resets += 1;
+            prev = vec![0.0; 12];
+            hc = (vec![0.0; h], vec![0.0; h]);
+            tract_hc = (vec![0.0; h], vec![0.0; h]);
+        } else {
+            prev = mean;
+        }
+    }
+    println!("LSTM: max |candle - tract| = {err:e} over 1000 steps, {resets} resets");
+    assert!(resets >= 3, "{resets} resets");
+    assert!(err <= 1e-5, "max abs error {err}");
+}
+
+/// An exported history model (Transformer or DynaMITE), fed the episode's token window by a
+/// deploy loop that follows the spec, gives the candle model's action means (and DynaMITE's
+/// latent) over a 1,000-step run with resets; windows shorter than L after each reset exercise
+/// the mask.
+fn history_model_tracks_the_candle_model(kind: &str) {
+    let dir = scratch(kind);
+    let stem = checkpoint(&dir, kind);
+    let done = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect("exports");
+    let (model, meta) = policy::checkpoint::load_model(&stem, &spec::obs_layout(), None, &Device::Cpu).expect("load");
+    let l = done.deploy.model.history_len;
+    assert_eq!(l, meta.policy.history_len);
+    let onnx = plan(&done.onnx, &[vec![1, l, 48], vec![1, l, 12], vec![1, l]]);
+    let mut env = short_episodes();
+    let mut tokens: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+    let mut prev = vec![0.0; 12];
+    let (mut err, mut latent_err, mut resets) = (0.0f32, 0.0f32, 0);
+    for _ in 0..1000 {
+        tokens.push((env.obs().to_vec(), prev.clone()));
+        let recent = &tokens[tokens.len().saturating_sub(l)..];
+        let pad = l - recent.len();
+        let (mut obs, mut act, mut mask) = (vec![0.0; pad * 48], vec![0.0; pad * 12], vec![0.0; pad]);
+        for (o, a) in recent {
+            obs.extend_from_slice(o);
+            act.extend_from_slice(a);
+            mask.push(1.0);
+        }
+        let mut normalized = obs.clone();
+        meta.normalizer.normalize_slice(&mut normalized);
+        let t = |d: &[f32], shape: &[usize]| Tensor::from_vec(d.to_vec(), shape, &Device::Cpu).expect("tensor");
+        let out = model
+            .forward_input(&policy::PolicyInput::History {
+                obs: t(&normalized, &[1, l, 48]),
+                prev_act: t(&act, &[1, l, 12]),
+                mask: t(&mask, &[1, l]),
+            })
+            .expect("forward");
+        let mean = to_vec(&out.mean);
+        let res = onnx
+            .run(tvec!(
+                tract_tensor(&[1, l, 48], &obs),
+                tract_tensor(&[1, l, 12], &act),
+                tract_tensor(&[1, l], &mask)
+            ))
+            .expect("runs");
+        err = err.max(max_abs_diff(&mean, &values(&res[0])));
+        if kind == "dynamite" {
+            let z = to_vec(out.features.as_ref().expect("DynaMITE's latent"));
+            latent_err = latent_err.max(max_abs_diff(&z, &values(&res[1])));
+        }
+        let step = env.step(&mean);
+        if step.episode.is_some() {
+            resets += 1;
+            tokens.clear();
+            prev = vec![0.0; 12];
+        } else {
+            prev = mean;
+        }
+    }
+    println!("{kind}: max |candle - tract| = {err:e} (latent {latent_err:e}) over 1000 steps, {resets} resets");
+    assert!(resets >= 3, "{resets} resets");
+    assert!(err <= 1e-5, "max abs error {err}");
+    assert!(latent_err <= 1e-5, "max abs latent error {latent_err}");
+}
+
+#[test]
+fn an_exported_transformer_tracks_the_candle_model_over_a_thousand_steps_with_resets() {
+    history_model_tracks_the_candle_model("transformer");
+}
+
+#[test]
+fn an_exported_dynamite_tracks_the_candle_model_over_a_thousand_steps_with_resets() {
+    history_model_tracks_the_candle_model("dynamite");
+}
+
+/// The deploy spec names each kind's graph interface, in the graph's own order.
+#[test]
+fn the_deploy_spec_names_each_kinds_inputs_and_outputs() {
+    for (kind, inputs, outputs) in [
+        ("mlp", vec!["obs"], vec!["action_mean"]),
+        (
+            "lstm",
+            vec!["obs", "prev_action", "h_in", "c_in"],
+            vec!["action_mean", "h_out", "c_out"],
+        ),
+        (
+            "transformer",
+            vec!["obs_history", "prev_action_history", "mask"],
+            vec!["action_mean"],
+        ),
+        (
+            "dynamite",
+            vec!["obs_history", "prev_action_history", "mask"],
+            vec!["action_mean", "latent"],
+        ),
+    ] {
+        let dir = scratch(&format!("io-{kind}"));
+        let stem = checkpoint(&dir, kind);
+        let done = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect("exports");
+        let names = |t: &[export::deploy::TensorSpec]| t.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&done.deploy.model.inputs), inputs, "{kind}");
+        assert_eq!(names(&done.deploy.model.outputs), outputs, "{kind}");
+        let graph = tract_onnx::onnx().proto_model_for_path(&done.onnx).expect("reads");
+        let graph = graph.graph.expect("a graph");
+        let in_graph: Vec<String> = graph.input.iter().map(|i| i.name.clone()).collect();
+        let out_graph: Vec<String> = graph.output.iter().map(|i| i.name.clone()).collect();
+        assert_eq!(in_graph, inputs, "{kind}: the graph's inputs");
+        assert_eq!(out_graph, outputs, "{kind}: the graph's outputs");
+    }
 }

@@ -82,7 +82,7 @@ impl EncoderLayer {
 }
 
 /// Sinusoidal position table `[len, d]` (position 0 is the oldest token).
-fn positions(len: usize, d: usize, device: &candle_core::Device) -> Result<Tensor> {
+pub fn positions(len: usize, d: usize, device: &candle_core::Device) -> Result<Tensor> {
     let mut table = vec![0.0f32; len * d];
     for pos in 0..len {
         for i in 0..d / 2 {

@@ -344,6 +344,10 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64() / 3600.0,
         root.display()
     );
+    println!(
+        "take a policy out of the project (ONNX, deploy spec, the robot as MJCF): dynamite export --ckpt \
+         runs/<run>/ckpt/vNNNNNN --out runs/<run>/export --mjcf"
+    );
     Ok(())
 }
 
