@@ -405,3 +405,59 @@ fn the_deploy_spec_names_each_kinds_inputs_and_outputs() {
         assert_eq!(out_graph, outputs, "{kind}: the graph's outputs");
     }
 }
+
+/// A deploy loop that reads only the deploy spec builds the project's observations: on the
+/// recorded states of a walking episode (noise off), assembling each term from the robot's state
+/// as the spec defines it (its range, frame and reference) reproduces the env's observation.
+#[test]
+fn a_builder_reading_only_the_deploy_spec_reproduces_the_observations() {
+    use rapier3d::prelude::Vector;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let stem = root.join("docs/checkpoints/flat-mlp/best");
+    let dir = scratch("obs-parity");
+    let done = export::export(&stem, &export::config_beside(&stem).expect("config"), &dir).expect("exports");
+    let spec = &done.deploy;
+    let mut cfg = layers("mlp").resolve().expect("sim config");
+    cfg.task.observation.noise = false;
+    let mut env = sim::G1Env::new(std::sync::Arc::new(cfg), sim::robot::bundled_g1(), 21, 0);
+    let (model, meta) = policy::checkpoint::load_model(&stem, &spec::obs_layout(), None, &Device::Cpu).expect("load");
+    let default: Vec<f32> = spec.joints.iter().map(|j| j.default_angle_rad).collect();
+    let mut last_action = vec![0.0f32; 12];
+    let mut worst = 0.0f32;
+    for _ in 0..300 {
+        // The deploy loop's observation, from the robot's state and the spec alone.
+        let w = env.world();
+        let rot_inv = w.base_pose().rotation.inverse();
+        let mut built = vec![f32::NAN; spec.observation.dim];
+        for term in &spec.observation.terms {
+            let values: Vec<f32> = match term.name.as_str() {
+                "base_lin_vel" => (rot_inv * w.base_linvel_world()).to_array().to_vec(),
+                "base_ang_vel" => (rot_inv * w.base_angvel_world()).to_array().to_vec(),
+                "projected_gravity" => (rot_inv * Vector::new(0.0, 0.0, -1.0)).to_array().to_vec(),
+                "command" => env.command().to_vec(),
+                "joint_pos_rel" => w.joint_positions().iter().zip(&default).map(|(q, d)| q - d).collect(),
+                "joint_vel" => w.joint_velocities().to_vec(),
+                "last_action" => last_action
+                    .iter()
+                    .map(|a| a.clamp(-spec.action.clip, spec.action.clip))
+                    .collect(),
+                other => panic!("a term the deploy loop does not know: {other}"),
+            };
+            let [start, end] = term.range;
+            assert_eq!(values.len(), end - start, "{}", term.name);
+            built[start..end].copy_from_slice(&values);
+        }
+        worst = worst.max(max_abs_diff(&built, env.obs()));
+        let mut x = env.obs().to_vec();
+        meta.normalizer.normalize_slice(&mut x);
+        let x = Tensor::from_vec(x, (1, 48), &Device::Cpu).expect("tensor");
+        let a = to_vec(&model.forward(&x).expect("forward").mean);
+        if env.step(&a).episode.is_some() {
+            last_action = vec![0.0; 12];
+        } else {
+            last_action = a;
+        }
+    }
+    println!("observation built from the spec: max |spec - env| = {worst:e} over 300 steps");
+    assert!(worst <= 1e-5, "max abs error {worst}");
+}
