@@ -50,12 +50,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         );
     }
     let stem = args.ckpt.with_extension("");
-    let mut driver = CheckpointDriver::load(&stem, &args.config.layers().sim_identity(), 1)?;
+    // The presets not given as flags are the checkpoint's own.
+    let layers = args.config.for_checkpoint(&stem)?;
+    let mut driver = CheckpointDriver::load(&stem, &layers.sim_identity(), 1)?;
     if args.suite != "id" {
         let out = args.out.clone().unwrap_or_else(|| stem.with_extension("eval"));
         let report = evaluator::suite::run_suite(
             &mut driver,
-            args.config.resolve()?,
+            layers.resolve()?,
             &args.suite,
             args.episodes,
             args.seed,
@@ -77,7 +79,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     }
     let mut summary = evaluate(
         &mut driver,
-        args.config.resolve()?,
+        layers.resolve()?,
         args.episodes,
         args.envs,
         args.seed,
@@ -85,7 +87,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     )?;
     summary.under_randomization = Some(evaluate_under_randomization(
         &mut driver,
-        args.config.resolve()?,
+        layers.resolve()?,
         args.episodes,
         args.envs,
         args.seed,

@@ -52,7 +52,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let all = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     println!(
         "sim bench: task {}, gains {}, dt {} s x {}, solver iterations {}, {} control steps per run",
-        args.config.task,
+        args.config.task(),
         cfg.actuation.preset,
         cfg.physics.dt_s,
         cfg.physics.decimation,

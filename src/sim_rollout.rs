@@ -61,7 +61,7 @@ impl RolloutArgs {
     pub(crate) fn out_dir(&self, kind: &str) -> PathBuf {
         self.out
             .clone()
-            .unwrap_or_else(|| PathBuf::from(format!("runs/{kind}-{}-{}", self.config.task, self.seed)))
+            .unwrap_or_else(|| PathBuf::from(format!("runs/{kind}-{}-{}", self.config.task(), self.seed)))
     }
 }
 
@@ -70,7 +70,12 @@ pub type StepHook<'a> = dyn FnMut(usize, &VecEnv) + 'a;
 
 /// Runs the rollout; `on_step` (if any) sees the env batch after every control step.
 pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> anyhow::Result<VecEnv> {
-    let cfg = args.config.resolve()?;
+    // With a checkpoint, the presets not given as flags are the checkpoint's.
+    let layers = match &args.ckpt {
+        Some(path) => args.config.for_checkpoint(&path.with_extension(""))?,
+        None => args.config.layers(),
+    };
+    let cfg = layers.resolve()?;
     let dir = args.out_dir("rollout");
     prepare_run_dir(&dir, &cfg)?;
     let mut venv = VecEnv::new(cfg, args.envs, args.seed, 0, args.threads)?;
@@ -79,11 +84,7 @@ pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> an
     let mut episodes = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.jsonl"))?);
     let mut actions = vec![0.0f32; args.envs * ACT_DIM];
     let mut driver = match &args.ckpt {
-        Some(path) => Some(actor::CheckpointDriver::load(
-            path,
-            &args.config.layers().sim_identity(),
-            args.envs,
-        )?),
+        Some(path) => Some(actor::CheckpointDriver::load(path, &layers.sim_identity(), args.envs)?),
         None => None,
     };
     for t in 0..args.steps {

@@ -223,13 +223,13 @@ fn wait_exit(service: &mut Service, patience: Duration) {
 fn config_flags(c: &ConfigArgs) -> Vec<String> {
     let mut v = vec![
         "--task".into(),
-        c.task.clone(),
+        c.task().into(),
         "--gains".into(),
-        c.gains.clone(),
+        c.gains().into(),
         "--rewards".into(),
-        c.rewards.clone(),
+        c.rewards().into(),
         "--model".into(),
-        c.model.clone(),
+        c.model().into(),
     ];
     if let Some(p) = &c.config {
         v.extend(["--config".into(), p.display().to_string()]);

@@ -253,3 +253,38 @@ fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupt
         assert!(!ckpt.join("v000002.envs").exists(), "only the newest env state is kept");
     }
 }
+
+/// `eval --ckpt` reads the presets from the checkpoint: the committed MLP trained on
+/// `randomized` evaluates with no other flag (the flag defaults, `flat`, would be refused as
+/// another task), and a `--model` of another kind than the checkpoint's is an error naming both.
+#[test]
+fn eval_takes_the_checkpoints_presets_and_refuses_a_contradicting_model() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let ckpt = root.join("docs/checkpoints/gate-mlp-entfork/ckpt/v003000");
+    let ckpt = ckpt.to_str().expect("utf-8 path");
+    let dir = scratch("eval-presets");
+    let eval = dynamite(
+        &dir,
+        &[
+            "eval",
+            "--ckpt",
+            ckpt,
+            "--episodes",
+            "1",
+            "--envs",
+            "1",
+            "--threads",
+            "1",
+        ],
+    );
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&eval.stdout).expect("eval prints json");
+    assert_eq!(summary["episodes"].as_u64(), Some(1));
+    let wrong = dynamite(&dir, &["eval", "--ckpt", ckpt, "--model", "lstm", "--episodes", "1"]);
+    assert!(!wrong.status.success(), "another model kind is refused");
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(
+        err.contains("--model lstm is a lstm model") && err.contains("holds a mlp model"),
+        "{err}"
+    );
+}
