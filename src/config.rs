@@ -64,8 +64,9 @@ impl ConfigArgs {
 
     /// The layers for running checkpoint `stem`: each preset not given as a flag is the one the
     /// checkpoint was trained with (its `task/gains/rewards` and its model kind), so that
-    /// `eval --ckpt STEM` needs no other flag. A flag overrides; a `--model` preset of another
-    /// kind than the checkpoint's model is an error naming both.
+    /// `eval --ckpt STEM` needs no other flag. A `--model` preset of another kind than the
+    /// checkpoint's model is an error naming both; another task, gains or rewards than the
+    /// checkpoint's is refused when the checkpoint loads (its simulation identity).
     pub fn for_checkpoint(&self, stem: &std::path::Path) -> anyhow::Result<spec::Layers> {
         let (_, meta) = policy::checkpoint::load_model(stem, &spec::obs_layout(), None, &candle_core::Device::Cpu)
             .with_context(|| format!("reading {}", stem.display()))?;
@@ -82,6 +83,9 @@ impl ConfigArgs {
         let model = match &self.model {
             Some(preset) => {
                 let flagged = spec::Layers {
+                    task: task.into(),
+                    gains: gains.into(),
+                    rewards: rewards.into(),
                     model: preset.clone(),
                     ..self.layers()
                 }

@@ -5,7 +5,9 @@ Reads `policy.onnx` and `deploy.json` (`dynamite export --ckpt STEM --out DIR --
 project's G1 as MJCF (`g1_12dof.xml` in the same directory, or `--mjcf FILE`: any G1 model
 whose 12 leg joints carry the names of the spec, e.g. mjlab's `g1.xml` reduced to the legs),
 and runs commanded walks with the spec's PD law, gains, decimation, action scale and clip, and
-observation layout. Everything the deploy loop does comes from the spec, not from this file.
+observation layout. Everything the deploy loop does comes from the spec, not from this file;
+the walks' heading hold is training's heading controller (yaw rate = 0.5 x heading error,
+clipped to the spec's yaw-rate range).
 
 Per walk it prints: the time until a fall (or survival to the end), the mean forward velocity
 in the heading frame, and the tracking error |command_xy - v_xy| averaged from t >= 2 s (the
@@ -102,7 +104,10 @@ def run_walk(mujoco, model, data, policy, spec, command, seconds, min_height, ma
     names = [j["name"] + "_joint" for j in joints]
     qadr = [model.jnt_qposadr[model.joint(n).id] for n in names]
     vadr = [model.jnt_dofadr[model.joint(n).id] for n in names]
-    act_ids = [model.actuator(j["name"]).id if _has_actuator(model, j["name"]) else i for i, j in enumerate(joints)]
+    missing = [j["name"] for j in joints if not _has_actuator(model, j["name"])]
+    if missing:
+        raise SystemExit(f"the MJCF has no torque actuator named {missing}: name one motor per joint as the spec does")
+    act_ids = [model.actuator(j["name"]).id for j in joints]
     default = np.array([j["default_angle_rad"] for j in joints])
     kp = np.array([j["kp_nm_per_rad"] for j in joints])
     kd = np.array([j["kd_nm_s_per_rad"] for j in joints])
@@ -122,7 +127,8 @@ def run_walk(mujoco, model, data, policy, spec, command, seconds, min_height, ma
     fwd, errs, fell_at = [], [], None
     for step in range(steps):
         q = data.qpos[3:7].copy()
-        wz = float(np.clip(0.5 * wrap(heading - yaw_of(q)), -1.0, 1.0)) if command[2] is None else command[2]
+        lo, hi = spec["command"]["ang_vel_z_radps"]
+        wz = float(np.clip(0.5 * wrap(heading - yaw_of(q)), lo, hi)) if command[2] is None else command[2]
         cmd = np.array([command[0], command[1], wz])
         obs = np.zeros(spec["observation"]["dim"])
         obs[slice(*terms["base_lin_vel"])] = quat_rotate_inverse(q, data.qvel[0:3])

@@ -106,7 +106,7 @@ fn interface(cfg: &policy::PolicyConfig) -> (Vec<TensorSpec>, Vec<TensorSpec>, S
                 tensor(
                     INPUT_PREV_ACTION,
                     &dims(&[a]),
-                    "the policy's previous action before the clip (training fed its sampled action,                      a deploy loop its mean)",
+                    "the policy's previous action before the clip (training fed its sampled action, a deploy loop its mean)",
                 ),
                 tensor(INPUT_H, &dims(&[h]), "the LSTM hidden state"),
                 tensor(INPUT_C, &dims(&[h]), "the LSTM cell state"),
@@ -138,20 +138,19 @@ fn interface(cfg: &policy::PolicyConfig) -> (Vec<TensorSpec>, Vec<TensorSpec>, S
                     tensor(
                         INPUT_PREV_ACTION_HISTORY,
                         &dims(&[l, a]),
-                        "for each token, the policy action taken before its observation (before the clip;                          zero for an episode's first token)",
+                        "for each token, the policy action taken before its observation (before the clip; zero for an episode's first token)",
                     ),
                     tensor(
                         INPUT_MASK,
                         &dims(&[l]),
-                        "1 for a token of the current episode, 0 for padding before its first token (the                          padding's values are ignored)",
+                        "1 for a token of the current episode, 0 for padding before its first token (the padding's values are ignored)",
                     ),
                 ],
                 outputs,
                 format!(
-                    "token t = (o_t, a_(t-1)); keep the episode's last {l} tokens, pad at the front with mask 0                      while it is shorter"
+                    "token t = (o_t, a_(t-1)); keep the episode's last {l} tokens, pad at the front with mask 0 while it is shorter"
                 ),
-                "clear the token window: the next token is the first of an episode, with a zero previous                  action"
-                    .into(),
+                "clear the token window: the next token is the first of an episode, with a zero previous action".into(),
             )
         }
     }

@@ -77,15 +77,17 @@ pub fn chunk_shape(cfg: &RunConfig) -> ChunkShape {
     }
 }
 
-/// The magnitudes a chunk of the run can carry: the envs' bounds (`sim::bounds`), and for the
-/// critic ten times the largest discounted return (a value net may overshoot its targets, never
-/// by orders of magnitude).
+/// The magnitudes a chunk of the run can carry: the envs' bounds (`sim::bounds`); for the
+/// policy's actions and means (raw samples, not clipped) ten times the clip the robot acts on
+/// (a policy acting ten times beyond what reaches the motors has left the task); for the critic
+/// ten times the largest discounted return (a value net may overshoot its targets, never by
+/// orders of magnitude).
 pub fn chunk_bounds(sim_cfg: &sim::SimConfig, gamma: f32) -> Magnitudes {
     let env = sim::bounds::Bounds::of(sim_cfg, &sim::robot::bundled_g1());
     let largest_return = env.step_reward / (1.0 - gamma);
     Magnitudes {
         obs: env.observation.to_vec(),
-        action: env.action,
+        action: 10.0 * env.action,
         reward: env.step_reward,
         value: 10.0 * largest_return,
         target: env.target.to_vec(),

@@ -34,6 +34,9 @@ pub const MAX_JOINT_ANGLE: f32 = std::f32::consts::TAU;
 const MAX_LEG_REACH_M: f32 = 1.5;
 /// Pelvis height above the terrain at any reset, m, an upper bound (the G1 starts at ~0.8 m).
 const MAX_START_HEIGHT_M: f32 = 2.0;
+/// Relative room on every bound for float rounding (a rotation by a unit quaternion can lengthen
+/// a unit vector by an ulp; a sum of terms rounds).
+const ROUNDING: f32 = 1e-3;
 
 /// The limits every state an env reports obeys.
 #[derive(Debug, Clone, PartialEq)]
@@ -138,7 +141,9 @@ pub fn term_bound(term: RewardTerm, lim: &StateLimits, cfg: &SimConfig) -> f32 {
 pub struct Bounds {
     /// Per observation dimension, the largest magnitude.
     pub observation: [f32; OBS_DIM],
-    /// The largest action magnitude the robot acts on (the clip).
+    /// The largest action magnitude the robot acts on (the clip; the previous action in the
+    /// observation is clipped). The policy's own actions and means are not clipped: a sample of
+    /// a mean near the clip lies beyond it.
     pub action: f32,
     /// The largest magnitude of one step's reward.
     pub step_reward: f32,
@@ -150,11 +155,12 @@ impl Bounds {
     /// The bounds of configuration `cfg` on robot `robot`.
     pub fn of(cfg: &SimConfig, robot: &RobotDescription) -> Self {
         let lim = StateLimits::of(cfg, robot);
+        let room = 1.0 + ROUNDING;
         Self {
-            observation: observation_bounds(cfg, &lim),
+            observation: observation_bounds(cfg, &lim).map(|b| b * room),
             action: lim.action,
-            step_reward: step_reward_bound(cfg, &lim),
-            target: target_bounds(cfg),
+            step_reward: step_reward_bound(cfg, &lim) * room,
+            target: target_bounds(cfg).map(|b| b * room),
         }
     }
 }
@@ -211,8 +217,9 @@ mod tests {
         assert!(b.step_reward.is_finite() && b.step_reward > 1.0, "{}", b.step_reward);
         // Far below what the poisoned chunks of the security tests carry.
         assert!(b.step_reward < 1e9, "{}", b.step_reward);
-        assert_eq!(b.observation[6], 1.0 + cfg.task.observation.gravity);
-        assert_eq!(b.observation[9], 1.0, "the forward command range is [0, 1]");
+        let room = 1.0 + ROUNDING;
+        assert_eq!(b.observation[6], (1.0 + cfg.task.observation.gravity) * room);
+        assert_eq!(b.observation[9], room, "the forward command range is [0, 1]");
     }
 
     /// A point drawn within `limit` in magnitude, often on the limit itself (the corners are

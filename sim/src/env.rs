@@ -38,9 +38,13 @@ pub struct G1Env {
     gains: PdGains,
     q_default: [f32; N_JOINTS],
     soft_limits: [[f32; 2]; N_JOINTS],
-    /// The weighted terms: term, weight, and the bound its value is clamped to
-    /// (`bounds::term_bound`).
-    active_terms: Vec<(RewardTerm, f32, f32)>,
+    /// The weighted terms and their weights.
+    active_terms: Vec<(RewardTerm, f32)>,
+    /// Per active term, the bound its value is clamped to (`bounds::term_bound`). It follows
+    /// from the configuration, not the state: it is not saved (saved env states keep their
+    /// format) and is recomputed when the configuration is attached.
+    #[serde(skip)]
+    term_bounds: Vec<f32>,
     contact_part_mask: Vec<bool>,
     foot_parts: [usize; 2],
     command: [f32; 3],
@@ -114,14 +118,14 @@ impl G1Env {
             let (mid, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0 * cfg.rewards.soft_limit_fraction);
             [mid - half, mid + half]
         });
-        let limits = StateLimits::of(&cfg, &robot);
-        let active_terms: Vec<(RewardTerm, f32, f32)> = cfg
+        let active_terms: Vec<(RewardTerm, f32)> = cfg
             .rewards
             .weights
             .iter()
             .filter(|(_, w)| **w != 0.0)
-            .map(|(t, w)| (*t, *w, term_bound(*t, &limits, &cfg)))
+            .map(|(t, w)| (*t, *w))
             .collect();
+        let term_bounds = term_bounds(&active_terms, &cfg, &robot);
         let terrain_level = rng.random_range(0..=cfg.task.terrain.max_start_level);
         let terrain_kind = TileKind::ALL[(env_idx as usize) % TileKind::ALL.len()];
         let dynamics = DynamicsParams::nominal();
@@ -148,6 +152,7 @@ impl G1Env {
             q_default,
             soft_limits,
             active_terms,
+            term_bounds,
             contact_part_mask,
             foot_parts,
             command: [0.0; 3],
@@ -218,6 +223,7 @@ impl G1Env {
     /// Re-attaches the shared configuration and robot after deserialization (they are not part
     /// of the saved state).
     pub fn attach(&mut self, cfg: Arc<SimConfig>, robot: Arc<RobotDescription>) {
+        self.term_bounds = term_bounds(&self.active_terms, &cfg, &robot);
         self.cfg = cfg;
         self.robot = robot;
     }
@@ -586,10 +592,12 @@ impl G1Env {
     fn book_rewards(&mut self, value: impl Fn(RewardTerm) -> f32) -> f32 {
         let dt = self.cfg.control_dt_s();
         let mut total = 0.0;
-        for (i, (term, weight, bound)) in self.active_terms.iter().enumerate() {
+        for (i, (term, weight)) in self.active_terms.iter().enumerate() {
             // The clamp binds only beyond every state a walking robot reaches (`bounds`); it
-            // makes the reward's bound, which the learner checks chunks against, hold.
-            let r = value(*term).min(*bound) * weight * dt;
+            // makes the reward's bound, which the learner checks chunks against, hold. (An env
+            // restored but not yet attached to its configuration has no bounds: no clamp.)
+            let bound = self.term_bounds.get(i).copied().unwrap_or(f32::INFINITY);
+            let r = value(*term).min(bound) * weight * dt;
             self.stats.terms[i] += r;
             total += r;
         }
@@ -629,7 +637,7 @@ impl G1Env {
                 .active_terms
                 .iter()
                 .zip(&self.stats.terms)
-                .map(|((t, _, _), v)| (t.name(), *v))
+                .map(|((t, _), v)| (t.name(), *v))
                 .collect(),
             tracking_error_xy: if n > 0.0 { self.stats.track_xy_sum / n } else { f32::NAN },
             tracking_error_yaw: if n > 0.0 {
@@ -690,6 +698,12 @@ impl G1Env {
     }
 }
 
+/// Per active term, its bound under the configuration's state limits.
+fn term_bounds(active: &[(RewardTerm, f32)], cfg: &SimConfig, robot: &RobotDescription) -> Vec<f32> {
+    let limits = StateLimits::of(cfg, robot);
+    active.iter().map(|(t, _)| term_bound(*t, &limits, cfg)).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -708,7 +722,7 @@ mod tests {
             foot_vel: [[1e6, 0.0, 0.0], [0.0; 3]],
             ..Default::default()
         };
-        let bound = crate::bounds::Bounds::of(&cfg, &robot).step_reward;
+        let bound = term_bound(RewardTerm::ContactNoVel, &StateLimits::of(&cfg, &robot), &cfg) * cfg.control_dt_s();
         let r = env.accumulate_rewards(&inputs);
         assert!((r + bound).abs() <= 1e-6 * bound, "{r} vs -{bound}");
     }
