@@ -148,7 +148,7 @@ pub fn render(args: &RolloutArgs, every: usize) -> anyhow::Result<()> {
         }
     };
     rollout(args, Some(&mut record))?;
-    let dir = args.out_dir("rollout");
+    let dir = args.out_dir("rollout")?;
     let gif = dir.join("render.gif");
     let delay_ms = (20 * every) as u32;
     {

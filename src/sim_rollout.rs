@@ -58,10 +58,21 @@ pub fn prepare_run_dir(dir: &Path, cfg: &SimConfig) -> anyhow::Result<()> {
 }
 
 impl RolloutArgs {
-    pub(crate) fn out_dir(&self, kind: &str) -> PathBuf {
-        self.out
-            .clone()
-            .unwrap_or_else(|| PathBuf::from(format!("runs/{kind}-{}-{}", self.config.task(), self.seed)))
+    /// The presets of the rollout: with a checkpoint, those not given as flags are the
+    /// checkpoint's.
+    pub(crate) fn layers(&self) -> anyhow::Result<spec::Layers> {
+        match &self.ckpt {
+            Some(path) => self.config.for_checkpoint(&path.with_extension("")),
+            None => Ok(self.config.layers()),
+        }
+    }
+
+    /// Where the rollout writes (`--out`, or `runs/<kind>-<task>-<seed>`).
+    pub(crate) fn out_dir(&self, kind: &str) -> anyhow::Result<PathBuf> {
+        Ok(match &self.out {
+            Some(out) => out.clone(),
+            None => PathBuf::from(format!("runs/{kind}-{}-{}", self.layers()?.task, self.seed)),
+        })
     }
 }
 
@@ -70,13 +81,9 @@ pub type StepHook<'a> = dyn FnMut(usize, &VecEnv) + 'a;
 
 /// Runs the rollout; `on_step` (if any) sees the env batch after every control step.
 pub fn rollout(args: &RolloutArgs, mut on_step: Option<&mut StepHook<'_>>) -> anyhow::Result<VecEnv> {
-    // With a checkpoint, the presets not given as flags are the checkpoint's.
-    let layers = match &args.ckpt {
-        Some(path) => args.config.for_checkpoint(&path.with_extension(""))?,
-        None => args.config.layers(),
-    };
+    let layers = args.layers()?;
     let cfg = layers.resolve()?;
-    let dir = args.out_dir("rollout");
+    let dir = args.out_dir("rollout")?;
     prepare_run_dir(&dir, &cfg)?;
     let mut venv = VecEnv::new(cfg, args.envs, args.seed, 0, args.threads)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0xAC710);
