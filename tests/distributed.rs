@@ -668,28 +668,25 @@ fn a_spare_actor_takes_over_a_killed_actors_columns_and_a_forged_slot_is_refused
     assert!(learner.alive() && a0.alive() && spare.alive(), "nothing crashed");
 }
 
-/// The run's header, as the learner serves it with its spec.
-/// The configuration the learner serves in its spec.
-fn served_config(bus: &bus::Bus, keys: &proto::keys::Keys) -> spec::RunConfig {
-    let spec = RunSpec::decode(
+/// The run spec the learner serves.
+fn served_spec(bus: &bus::Bus, keys: &proto::keys::Keys) -> RunSpec {
+    RunSpec::decode(
         bus.get(&keys.spec(), Duration::from_secs(10))
             .expect("get")
             .expect("the learner serves its spec")
             .as_slice(),
     )
-    .expect("spec decodes");
-    spec::RunConfig::from_toml(&spec.config_toml).expect("the served config parses")
+    .expect("spec decodes")
 }
 
+/// The configuration the learner serves in its spec.
+fn served_config(bus: &bus::Bus, keys: &proto::keys::Keys) -> spec::RunConfig {
+    spec::RunConfig::from_toml(&served_spec(bus, keys).config_toml).expect("the served config parses")
+}
+
+/// The run's header, as the learner serves it with its spec.
 fn served_header(bus: &bus::Bus, keys: &proto::keys::Keys) -> proto::Header {
-    let spec = RunSpec::decode(
-        bus.get(&keys.spec(), Duration::from_secs(10))
-            .expect("get")
-            .expect("the learner serves its spec")
-            .as_slice(),
-    )
-    .expect("spec decodes");
-    spec.header.expect("header")
+    served_spec(bus, keys).header.expect("header")
 }
 
 /// Made-up actors cannot grow the learner: heartbeats from 20,000 ids with the run's header,
