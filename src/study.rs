@@ -5,8 +5,9 @@
 pub struct StudyArgs {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
     /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
-    /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
-    #[arg(long, value_parser = ["pilot", "paper"])]
+    /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines; `smoke`: two
+    /// MLP seeds on `flat` in minutes, a check that a machine or a swarm runs a study end to end.
+    #[arg(long, value_parser = ["pilot", "paper", "smoke"])]
     preset: String,
     /// Print the grid and its estimated cost; run nothing.
     #[arg(long)]
@@ -20,6 +21,20 @@ pub struct StudyArgs {
     /// Simulation threads for the evaluations.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Train the cells side by side on the Docker Swarm this machine manages: each cell its own
+    /// stack of `deploy/stack.yml` (router, learner, actors, its own credentials), writing into
+    /// the study directory here; evaluation and the report run here as each cell finishes.
+    #[arg(long)]
+    swarm: bool,
+    /// With `--swarm`: cells trained at once.
+    #[arg(long, default_value_t = 2, requires = "swarm")]
+    parallel: usize,
+    /// With `--swarm`: actor replicas per cell (its envs are split between them).
+    #[arg(long, default_value_t = 2, requires = "swarm")]
+    actors: usize,
+    /// With `--swarm`: the image the services run (it must be on every node).
+    #[arg(long, default_value = "dynamite", requires = "swarm")]
+    image: String,
 }
 
 /// Runs `dynamite study`.
@@ -31,5 +46,10 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
         yes: args.yes,
         threads: args.threads,
         build: env!("DYNAMITE_BUILD").into(),
+        swarm: args.swarm.then(|| experiment::study::SwarmOptions {
+            parallel: args.parallel,
+            actors: args.actors,
+            image: args.image.clone(),
+        }),
     })
 }

@@ -135,6 +135,12 @@ pub struct BusReport {
     pub counters: BTreeMap<String, u64>,
     /// Actors not lost.
     pub actors_live: usize,
+    /// Actor processes waiting for a slot of env columns (every slot held by a live actor).
+    #[serde(default)]
+    pub spares: usize,
+    /// Slots given to a new actor after their holder fell silent, since the learner started.
+    #[serde(default)]
+    pub slot_takeovers: u64,
 }
 
 /// An actor's latest heartbeat.

@@ -775,11 +775,18 @@ impl Learner {
                 (id.clone(), report)
             })
             .collect();
+        let (spares, slot_takeovers) = self
+            .slots
+            .lock()
+            .map(|s| (s.spares(Instant::now()), s.takeovers()))
+            .unwrap_or_default();
         line.bus = Some(BusReport {
             contributors: contributors.iter().map(|c| c.to_string()).collect(),
             actors,
             counters: self.gate.counters().by_name(),
             actors_live: self.gate.actors().values().filter(|a| !a.lost).count(),
+            spares,
+            slot_takeovers,
         });
         let line = line.to_json();
         let path = || format!("writing {}", self.dir.join("metrics.jsonl").display());

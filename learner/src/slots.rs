@@ -30,6 +30,10 @@ pub enum Join {
     Full,
 }
 
+/// At most this many spares are remembered (join requests are the one message a stranger's
+/// tokens could grow state with; the oldest is forgotten first).
+const MAX_SPARES: usize = 256;
+
 /// The assignment table.
 #[derive(Debug, Clone)]
 pub struct Slots {
@@ -37,6 +41,10 @@ pub struct Slots {
     envs_per_slot: usize,
     holders: Vec<Option<Holder>>,
     timeout: Duration,
+    /// Actors told every slot is held, with when they last asked.
+    spares: Vec<(u64, Instant)>,
+    /// Slots given to a new actor after their holder fell silent.
+    takeovers: u64,
 }
 
 impl Slots {
@@ -50,7 +58,33 @@ impl Slots {
             envs_per_slot,
             holders: vec![None; n_envs.div_ceil(envs_per_slot)],
             timeout,
+            spares: Vec::new(),
+            takeovers: 0,
         }
+    }
+
+    /// The spares: actors that asked for a slot within the actor timeout and found every slot
+    /// held by a live actor (they keep asking, and take over the first slot that falls silent).
+    pub fn spares(&self, now: Instant) -> usize {
+        self.spares
+            .iter()
+            .filter(|(_, asked)| now.saturating_duration_since(*asked) <= self.timeout)
+            .count()
+    }
+
+    /// How many slots were given to a new actor after their holder fell silent.
+    pub fn takeovers(&self) -> u64 {
+        self.takeovers
+    }
+
+    fn remember_spare(&mut self, instance: u64, now: Instant) {
+        let timeout = self.timeout;
+        self.spares
+            .retain(|&(i, asked)| i != instance && now.saturating_duration_since(asked) <= timeout);
+        if self.spares.len() >= MAX_SPARES {
+            self.spares.remove(0);
+        }
+        self.spares.push((instance, now));
     }
 
     /// The env columns of slot `index`.
@@ -100,13 +134,20 @@ impl Slots {
             .or_else(|| (0..self.holders.len()).find(|&k| self.free(k, now)));
         match slot {
             Some(k) => {
+                if self.holders[k].is_some() {
+                    self.takeovers += 1;
+                }
+                self.spares.retain(|&(i, _)| i != instance);
                 self.holders[k] = Some(Holder {
                     instance,
                     last_heard: now,
                 });
                 Join::Admitted(k)
             }
-            None => Join::Full,
+            None => {
+                self.remember_spare(instance, now);
+                Join::Full
+            }
         }
     }
 
@@ -183,11 +224,32 @@ mod tests {
         assert_eq!(s.join(1, Some(0), t0), Join::Admitted(0));
         assert_eq!(s.join(2, Some(1), t0), Join::Admitted(1));
         assert_eq!(s.join(3, None, secs(t0, 1.0)), Join::Full);
+        assert_eq!(s.join(3, None, secs(t0, 1.2)), Join::Full, "asking again");
+        assert_eq!(
+            (s.spares(secs(t0, 1.5)), s.takeovers()),
+            (1, 0),
+            "one spare, however often it asks"
+        );
         // Holder 1 keeps talking, holder 2 falls silent.
         assert!(s.heard(0, 1, secs(t0, 2.0)));
         assert_eq!(s.join(3, None, secs(t0, 2.5)), Join::Admitted(1));
+        assert_eq!((s.spares(secs(t0, 2.5)), s.takeovers()), (0, 1), "the spare took over");
         assert!(!s.heard(1, 2, secs(t0, 2.6)), "the old holder's token no longer counts");
         assert!(s.heard(1, 3, secs(t0, 2.6)));
+    }
+
+    #[test]
+    fn a_spare_that_stops_asking_is_forgotten_and_strangers_cannot_grow_the_table() {
+        let t0 = Instant::now();
+        let mut s = Slots::new(2, 2, Duration::from_secs(2));
+        assert_eq!(s.join(1, None, t0), Join::Admitted(0));
+        assert_eq!(s.join(2, None, t0), Join::Full);
+        assert!(s.heard(0, 1, secs(t0, 2.5)));
+        assert_eq!(s.spares(secs(t0, 2.5)), 0, "silent for the timeout");
+        for token in 10..10_000 {
+            assert_eq!(s.join(token, None, secs(t0, 2.5)), Join::Full);
+        }
+        assert_eq!(s.spares(secs(t0, 2.5)), MAX_SPARES);
     }
 
     #[test]

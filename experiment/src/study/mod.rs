@@ -15,7 +15,12 @@ use std::time::Instant;
 use anyhow::Context;
 
 pub mod report;
+pub mod swarm;
 pub use report::write_report;
+pub use swarm::SwarmOptions;
+
+/// Every study run saves a checkpoint this often (iterations).
+const CHECKPOINT_EVERY: u64 = 20;
 
 /// What `dynamite study` does.
 #[derive(Debug, Clone)]
@@ -34,6 +39,9 @@ pub struct StudyRun {
     pub threads: usize,
     /// The build recorded in the training runs' metrics.
     pub build: String,
+    /// Train the cells side by side on the Docker Swarm this machine manages, each as its own
+    /// stack (`None`: one after another in this process).
+    pub swarm: Option<SwarmOptions>,
 }
 
 /// A study grid and its budgets.
@@ -93,6 +101,18 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
             id_episodes: 24,
             eval_seed: 42,
         }),
+        // Two MLP seeds on `flat` at a budget of minutes: a check that a study machine (or a
+        // swarm) trains, evaluates and reports end to end, not a result.
+        "smoke" => Ok(Preset {
+            name: "smoke",
+            groups: vec![("mlp", vec![1, 2])],
+            tasks: vec!["flat"],
+            n_envs: 64,
+            iterations: 20,
+            episodes_per_level: 1,
+            id_episodes: 4,
+            eval_seed: 42,
+        }),
         // The study's seeds (main comparison and OOD sweeps 42-51, ablations 42-46), its
         // randomized task, and a budget a walking policy needs (the MLP walked on `flat` after
         // 7.4 M steps; 50 M is ~5x the study's 10 M and ~1/6 of the stock Isaac Lab recipe).
@@ -110,7 +130,7 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
             id_episodes: 100,
             eval_seed: 42,
         }),
-        other => anyhow::bail!("no study preset `{other}`: allowed pilot, paper"),
+        other => anyhow::bail!("no study preset `{other}`: allowed pilot, paper, smoke"),
     }
 }
 
@@ -235,7 +255,7 @@ fn config_layers(p: &Preset, cell: &Cell) -> spec::Layers {
             format!("ppo.n_envs={}", p.n_envs),
             format!("train.seed={}", cell.seed),
             format!("train.iterations={}", p.iterations),
-            "train.checkpoint_every=20".into(),
+            format!("train.checkpoint_every={CHECKPOINT_EVERY}"),
             "train.minutes=0".into(),
         ],
     }
@@ -331,11 +351,33 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
     }
     let t0 = Instant::now();
-    for cell in p.cells() {
-        let stem = train_cell(&p, &cell, &args.build)?;
-        evaluate_cell(&p, &cell, &stem, args.threads)?;
-        // The report is rewritten after every run, so a partial study always has one.
-        write_report(&p)?;
+    match &args.swarm {
+        None => {
+            for cell in p.cells() {
+                let stem = train_cell(&p, &cell, &args.build)?;
+                evaluate_cell(&p, &cell, &stem, args.threads)?;
+                // The report is rewritten after every run, so a partial study always has one.
+                write_report(&p)?;
+            }
+        }
+        Some(opts) => {
+            let mut to_train = Vec::new();
+            for cell in p.cells() {
+                let dir = PathBuf::from("runs").join(cell.run_name(p.name));
+                match trained_iterations(&dir)? {
+                    Some((it, stem)) if it >= p.iterations => {
+                        println!("{}: trained ({it} iterations), skipped", cell.run_name(p.name));
+                        evaluate_cell(&p, &cell, &stem, args.threads)?;
+                    }
+                    _ => to_train.push(cell),
+                }
+            }
+            write_report(&p)?;
+            swarm::train_cells(&p, to_train, opts, |cell, stem| {
+                evaluate_cell(&p, cell, stem, args.threads)?;
+                write_report(&p).map(|_| ())
+            })?;
+        }
     }
     let root = write_report(&p)?;
     println!(

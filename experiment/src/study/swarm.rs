@@ -1,0 +1,387 @@
+//! The study's cells side by side on a Docker Swarm (`dynamite study --swarm`): each cell is its
+//! own run on its own stack (`deploy/stack.yml`: a router, the learner and the cell's actors on a
+//! private overlay network, with the cell's own credentials as secrets), at most `parallel` at
+//! once. The learner writes into the study directory on the manager, so a finished cell is
+//! evaluated and reported here as an in-process one is; a cell partly trained on the swarm is
+//! resumed by its learner (`--resume-if-any`), and a trained one is skipped.
+//!
+//! The study is learner-bound: more actors do not shorten a cell's PPO update, but cells run on
+//! separate learners do run side by side.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+
+use super::{Cell, Preset};
+
+/// The stack every cell is deployed with (the one users deploy by hand).
+pub const STACK_TEMPLATE: &str = include_str!("../../../deploy/stack.yml");
+
+/// How often a running cell is looked at.
+const POLL: Duration = Duration::from_secs(5);
+
+/// The first router port published by the study's stacks (host mode: one port per cell at once).
+const FIRST_ROUTER_PORT: u16 = 17447;
+
+/// How the study uses the swarm.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwarmOptions {
+    /// Cells trained at once.
+    pub parallel: usize,
+    /// Actor replicas per cell (the cell's envs are split between them).
+    pub actors: usize,
+    /// The image every service runs (on every node).
+    pub image: String,
+}
+
+/// A cell deployed as a stack.
+#[derive(Debug)]
+struct Deployed {
+    cell: Cell,
+    stack: String,
+    port_slot: usize,
+    since: Instant,
+}
+
+/// What a look at a deployed cell finds.
+#[derive(Debug, PartialEq)]
+enum CellState {
+    Training,
+    Trained(PathBuf),
+    Failed(String),
+}
+
+/// The stack name of a cell (`dyn-<preset>-<task>-<model>-s<seed>`: Docker's allowed characters).
+pub fn stack_name(preset: &str, cell: &Cell) -> String {
+    format!("dyn-{preset}-{}-{}-s{}", cell.task, cell.model, cell.seed)
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect()
+}
+
+/// The run id of a cell on its stack's bus, and its directory under the study directory.
+pub fn cell_run_id(cell: &Cell) -> String {
+    format!("{}-{}-s{}", cell.task, cell.model, cell.seed)
+}
+
+/// The environment `docker stack deploy` gets for `cell`: the stack's settings, which resolve
+/// to the configuration the study trains every cell with (`super::config_layers`) plus how the
+/// batch is split between the actors.
+pub fn stack_env(p: &Preset, cell: &Cell, opts: &SwarmOptions, study_dir: &Path, port: u16) -> Vec<(String, String)> {
+    let actor_envs = p.n_envs.div_ceil(opts.actors.max(1));
+    [
+        ("IMAGE", opts.image.clone()),
+        ("RUN", cell_run_id(cell)),
+        ("RUNS_DIR", study_dir.display().to_string()),
+        (
+            "BUS",
+            study_dir.join(cell_run_id(cell)).join("bus").display().to_string(),
+        ),
+        ("TASK", cell.task.to_string()),
+        ("MODEL", cell.model.to_string()),
+        ("SEED", cell.seed.to_string()),
+        ("N_ENVS", p.n_envs.to_string()),
+        ("ACTOR_ENVS", actor_envs.to_string()),
+        ("ITERATIONS", p.iterations.to_string()),
+        ("MINUTES", "0".to_string()),
+        ("CHECKPOINT_EVERY", super::CHECKPOINT_EVERY.to_string()),
+        ("SIM_THREADS", "1".to_string()),
+        ("ACTORS", opts.actors.to_string()),
+        // The study evaluates each cell itself once it is trained.
+        ("EVALUATORS", "0".to_string()),
+        ("ROUTER_PORT", port.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
+fn docker(args: &[&str]) -> anyhow::Result<String> {
+    docker_with_env(args, &[])
+}
+
+fn docker_with_env(args: &[&str], env: &[(String, String)]) -> anyhow::Result<String> {
+    let out = Command::new("docker")
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .with_context(|| format!("running `docker {}` (is Docker installed?)", args.join(" ")))?;
+    if !out.status.success() {
+        bail!(
+            "`docker {}` failed: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// Checks that this machine manages a swarm and has the image, naming the fix when not.
+fn check_swarm(image: &str) -> anyhow::Result<()> {
+    let state = docker(&[
+        "info",
+        "--format",
+        "{{.Swarm.LocalNodeState}} {{.Swarm.ControlAvailable}}",
+    ])?;
+    if state.trim() != "active true" {
+        bail!(
+            "this machine is not a Docker Swarm manager (swarm state: {}): run `docker swarm init`, or \
+             train without --swarm",
+            state.trim()
+        );
+    }
+    docker(&["image", "inspect", "--format", "{{.Id}}", image]).with_context(|| {
+        format!(
+            "no image `{image}` here: build it with `cargo build --release && deploy/local-image.sh` (and load \
+             it on every node)"
+        )
+    })?;
+    Ok(())
+}
+
+/// Deploys `cell` as a stack, with credentials of its own.
+fn deploy(
+    p: &Preset,
+    cell: &Cell,
+    opts: &SwarmOptions,
+    study_dir: &Path,
+    port_slot: usize,
+) -> anyhow::Result<Deployed> {
+    let run_dir = study_dir.join(cell_run_id(cell));
+    let bus_dir = run_dir.join("bus");
+    if !bus_dir.join("ca.pem").exists() {
+        bus::secure::Credentials::generate(&bus_dir, &["router".to_string()])
+            .with_context(|| format!("credentials in {}", bus_dir.display()))?;
+    }
+    let template = study_dir.join("stack.yml");
+    std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
+    let stack = stack_name(p.name, cell);
+    let port = FIRST_ROUTER_PORT + port_slot as u16;
+    let env = stack_env(p, cell, opts, study_dir, port);
+    let template_arg = template.display().to_string();
+    docker_with_env(&["stack", "deploy", "--compose-file", &template_arg, &stack], &env)?;
+    println!(
+        "{}: deployed as stack {stack} (actors: {}, router port: {port})",
+        cell.run_name(p.name),
+        opts.actors
+    );
+    Ok(Deployed {
+        cell: cell.clone(),
+        stack,
+        port_slot,
+        since: Instant::now(),
+    })
+}
+
+/// The learner's tasks as `docker service ps` reports them: (desired state, current state, error).
+fn learner_tasks(stack: &str) -> anyhow::Result<Vec<(String, String, String)>> {
+    let out = docker(&[
+        "service",
+        "ps",
+        "--no-trunc",
+        "--format",
+        "{{.DesiredState}}|{{.CurrentState}}|{{.Error}}",
+        &format!("{stack}_learner"),
+    ])?;
+    Ok(out
+        .lines()
+        .filter_map(|l| {
+            let mut parts = l.splitn(3, '|');
+            Some((
+                parts.next()?.to_string(),
+                parts.next()?.to_string(),
+                parts.next().unwrap_or("").to_string(),
+            ))
+        })
+        .collect())
+}
+
+/// Whether the deployed cell is still training, has reached its budget, or has failed (its
+/// learner is no longer meant to run, and the budget is not reached).
+fn look_at(p: &Preset, d: &Deployed, study_dir: &Path) -> anyhow::Result<CellState> {
+    let dir = study_dir.join(cell_run_id(&d.cell));
+    if let Some((it, stem)) = super::trained_iterations(&dir)?
+        && it >= p.iterations
+    {
+        return Ok(CellState::Trained(stem));
+    }
+    let tasks = learner_tasks(&d.stack)?;
+    // A freshly deployed service may not list its task yet.
+    if tasks.is_empty() && d.since.elapsed() < Duration::from_secs(60) {
+        return Ok(CellState::Training);
+    }
+    if tasks
+        .iter()
+        .any(|(desired, _, _)| desired == "Running" || desired == "Ready")
+    {
+        return Ok(CellState::Training);
+    }
+    let last = tasks
+        .first()
+        .map(|(_, current, error)| format!("{current} {error}"))
+        .unwrap_or_else(|| "no task".into());
+    Ok(CellState::Failed(format!(
+        "its learner stopped before the budget ({}): {}; see `docker service logs {}_learner`",
+        p.iterations,
+        last.trim(),
+        d.stack
+    )))
+}
+
+fn remove(stack: &str) {
+    if let Err(e) = docker(&["stack", "rm", stack]) {
+        tracing::warn!("removing stack {stack}: {e}");
+    }
+}
+
+/// Trains `cells` on the swarm, at most `opts.parallel` at once; `trained` is called with each
+/// cell's final checkpoint as soon as it is reached (evaluation and the report). Cells whose
+/// learner fails are removed and named at the end; the others go on.
+pub fn train_cells(
+    p: &Preset,
+    cells: Vec<Cell>,
+    opts: &SwarmOptions,
+    mut trained: impl FnMut(&Cell, &Path) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    check_swarm(&opts.image)?;
+    let study_dir = std::path::absolute(PathBuf::from("runs").join(format!("study-{}", p.name)))?;
+    std::fs::create_dir_all(&study_dir).with_context(|| format!("creating {}", study_dir.display()))?;
+    let mut pending: VecDeque<Cell> = cells.into();
+    let mut running: Vec<Deployed> = Vec::new();
+    let mut failed = Vec::new();
+    loop {
+        while running.len() < opts.parallel.max(1)
+            && let Some(cell) = pending.pop_front()
+        {
+            let free_slot = (0..).find(|s| running.iter().all(|d| d.port_slot != *s)).unwrap_or(0);
+            running.push(deploy(p, &cell, opts, &study_dir, free_slot)?);
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(POLL);
+        let mut still = Vec::new();
+        for d in running {
+            match look_at(p, &d, &study_dir) {
+                Ok(CellState::Training) => still.push(d),
+                Ok(CellState::Trained(stem)) => {
+                    println!(
+                        "{}: trained in {:.1} min on stack {}",
+                        d.cell.run_name(p.name),
+                        d.since.elapsed().as_secs_f64() / 60.0,
+                        d.stack
+                    );
+                    remove(&d.stack);
+                    trained(&d.cell, &stem)?;
+                }
+                Ok(CellState::Failed(why)) => {
+                    println!("{}: failed: {why}", d.cell.run_name(p.name));
+                    remove(&d.stack);
+                    failed.push(d.cell.run_name(p.name));
+                }
+                Err(e) => {
+                    // Docker did not answer this time: look again at the next poll.
+                    tracing::warn!("looking at stack {}: {e:#}", d.stack);
+                    still.push(d);
+                }
+            }
+        }
+        running = still;
+    }
+    if !failed.is_empty() {
+        bail!(
+            "{} cell(s) failed on the swarm: {}; run the study again to retry them",
+            failed.len(),
+            failed.join(", ")
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts() -> SwarmOptions {
+        SwarmOptions {
+            parallel: 2,
+            actors: 2,
+            image: "dynamite".into(),
+        }
+    }
+
+    #[test]
+    fn every_setting_the_study_gives_is_one_the_stack_reads_and_every_required_one_is_given() {
+        let p = super::super::preset("smoke").expect("smoke");
+        let cell = p.cells()[0].clone();
+        let env = stack_env(&p, &cell, &opts(), Path::new("/abs/runs/study-smoke"), 17447);
+        for (k, _) in &env {
+            assert!(
+                STACK_TEMPLATE.contains(&format!("${{{k}:")),
+                "{k} is not read by deploy/stack.yml"
+            );
+        }
+        // Every variable without a default (`${VAR:?...}`) is given.
+        for required in STACK_TEMPLATE.split("${").skip(1).filter_map(|s| s.split_once(":?")) {
+            let name = required.0;
+            if !name.contains('}') {
+                assert!(env.iter().any(|(k, _)| k == name), "{name} is required by the stack");
+            }
+        }
+    }
+
+    #[test]
+    fn a_cells_stack_trains_the_configuration_the_study_trains_in_process() {
+        let p = super::super::preset("pilot").expect("pilot");
+        let cell = p.cells()[1].clone();
+        let env: std::collections::BTreeMap<_, _> = stack_env(&p, &cell, &opts(), Path::new("/r/study-pilot"), 17447)
+            .into_iter()
+            .collect();
+        let layers = super::super::config_layers(&p, &cell);
+        let set = |key: &str| {
+            layers
+                .overrides
+                .iter()
+                .find_map(|o| o.strip_prefix(&format!("{key}=")).map(str::to_string))
+                .unwrap_or_else(|| panic!("{key} not in the study's overrides"))
+        };
+        assert_eq!(
+            (env["TASK"].as_str(), env["MODEL"].as_str()),
+            (layers.task.as_str(), layers.model.as_str())
+        );
+        assert_eq!(env["N_ENVS"], set("ppo.n_envs"));
+        assert_eq!(env["SEED"], set("train.seed"));
+        assert_eq!(env["ITERATIONS"], set("train.iterations"));
+        assert_eq!(env["CHECKPOINT_EVERY"], set("train.checkpoint_every"));
+        assert_eq!(env["MINUTES"], set("train.minutes"));
+        assert_eq!(
+            (layers.gains.as_str(), layers.rewards.as_str()),
+            ("train", "isaaclab"),
+            "the stack's defaults"
+        );
+        assert_eq!(env["ACTOR_ENVS"], "128", "256 envs over 2 actors");
+        assert_eq!(env["RUN"], "randomized-lstm-s1");
+        assert_eq!(env["BUS"], "/r/study-pilot/randomized-lstm-s1/bus");
+    }
+
+    #[test]
+    fn stack_names_use_only_dockers_characters() {
+        let cell = Cell {
+            task: "randomized",
+            model: "seq_len_16",
+            seed: 46,
+        };
+        let name = stack_name("paper", &cell);
+        assert_eq!(name, "dyn-paper-randomized-seq_len_16-s46");
+        assert!(format!("{name}_evaluator").len() <= 63, "Docker's name limit");
+    }
+}
