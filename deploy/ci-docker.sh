@@ -29,6 +29,7 @@ cleanup() {
     compose -p "$project" -f deploy/docker-compose.yml down --remove-orphans >/dev/null 2>&1 || true
     docker stack rm "$stack" >/dev/null 2>&1 || true
     if [ "$swarm_made" = 1 ]; then docker swarm leave --force >/dev/null 2>&1 || true; fi
+    rm -rf "$work" || true
 }
 trap cleanup EXIT
 
@@ -44,8 +45,15 @@ fail() {
 last_metric() { # FILE EXPR (a Python expression over `m`, the last line's object)
     python3 - "$1" "$2" <<'PY'
 import json, sys
-lines = [l for l in open(sys.argv[1]) if l.strip()]
-m = json.loads(lines[-1]) if lines else {}
+# The newest line that parses: the learner may be writing the last one, or have been killed
+# while writing it.
+m = {}
+for line in reversed(open(sys.argv[1]).read().splitlines()):
+    try:
+        m = json.loads(line)
+        break
+    except ValueError:
+        continue
 try:
     print(eval(sys.argv[2], {"m": m}))
 except Exception:
@@ -76,18 +84,20 @@ mkdir -p "$runs"
 "$bin" credentials --out "$runs/compose/bus" --host router >/dev/null
 export RUNS_DIR="$runs" BUS="$runs/compose/bus" ROUTER_PORT=17401
 ITERATIONS=3 CHECKPOINT_EVERY=3 MINUTES=5 N_ENVS=$n_envs ACTOR_ENVS=$actor_envs \
-    compose -p "$project" -f deploy/docker-compose.yml up -d 2>&1 | grep -v '^$' || fail "compose up"
-learner="$(compose -p "$project" -f deploy/docker-compose.yml ps -q learner)"
+    compose -p "$project" -f deploy/docker-compose.yml up -d || fail "compose up"
+learner="$(compose -p "$project" -f deploy/docker-compose.yml ps -a -q learner)"
+[ -n "$learner" ] || fail "compose: no learner container"
 code="$(timeout 600 docker wait "$learner")" || fail "the compose learner did not finish in 10 min"
 [ "$code" = 0 ] || fail "the compose learner exited with $code"
 metrics="$runs/compose/metrics.jsonl"
 [ "$(wc -l <"$metrics")" = 3 ] || fail "compose: $(wc -l <"$metrics") metrics lines, not 3"
 [ "$(last_metric "$metrics" "m['batch_env_steps']")" = "$whole" ] || fail "compose: the last batch is not whole"
 [ -f "$runs/compose/ckpt/v000003.safetensors" ] || fail "compose: no final checkpoint"
-evaluator="$(compose -p "$project" -f deploy/docker-compose.yml ps -q evaluator)"
+evaluator="$(compose -p "$project" -f deploy/docker-compose.yml ps -a -q evaluator)"
+[ -n "$evaluator" ] || fail "compose: no evaluator container"
 code="$(timeout 600 docker wait "$evaluator")" || fail "the compose evaluator did not finish"
 [ "$code" = 0 ] || fail "the compose evaluator exited with $code"
-ls "$runs/compose/eval/" | grep -q 'v000003' || fail "compose: the final checkpoint was not evaluated"
+[ -f "$runs/compose/eval/v000003.json" ] || fail "compose: the final checkpoint was not evaluated"
 say "compose: 3 whole batches of $whole env steps, checkpoint v000003 evaluated"
 compose -p "$project" -f deploy/docker-compose.yml down --remove-orphans >/dev/null 2>&1
 
@@ -125,10 +135,12 @@ wait_for 120 '[ "$(last_metric "$metrics" "m[\"bus\"][\"spares\"]")" = 1 ]' \
     || fail "swarm: the restarted actor did not come back as a spare"
 say "swarm: a spare took over, batches whole ($whole env steps, 2 contributors), the restarted actor is the new spare"
 learner="$(docker ps -q -f "name=${stack}_learner.1." | head -n 1)"
+[ -n "$learner" ] || fail "swarm: no container of the learner"
 before="$(last_metric "$metrics" "m['iteration']")"
 docker kill "$learner" >/dev/null
 say "swarm: killed the learner at iteration $before"
-wait_for 180 'docker service logs "${stack}_learner" 2>&1 | grep -q "resuming from its newest checkpoint"' \
+# (grep without -q: an early exit would fail docker's write and, under pipefail, the check)
+wait_for 180 'docker service logs "${stack}_learner" 2>&1 | grep "resuming from its newest checkpoint" >/dev/null' \
     || fail "swarm: the restarted learner did not resume"
 wait_for 180 '[ "$(last_metric "$metrics" "m[\"iteration\"]")" -gt "$before" ] 2>/dev/null' \
     || fail "swarm: no iteration after the learner's restart"

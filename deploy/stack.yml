@@ -10,7 +10,8 @@
 #
 # Every setting is an environment variable of `docker stack deploy` with the default shown;
 # RUNS_DIR (mounted as the learner's and the evaluator's runs directory) and BUS (the
-# credentials) have none and must be absolute paths on the manager. The image must be on every node (no registry here:
+# credentials) have none and must be absolute paths on the manager. CONFIG is a TOML layer over
+# the presets as the learner's container sees it (a file under RUNS_DIR is /work/runs/...). The image must be on every node (no registry here:
 # `deploy/local-image.sh`, then `docker save dynamite | ssh NODE docker load`).
 #
 # Actors: the learner cuts the batch (N_ENVS env columns) into slots of ACTOR_ENVS columns and
@@ -66,6 +67,8 @@ services:
       - --resume-if-any
       - --task=${TASK:-flat}
       - --model=${MODEL:-mlp}
+      # A TOML layer over the presets, as the learner's container sees it (under /work/runs).
+      - --config=${CONFIG:-/dev/null}
       - --set=train.seed=${SEED:-1}
       - --set=ppo.n_envs=${N_ENVS:-512}
       - --set=dist.actor_envs=${ACTOR_ENVS:-256}

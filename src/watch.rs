@@ -109,7 +109,13 @@ impl LiveView {
             .values()
             .filter(|(_, t)| t.elapsed() < Duration::from_secs(5))
             .count();
-        let _ = writeln!(s, "actors: {live} live of {} seen", self.actors.len());
+        let _ = writeln!(
+            s,
+            "actors: {live} live of {} seen | spares waiting for columns {} | slot take-overs {}",
+            self.actors.len(),
+            self.get("bus/spares"),
+            self.get("bus/slot_takeovers"),
+        );
         for (id, (hb, t)) in &self.actors {
             let _ = writeln!(
                 s,

@@ -181,7 +181,7 @@ fn train(
         for (_, ep) in &rollout.episodes {
             add_episode(&mut agg, ep);
         }
-        let report = trainer.update(&rollout.storage, &rollout.last_values)?;
+        let report = trainer.update(&rollout.storage, &rollout.last_values, randomization_scale)?;
         let mut line = metrics_line(
             &trainer,
             &report,

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
 
-pub use spec::PpoConfig;
+pub use spec::{LateEntropy, PpoConfig};
 
 /// rsl_rl's adaptive schedule: KL above twice the target divides the rate by 1.5, below half
 /// the target multiplies it by 1.5, within the bounds.
@@ -148,6 +148,8 @@ pub struct UpdateStats {
     pub grad_norm: f32,
     /// Learning rate after the update.
     pub learning_rate: f64,
+    /// The entropy coefficient of the update (lines before it was recorded lack it).
+    pub entropy_coef: f32,
     /// Mean auxiliary loss per target (empty without a factor latent).
     pub aux_per_target: Vec<f32>,
     /// Minibatches whose loss or gradient was not finite: skipped, the weights, the optimizer
@@ -227,6 +229,7 @@ pub fn ppo_update(
     }
     stats.aux_per_target.iter_mut().for_each(|a| *a /= count.max(1.0));
     stats.learning_rate = lr;
+    stats.entropy_coef = cfg.entropy_coef;
     Ok(stats)
 }
 

@@ -721,7 +721,10 @@ impl Learner {
         let history_len = self.shape.history_len;
         let assembled = crate::ingest::assemble(&refs, history_len, self.cfg.model.obs_dim, self.cfg.model.act_dim);
         let t_wait = t_iter.elapsed().as_secs_f64();
-        let report = self.trainer.update(&assembled.storage, &assembled.last_values)?;
+        // At the scale the weights were broadcast with, which the actors collected at.
+        let report = self
+            .trainer
+            .update(&assembled.storage, &assembled.last_values, self.randomization_scale)?;
         let mut agg = EpisodeAgg::default();
         for c in batch {
             for ep in &c.episodes {

@@ -246,6 +246,8 @@ mod tests {
         assert_eq!(s.join(2, None, t0), Join::Full);
         assert!(s.heard(0, 1, secs(t0, 2.5)));
         assert_eq!(s.spares(secs(t0, 2.5)), 0, "silent for the timeout");
+        assert_eq!(s.join(3, None, secs(t0, 2.5)), Join::Full);
+        assert_eq!(s.spares.len(), 1, "the silent spare is forgotten when another asks");
         for token in 10..10_000 {
             assert_eq!(s.join(token, None, secs(t0, 2.5)), Join::Full);
         }

@@ -269,10 +269,20 @@ impl Trainer {
     }
 
     /// One PPO + aux update on a rollout collected with the current version and the normalizer
-    /// as it was frozen for it; then the normalizer learns from the rollout's raw observations.
-    pub fn update(&mut self, storage: &RolloutStorage, last_values: &[f32]) -> anyhow::Result<UpdateReport> {
+    /// as it was frozen for it, at randomization-curriculum scale `curriculum_scale` (which picks
+    /// the entropy coefficient, `PpoConfig::entropy_coef_at`; 1 without a curriculum); then the
+    /// normalizer learns from the rollout's raw observations.
+    pub fn update(
+        &mut self,
+        storage: &RolloutStorage,
+        last_values: &[f32],
+        curriculum_scale: f32,
+    ) -> anyhow::Result<UpdateReport> {
         let t0 = Instant::now();
-        let ppo = &self.setup.ppo;
+        let ppo = &PpoConfig {
+            entropy_coef: self.setup.ppo.entropy_coef_at(curriculum_scale),
+            ..self.setup.ppo.clone()
+        };
         let log_std: Vec<f32> = self.model.log_std().to_vec1()?;
         let batch = crate::to_batch(storage, &self.normalizer, last_values, &log_std, ppo)?;
         let iteration = self.iteration + 1;

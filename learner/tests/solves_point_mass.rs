@@ -202,3 +202,52 @@ fn a_batch_with_a_non_finite_loss_is_skipped_and_counted_and_leaves_the_weights_
     );
     assert_eq!(weights(&model), before, "no step was taken");
 }
+
+#[test]
+fn the_trainer_takes_the_late_entropy_coefficient_once_the_curriculum_reaches_its_scale() {
+    let ppo = PpoConfig {
+        n_envs: N,
+        rollout_len: ROLLOUT,
+        minibatches: 2,
+        epochs: 1,
+        late_entropy: Some(learner::ppo::LateEntropy {
+            coef: 0.002,
+            from_scale: 0.9,
+        }),
+        ..Default::default()
+    };
+    let setup = learner::TrainerSetup {
+        model: PolicyConfig {
+            obs_dim: 1,
+            act_dim: 1,
+            hidden: vec![8],
+            ..Default::default()
+        },
+        ppo,
+        seed: 1,
+        sim_preset: "point/mass/test".into(),
+        obs_layout: vec!["x".into()],
+    };
+    let mut trainer = learner::Trainer::new(setup).expect("trainer");
+    let mut coef_at = |scale: f32| {
+        let mut storage = RolloutStorage::new(ROLLOUT, N, 1, 1);
+        let obs = vec![0.5; N];
+        let (mean, values, _) = forward(trainer.model(), &obs);
+        for _ in 0..ROLLOUT {
+            storage.push_step(&obs, &mean, &vec![0.0; N], &values, &mean);
+            for i in 0..N {
+                storage.set_outcome(i, 0.5, false, false, 0.0);
+            }
+        }
+        let last = forward(trainer.model(), &obs).1;
+        trainer
+            .update(&storage, &last, scale)
+            .expect("update")
+            .stats
+            .entropy_coef
+    };
+    assert_eq!(coef_at(0.0), 0.01, "nominal dynamics: the early coefficient");
+    assert_eq!(coef_at(0.85), 0.01);
+    assert_eq!(coef_at(0.9), 0.002, "from the scale on: the late one");
+    assert_eq!(coef_at(1.0), 0.002);
+}

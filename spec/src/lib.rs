@@ -17,7 +17,7 @@ use toml::{Table, Value};
 pub mod json;
 mod ppo;
 
-pub use ppo::PpoConfig;
+pub use ppo::{LateEntropy, PpoConfig};
 
 /// The factor targets' names, in the order of DynaMITE's aux heads (the simulator's factor
 /// contract, which `model.factor_target_dims` is checked against).
@@ -460,6 +460,21 @@ fn merge(base: &mut Table, top: Table) {
     }
 }
 
+/// Optional sections are absent from a configuration that does not use them (so its text, and
+/// the resumes of runs started before they existed, stay as they were); a `--set` of one of
+/// their keys adds the section at its defaults first.
+fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
+    if let Some(rest) = path.strip_prefix("ppo.late_entropy.")
+        && !rest.is_empty()
+        && let Some(Value::Table(ppo)) = table.get_mut("ppo")
+        && !ppo.contains_key("late_entropy")
+    {
+        let defaults = Table::try_from(ppo::LateEntropy::default()).context("ppo.late_entropy defaults")?;
+        ppo.insert("late_entropy".into(), Value::Table(defaults));
+    }
+    Ok(())
+}
+
 /// Sets `path` (dotted) to `raw` (a TOML value, or a bare string) in `table`.
 fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
     let value = match format!("v = {raw}").parse::<Table>() {
@@ -528,6 +543,7 @@ impl Layers {
             let (k, v) = o
                 .split_once('=')
                 .with_context(|| format!("`--set {o}`: expected KEY=VALUE"))?;
+            add_optional_section(&mut table, k.trim())?;
             set_path(&mut table, k.trim(), v.trim())?;
         }
         RunConfig::from_table(table)
@@ -598,6 +614,8 @@ mod tests {
             ("mlp", "ppo.learning_rate=inf", "ppo.learning_rate"),
             ("mlp", "ppo.learning_rate=0.0", "ppo.learning_rate"),
             ("mlp", "ppo.entropy_coef=nan", "ppo.entropy_coef"),
+            ("mlp", "ppo.late_entropy.coef=-0.1", "ppo.late_entropy.coef"),
+            ("mlp", "ppo.late_entropy.from_scale=1.5", "ppo.late_entropy.from_scale"),
             ("mlp", "ppo.value_coef=-1.0", "ppo.value_coef"),
             ("dynamite", "ppo.aux_weight=-0.1", "ppo.aux_weight"),
             ("mlp", "ppo.max_grad_norm=-1.0", "ppo.max_grad_norm"),
@@ -671,6 +689,28 @@ mod tests {
         assert!(format!("{err:#}").contains("physics.solver_iterations") && format!("{err:#}").contains("1..=16"));
         let err = args("flat", &["task.name=\"moon\""]).resolve().expect_err("enum");
         assert!(format!("{err:#}").contains("flat"), "{err:#}");
+    }
+
+    #[test]
+    fn the_late_entropy_coefficient_applies_from_its_curriculum_scale_and_is_written_only_when_set() {
+        let plain = args("randomized", &[]).resolve_run().expect("plain");
+        assert_eq!(
+            (plain.ppo.entropy_coef_at(0.0), plain.ppo.entropy_coef_at(1.0)),
+            (0.01, 0.01)
+        );
+        assert!(
+            !plain.to_toml().expect("toml").contains("late_entropy"),
+            "a configuration without it keeps its text, so runs started before it still resume"
+        );
+        let late = args("randomized", &["ppo.late_entropy.coef=0.002"])
+            .resolve_run()
+            .expect("late");
+        assert_eq!(late.ppo.entropy_coef_at(0.89), 0.01);
+        assert_eq!(late.ppo.entropy_coef_at(0.9), 0.002, "from_scale defaults to 0.9");
+        assert_eq!(late.ppo.entropy_coef_at(1.0), 0.002);
+        let text = late.to_toml().expect("toml");
+        assert!(text.contains("late_entropy"), "{text}");
+        assert_eq!(RunConfig::from_toml(&text).expect("read back").ppo, late.ppo);
     }
 
     #[test]

@@ -22,6 +22,11 @@ pub struct PpoConfig {
     pub value_coef: f32,
     /// Entropy coefficient.
     pub entropy_coef: f32,
+    /// A second entropy coefficient for the late part of a randomization curriculum (none: the
+    /// one coefficient throughout). Written only when set, so configurations without it keep
+    /// their text (and their runs their resumes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub late_entropy: Option<LateEntropy>,
     /// Epochs per update.
     pub epochs: usize,
     /// Minibatches per epoch.
@@ -57,6 +62,7 @@ impl Default for PpoConfig {
             clip_value: true,
             value_coef: 1.0,
             entropy_coef: 0.01,
+            late_entropy: None,
             epochs: 5,
             minibatches: 4,
             gamma: 0.99,
@@ -71,12 +77,45 @@ impl Default for PpoConfig {
     }
 }
 
+/// The entropy coefficient once the randomization curriculum has reached a scale: the rule
+/// every arm of the study is trained by (`ppo.late_entropy.coef` from `from_scale` on). Why: the
+/// entropy bonus that lets a policy find a gait on nominal dynamics (0.01) outweighs the policy
+/// gradient that wide randomization makes noisy, and the action noise grows until the curriculum
+/// stalls (docs/runs/LEDGER.md, `gate-mlp-entfork`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LateEntropy {
+    /// The entropy coefficient from `from_scale` on.
+    pub coef: f32,
+    /// The curriculum scale (0: nominal dynamics, 1: the task's full ranges) from which `coef`
+    /// applies. A run without a curriculum trains at scale 1.
+    pub from_scale: f32,
+}
+
+impl Default for LateEntropy {
+    fn default() -> Self {
+        Self {
+            coef: 0.002,
+            from_scale: 0.9,
+        }
+    }
+}
+
 /// The most envs one run may ask for (the paper preset uses 4,096).
 pub const MAX_ENVS: usize = 65_536;
 /// The longest rollout (control steps per env per iteration) one run may ask for.
 pub const MAX_ROLLOUT_LEN: usize = 4_096;
 
 impl PpoConfig {
+    /// The entropy coefficient of an update on a rollout collected at curriculum scale `scale`.
+    pub fn entropy_coef_at(&self, scale: f32) -> f32 {
+        match self.late_entropy {
+            // The curriculum's scale is a sum of f32 steps: 0.9 may arrive as 0.8999999.
+            Some(late) if scale >= late.from_scale - 1e-5 => late.coef,
+            _ => self.entropy_coef,
+        }
+    }
+
     /// Checks the values, naming the field that is wrong.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let bad = |f: &str, allowed: &str| Err(format!("invalid config `ppo.{f}`: allowed {allowed}"));
@@ -93,6 +132,14 @@ impl PpoConfig {
         ] {
             if !v.is_finite() || v < 0.0 {
                 return bad(key, "a finite number >= 0");
+            }
+        }
+        if let Some(late) = self.late_entropy {
+            if !late.coef.is_finite() || late.coef < 0.0 {
+                return bad("late_entropy.coef", "a finite number >= 0");
+            }
+            if !(0.0..=1.0).contains(&late.from_scale) {
+                return bad("late_entropy.from_scale", "[0, 1]");
             }
         }
         if !self.max_grad_norm.is_finite() || self.max_grad_norm <= 0.0 {

@@ -25,8 +25,8 @@ const CHECKPOINT_EVERY: u64 = 20;
 /// What `dynamite study` does.
 #[derive(Debug, Clone)]
 pub struct StudyRun {
-    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at a small budget (about two
-    /// hours on a 2-core machine); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget the MLP needed to
+    /// walk under randomization (36.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
     pub preset: String,
     /// Print the grid and its estimated cost; run nothing.
@@ -63,7 +63,25 @@ pub struct Preset {
     pub id_episodes: usize,
     /// Evaluation seed (the same for every checkpoint).
     pub eval_seed: u64,
+    /// The training protocol every run of the grid is trained by, as a TOML layer over the task
+    /// and model presets (written to `runs/study-<name>/protocol.toml`; empty: the presets alone).
+    /// Evaluations use the task as its preset defines it, without this layer.
+    pub protocol: &'static str,
 }
+
+/// The protocol the gate found for training on `randomized` (docs/runs/LEDGER.md), one rule for
+/// every arm: the randomization ranges and the push magnitudes grow from the nominal point to the
+/// task's full width as the runs walk, and the entropy coefficient drops from 0.01 to 0.002 once
+/// the curriculum has reached scale 0.9.
+pub const GATE_PROTOCOL: &str = "\
+[task.randomization_curriculum]
+enabled = true
+scale_pushes = true
+
+[ppo.late_entropy]
+coef = 0.002
+from_scale = 0.9
+";
 
 /// One run of the grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -95,11 +113,14 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
                 .map(|&m| (m, vec![1, 2, 3]))
                 .collect(),
             tasks: vec!["randomized"],
-            n_envs: 256,
-            iterations: 60,
+            // The budget the MLP needed to walk under randomization in the gate (3,000 iterations
+            // of 512 envs, 36.9 M env steps).
+            n_envs: 512,
+            iterations: 3000,
             episodes_per_level: 6,
             id_episodes: 24,
             eval_seed: 42,
+            protocol: GATE_PROTOCOL,
         }),
         // Two MLP seeds on `flat` at a budget of minutes: a check that a study machine (or a
         // swarm) trains, evaluates and reports end to end, not a result.
@@ -112,6 +133,7 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
             episodes_per_level: 1,
             id_episodes: 4,
             eval_seed: 42,
+            protocol: "",
         }),
         // The study's seeds (main comparison and OOD sweeps 42-51, ablations 42-46), its
         // randomized task, and a budget a walking policy needs (the MLP walked on `flat` after
@@ -129,6 +151,7 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
             episodes_per_level: 50,
             id_episodes: 100,
             eval_seed: 42,
+            protocol: GATE_PROTOCOL,
         }),
         other => anyhow::bail!("no study preset `{other}`: allowed pilot, paper, smoke"),
     }
@@ -244,6 +267,8 @@ fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
     Ok(Some((it, stem)))
 }
 
+/// The layers a cell's checkpoints are evaluated with: the task as its preset defines it and the
+/// cell's model, budget and seed.
 fn config_layers(p: &Preset, cell: &Cell) -> spec::Layers {
     spec::Layers {
         task: cell.task.into(),
@@ -261,8 +286,34 @@ fn config_layers(p: &Preset, cell: &Cell) -> spec::Layers {
     }
 }
 
+/// The study directory of preset `p` (`runs/study-<name>`).
+fn study_dir(p: &Preset) -> PathBuf {
+    PathBuf::from("runs").join(format!("study-{}", p.name))
+}
+
+/// Writes the preset's training protocol into the study directory; returns its path (`None`
+/// for a preset without one).
+fn write_protocol(p: &Preset) -> anyhow::Result<Option<PathBuf>> {
+    if p.protocol.is_empty() {
+        return Ok(None);
+    }
+    let dir = study_dir(p);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join("protocol.toml");
+    learner::trainer::write_atomic(&path, p.protocol.as_bytes())?;
+    Ok(Some(path))
+}
+
+/// The layers a cell is trained with: its evaluation layers and the study's protocol.
+fn training_layers(p: &Preset, cell: &Cell, protocol: Option<&Path>) -> spec::Layers {
+    spec::Layers {
+        config: protocol.map(Path::to_path_buf),
+        ..config_layers(p, cell)
+    }
+}
+
 /// Trains one cell to the budget (fresh, resumed, or skipped when done); returns its final stem.
-fn train_cell(p: &Preset, cell: &Cell, build: &str) -> anyhow::Result<PathBuf> {
+fn train_cell(p: &Preset, cell: &Cell, protocol: Option<&Path>, build: &str) -> anyhow::Result<PathBuf> {
     let name = cell.run_name(p.name);
     let dir = PathBuf::from("runs").join(&name);
     let done = trained_iterations(&dir)?;
@@ -275,7 +326,7 @@ fn train_cell(p: &Preset, cell: &Cell, build: &str) -> anyhow::Result<PathBuf> {
     let resume = done.is_some();
     println!("{name}: {}", if resume { "resuming" } else { "training" });
     crate::train::run(&crate::train::TrainRun {
-        layers: config_layers(p, cell),
+        layers: training_layers(p, cell, protocol),
         runs_dir: PathBuf::from("runs"),
         run: name.clone(),
         resume,
@@ -351,10 +402,11 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
     }
     let t0 = Instant::now();
+    let protocol = write_protocol(&p)?;
     match &args.swarm {
         None => {
             for cell in p.cells() {
-                let stem = train_cell(&p, &cell, &args.build)?;
+                let stem = train_cell(&p, &cell, protocol.as_deref(), &args.build)?;
                 evaluate_cell(&p, &cell, &stem, args.threads)?;
                 // The report is rewritten after every run, so a partial study always has one.
                 write_report(&p)?;
@@ -407,7 +459,8 @@ mod tests {
             [("mlp", 1), ("lstm", 1), ("dynamite", 1)]
         );
         assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
-        assert!(estimated_hours(&p, 1.0) < 2.5, "{}", estimated_hours(&p, 1.0));
+        assert_eq!(p.env_steps_per_run(), 36_864_000, "the MLP gate's budget");
+        assert_eq!(p.protocol, GATE_PROTOCOL);
     }
 
     #[test]

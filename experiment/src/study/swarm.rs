@@ -20,6 +20,9 @@ use super::{Cell, Preset};
 /// The stack every cell is deployed with (the one users deploy by hand).
 pub const STACK_TEMPLATE: &str = include_str!("../../../deploy/stack.yml");
 
+/// Where the stack mounts the study directory in the learner's container.
+const CONTAINER_RUNS: &str = "/work/runs";
+
 /// How often a running cell is looked at.
 const POLL: Duration = Duration::from_secs(5);
 
@@ -74,8 +77,8 @@ pub fn cell_run_id(cell: &Cell) -> String {
 }
 
 /// The environment `docker stack deploy` gets for `cell`: the stack's settings, which resolve
-/// to the configuration the study trains every cell with (`super::config_layers`) plus how the
-/// batch is split between the actors.
+/// to the configuration the study trains every cell with (`super::training_layers`) plus how
+/// the batch is split between the actors.
 pub fn stack_env(p: &Preset, cell: &Cell, opts: &SwarmOptions, study_dir: &Path, port: u16) -> Vec<(String, String)> {
     let actor_envs = p.n_envs.div_ceil(opts.actors.max(1));
     [
@@ -99,6 +102,15 @@ pub fn stack_env(p: &Preset, cell: &Cell, opts: &SwarmOptions, study_dir: &Path,
         // The study evaluates each cell itself once it is trained.
         ("EVALUATORS", "0".to_string()),
         ("ROUTER_PORT", port.to_string()),
+        // The study's protocol layer, where the learner sees the study directory.
+        (
+            "CONFIG",
+            if p.protocol.is_empty() {
+                "/dev/null".into()
+            } else {
+                format!("{CONTAINER_RUNS}/protocol.toml")
+            },
+        ),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -253,7 +265,7 @@ pub fn train_cells(
     mut trained: impl FnMut(&Cell, &Path) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     check_swarm(&opts.image)?;
-    let study_dir = std::path::absolute(PathBuf::from("runs").join(format!("study-{}", p.name)))?;
+    let study_dir = std::path::absolute(super::study_dir(p))?;
     std::fs::create_dir_all(&study_dir).with_context(|| format!("creating {}", study_dir.display()))?;
     let mut pending: VecDeque<Cell> = cells.into();
     let mut running: Vec<Deployed> = Vec::new();
@@ -346,7 +358,7 @@ mod tests {
         let env: std::collections::BTreeMap<_, _> = stack_env(&p, &cell, &opts(), Path::new("/r/study-pilot"), 17447)
             .into_iter()
             .collect();
-        let layers = super::super::config_layers(&p, &cell);
+        let layers = super::super::training_layers(&p, &cell, None);
         let set = |key: &str| {
             layers
                 .overrides
@@ -368,9 +380,112 @@ mod tests {
             ("train", "isaaclab"),
             "the stack's defaults"
         );
-        assert_eq!(env["ACTOR_ENVS"], "128", "256 envs over 2 actors");
+        assert_eq!(env["ACTOR_ENVS"], (p.n_envs / 2).to_string(), "the envs over 2 actors");
         assert_eq!(env["RUN"], "randomized-lstm-s1");
         assert_eq!(env["BUS"], "/r/study-pilot/randomized-lstm-s1/bus");
+        assert_eq!(
+            env["CONFIG"], "/work/runs/protocol.toml",
+            "the protocol, as the learner sees it"
+        );
+        let smoke = super::super::preset("smoke").expect("smoke");
+        let env = stack_env(&smoke, &smoke.cells()[0], &opts(), Path::new("/r"), 1);
+        assert!(
+            env.contains(&("CONFIG".into(), "/dev/null".into())),
+            "no protocol: an empty layer"
+        );
+    }
+
+    #[test]
+    fn the_learner_of_a_cells_stack_resolves_the_configuration_the_in_process_study_trains() {
+        let p = super::super::preset("pilot").expect("pilot");
+        let dir = std::env::temp_dir().join(format!("dynamite-swarm-protocol-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let protocol = dir.join("protocol.toml");
+        std::fs::write(&protocol, p.protocol).expect("protocol");
+        for cell in p.cells().into_iter().take(3) {
+            let env: std::collections::BTreeMap<_, _> =
+                stack_env(&p, &cell, &opts(), &dir, 17447).into_iter().collect();
+            // The learner's flags as deploy/stack.yml writes them, with this environment; the
+            // protocol where the container sees the study directory is `dir` here.
+            let flags: Vec<String> = learner_flags()
+                .iter()
+                .map(|f| interpolate(f, &env).replace(CONTAINER_RUNS, &dir.display().to_string()))
+                .collect();
+            let flag = |name: &str| {
+                flags
+                    .iter()
+                    .find_map(|f| f.strip_prefix(&format!("--{name}=")).map(str::to_string))
+                    .unwrap_or_else(|| panic!("the stack's learner has no --{name}"))
+            };
+            let stack = spec::Layers {
+                task: flag("task"),
+                gains: "train".into(),
+                rewards: "isaaclab".into(),
+                model: flag("model"),
+                config: Some(PathBuf::from(flag("config"))),
+                overrides: flags
+                    .iter()
+                    .filter_map(|f| f.strip_prefix("--set="))
+                    .map(str::to_string)
+                    .collect(),
+            }
+            .resolve_run()
+            .expect("the stack's configuration");
+            let study = super::super::training_layers(&p, &cell, Some(&protocol))
+                .resolve_run()
+                .expect("the study's");
+            // The stack also says how the batch is split and how many threads an actor steps
+            // with, which the single-process study has no use for.
+            let mut stack = stack;
+            stack.dist = study.dist.clone();
+            stack.train.sim_threads = study.train.sim_threads;
+            assert_eq!(stack, study, "{cell:?}");
+            assert!(study.sim.task.randomization_curriculum.enabled && study.ppo.late_entropy.is_some());
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// The learner's command in deploy/stack.yml, one flag per line, with the study directory
+    /// mounted where the swarm module expects it.
+    fn learner_flags() -> Vec<String> {
+        let learner = STACK_TEMPLATE
+            .split("\n  learner:\n")
+            .nth(1)
+            .expect("a learner service");
+        let service = learner.split("\n  actor:\n").next().expect("the learner's block");
+        assert!(
+            service.contains(&format!("target: {CONTAINER_RUNS}\n")),
+            "the learner mounts the study directory at {CONTAINER_RUNS}"
+        );
+        service
+            .lines()
+            .filter_map(|l| l.trim().strip_prefix("- --"))
+            .map(|f| format!("--{f}"))
+            .collect()
+    }
+
+    /// `${NAME:-default}` and `${NAME:?message}` with `env`, as `docker stack deploy` does (a
+    /// required variable not given is a panic, where docker stops).
+    fn interpolate(text: &str, env: &std::collections::BTreeMap<String, String>) -> String {
+        let mut out = String::new();
+        let mut rest = text;
+        while let Some(start) = rest.find("${") {
+            out.push_str(&rest[..start]);
+            let end = rest[start..].find('}').expect("closing brace") + start;
+            let inner = &rest[start + 2..end];
+            let value = match (inner.split_once(":-"), inner.split_once(":?")) {
+                (Some((name, default)), _) => env.get(name).map(String::as_str).unwrap_or(default),
+                (None, Some((name, _))) => env
+                    .get(name)
+                    .map(String::as_str)
+                    .unwrap_or_else(|| panic!("{name} is required by the stack")),
+                (None, None) => env.get(inner).map(String::as_str).unwrap_or(""),
+            };
+            out.push_str(value);
+            rest = &rest[end + 1..];
+        }
+        out.push_str(rest);
+        out
     }
 
     #[test]
