@@ -588,7 +588,7 @@ mod tests {
     /// trains on NaN).
     #[test]
     fn out_of_range_values_are_refused_naming_the_key() {
-        let cases: [(&str, &str, &str); 33] = [
+        let cases: [(&str, &str, &str); 35] = [
             ("dynamite", "model.n_heads=0", "model.n_heads"),
             ("dynamite", "model.n_heads=3", "model.n_heads"),
             ("transformer", "model.history_len=0", "model.history_len"),
