@@ -8,7 +8,7 @@
 //! The study is learner-bound: more actors do not shorten a cell's PPO update, but cells run on
 //! separate learners do run side by side.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -117,6 +117,71 @@ pub fn stack_env(p: &Preset, cell: &Cell, opts: &SwarmOptions, study_dir: &Path,
     .collect()
 }
 
+/// The learner's command in `deploy/stack.yml`, one flag per line, uninterpolated.
+fn template_learner_flags() -> anyhow::Result<Vec<&'static str>> {
+    let service = STACK_TEMPLATE
+        .split("\n  learner:\n")
+        .nth(1)
+        .and_then(|rest| rest.split("\n  actor:\n").next())
+        .context("deploy/stack.yml has no learner service before its actor service")?;
+    if !service.contains(&format!("target: {CONTAINER_RUNS}\n")) {
+        bail!("deploy/stack.yml's learner does not mount the study directory at {CONTAINER_RUNS}");
+    }
+    Ok(service.lines().filter_map(|l| l.trim().strip_prefix("- --")).collect())
+}
+
+/// `${NAME:-default}` and `${NAME:?message}` with `env`, as `docker stack deploy` does.
+fn interpolate(text: &str, env: &BTreeMap<String, String>) -> anyhow::Result<String> {
+    let mut out = String::new();
+    let mut rest = text;
+    while let Some(start) = rest.find("${") {
+        out.push_str(&rest[..start]);
+        let end = rest[start..].find('}').context("an unclosed ${ in deploy/stack.yml")? + start;
+        let inner = &rest[start + 2..end];
+        let value = match (inner.split_once(":-"), inner.split_once(":?")) {
+            (Some((name, default)), _) => env.get(name).map(String::as_str).unwrap_or(default),
+            (None, Some((name, _))) => env
+                .get(name)
+                .map(String::as_str)
+                .with_context(|| format!("{name} is required by deploy/stack.yml"))?,
+            (None, None) => env.get(inner).map(String::as_str).unwrap_or(""),
+        };
+        out.push_str(value);
+        rest = &rest[end + 1..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}
+
+/// The configuration layers the learner of a stack deployed with `env` resolves, read off
+/// `deploy/stack.yml`'s learner command, with the study directory at `study_dir` where the
+/// container has it mounted (`CONTAINER_RUNS`).
+pub fn stack_learner_layers(env: &[(String, String)], study_dir: &Path) -> anyhow::Result<spec::Layers> {
+    let env: BTreeMap<String, String> = env.iter().cloned().collect();
+    let flags = template_learner_flags()?
+        .into_iter()
+        .map(|f| Ok(interpolate(f, &env)?.replace(CONTAINER_RUNS, &study_dir.display().to_string())))
+        .collect::<anyhow::Result<Vec<String>>>()?;
+    let flag = |name: &str| {
+        flags
+            .iter()
+            .find_map(|f| f.strip_prefix(&format!("{name}=")).map(str::to_string))
+            .with_context(|| format!("deploy/stack.yml's learner has no --{name}"))
+    };
+    Ok(spec::Layers {
+        task: flag("task")?,
+        gains: "train".into(),
+        rewards: "isaaclab".into(),
+        model: flag("model")?,
+        config: Some(PathBuf::from(flag("config")?)).filter(|c| c != Path::new("/dev/null")),
+        overrides: flags
+            .iter()
+            .filter_map(|f| f.strip_prefix("set="))
+            .map(str::to_string)
+            .collect(),
+    })
+}
+
 fn docker(args: &[&str]) -> anyhow::Result<String> {
     docker_with_env(args, &[])
 }
@@ -160,6 +225,27 @@ fn check_swarm(image: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Refuses a cell whose directory holds a run started with another configuration than its
+/// stack's (another budget's preset, or trained in process): its learner would refuse to resume
+/// it, restart after restart.
+fn check_resumable(p: &Preset, cell: &Cell, env: &[(String, String)], study_dir: &Path) -> anyhow::Result<()> {
+    let run_dir = study_dir.join(cell_run_id(cell));
+    if !run_dir.join("config.toml").exists() {
+        return Ok(());
+    }
+    stack_learner_layers(env, study_dir)?
+        .resolve_run()?
+        .check_resume(&run_dir)
+        .with_context(|| {
+            format!(
+                "{} was started with another configuration than its stack's: move {} away to train it afresh, \
+                 or finish it without --swarm",
+                cell.run_name(p.name),
+                run_dir.display()
+            )
+        })
+}
+
 /// Deploys `cell` as a stack, with credentials of its own.
 fn deploy(
     p: &Preset,
@@ -174,11 +260,12 @@ fn deploy(
         bus::secure::Credentials::generate(&bus_dir, &["router".to_string()])
             .with_context(|| format!("credentials in {}", bus_dir.display()))?;
     }
-    let template = study_dir.join("stack.yml");
-    std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
     let stack = stack_name(p.name, cell);
     let port = FIRST_ROUTER_PORT + port_slot as u16;
     let env = stack_env(p, cell, opts, study_dir, port);
+    check_resumable(p, cell, &env, study_dir)?;
+    let template = study_dir.join("stack.yml");
+    std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
     let template_arg = template.display().to_string();
     docker_with_env(&["stack", "deploy", "--compose-file", &template_arg, &stack], &env)?;
     println!(
@@ -402,35 +489,12 @@ mod tests {
         std::fs::create_dir_all(&dir).expect("dir");
         let protocol = dir.join("protocol.toml");
         std::fs::write(&protocol, p.protocol).expect("protocol");
-        for cell in p.cells().into_iter().take(3) {
-            let env: std::collections::BTreeMap<_, _> =
-                stack_env(&p, &cell, &opts(), &dir, 17447).into_iter().collect();
-            // The learner's flags as deploy/stack.yml writes them, with this environment; the
-            // protocol where the container sees the study directory is `dir` here.
-            let flags: Vec<String> = learner_flags()
-                .iter()
-                .map(|f| interpolate(f, &env).replace(CONTAINER_RUNS, &dir.display().to_string()))
-                .collect();
-            let flag = |name: &str| {
-                flags
-                    .iter()
-                    .find_map(|f| f.strip_prefix(&format!("--{name}=")).map(str::to_string))
-                    .unwrap_or_else(|| panic!("the stack's learner has no --{name}"))
-            };
-            let stack = spec::Layers {
-                task: flag("task"),
-                gains: "train".into(),
-                rewards: "isaaclab".into(),
-                model: flag("model"),
-                config: Some(PathBuf::from(flag("config"))),
-                overrides: flags
-                    .iter()
-                    .filter_map(|f| f.strip_prefix("--set="))
-                    .map(str::to_string)
-                    .collect(),
-            }
-            .resolve_run()
-            .expect("the stack's configuration");
+        // Cells of every model and every seed (the grid is seed-major).
+        for cell in p.cells().into_iter().step_by(4) {
+            let stack = stack_learner_layers(&stack_env(&p, &cell, &opts(), &dir, 17447), &dir)
+                .expect("the stack's layers")
+                .resolve_run()
+                .expect("the stack's configuration");
             let study = super::super::training_layers(&p, &cell, Some(&protocol))
                 .resolve_run()
                 .expect("the study's");
@@ -445,47 +509,34 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
-    /// The learner's command in deploy/stack.yml, one flag per line, with the study directory
-    /// mounted where the swarm module expects it.
-    fn learner_flags() -> Vec<String> {
-        let learner = STACK_TEMPLATE
-            .split("\n  learner:\n")
-            .nth(1)
-            .expect("a learner service");
-        let service = learner.split("\n  actor:\n").next().expect("the learner's block");
+    #[test]
+    fn a_cell_started_with_another_configuration_is_refused_before_it_is_deployed() {
+        let p = super::super::preset("smoke").expect("smoke");
+        let cell = p.cells()[0].clone();
+        let dir = std::env::temp_dir().join(format!("dynamite-swarm-resumable-{}", std::process::id()));
+        let run_dir = dir.join(cell_run_id(&cell));
+        std::fs::create_dir_all(&run_dir).expect("dir");
+        let env = stack_env(&p, &cell, &opts(), &dir, 17447);
+        assert!(check_resumable(&p, &cell, &env, &dir).is_ok(), "nothing started yet");
+        let own = stack_learner_layers(&env, &dir)
+            .expect("layers")
+            .resolve_run()
+            .expect("config");
+        std::fs::write(run_dir.join("config.toml"), own.to_toml().expect("toml")).expect("write");
         assert!(
-            service.contains(&format!("target: {CONTAINER_RUNS}\n")),
-            "the learner mounts the study directory at {CONTAINER_RUNS}"
+            check_resumable(&p, &cell, &env, &dir).is_ok(),
+            "the stack's own run resumes"
         );
-        service
-            .lines()
-            .filter_map(|l| l.trim().strip_prefix("- --"))
-            .map(|f| format!("--{f}"))
-            .collect()
-    }
-
-    /// `${NAME:-default}` and `${NAME:?message}` with `env`, as `docker stack deploy` does (a
-    /// required variable not given is a panic, where docker stops).
-    fn interpolate(text: &str, env: &std::collections::BTreeMap<String, String>) -> String {
-        let mut out = String::new();
-        let mut rest = text;
-        while let Some(start) = rest.find("${") {
-            out.push_str(&rest[..start]);
-            let end = rest[start..].find('}').expect("closing brace") + start;
-            let inner = &rest[start + 2..end];
-            let value = match (inner.split_once(":-"), inner.split_once(":?")) {
-                (Some((name, default)), _) => env.get(name).map(String::as_str).unwrap_or(default),
-                (None, Some((name, _))) => env
-                    .get(name)
-                    .map(String::as_str)
-                    .unwrap_or_else(|| panic!("{name} is required by the stack")),
-                (None, None) => env.get(inner).map(String::as_str).unwrap_or(""),
-            };
-            out.push_str(value);
-            rest = &rest[end + 1..];
-        }
-        out.push_str(rest);
-        out
+        let in_process = super::super::training_layers(&p, &cell, None)
+            .resolve_run()
+            .expect("config");
+        std::fs::write(run_dir.join("config.toml"), in_process.to_toml().expect("toml")).expect("write");
+        let err = format!(
+            "{:#}",
+            check_resumable(&p, &cell, &env, &dir).expect_err("another configuration")
+        );
+        assert!(err.contains("move") && err.contains("without --swarm"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
