@@ -154,26 +154,36 @@ fn interpolate(text: &str, env: &BTreeMap<String, String>) -> anyhow::Result<Str
 }
 
 /// The configuration layers the learner of a stack deployed with `env` resolves, read off
-/// `deploy/stack.yml`'s learner command, with the study directory at `study_dir` where the
-/// container has it mounted (`CONTAINER_RUNS`).
-pub fn stack_learner_layers(env: &[(String, String)], study_dir: &Path) -> anyhow::Result<spec::Layers> {
+/// `deploy/stack.yml`'s learner command (a flag it lacks takes the learner's default), with a
+/// `--config` under the container's study directory (`CONTAINER_RUNS`) found under `RUNS_DIR`.
+pub fn stack_learner_layers(env: &[(String, String)]) -> anyhow::Result<spec::Layers> {
     let env: BTreeMap<String, String> = env.iter().cloned().collect();
     let flags = template_learner_flags()?
         .into_iter()
-        .map(|f| Ok(interpolate(f, &env)?.replace(CONTAINER_RUNS, &study_dir.display().to_string())))
+        .map(|f| interpolate(f, &env))
         .collect::<anyhow::Result<Vec<String>>>()?;
-    let flag = |name: &str| {
+    let flag = |name: &str, default: &str| {
         flags
             .iter()
-            .find_map(|f| f.strip_prefix(&format!("{name}=")).map(str::to_string))
-            .with_context(|| format!("deploy/stack.yml's learner has no --{name}"))
+            .find_map(|f| f.strip_prefix(&format!("{name}=")))
+            .unwrap_or(default)
+            .to_string()
+    };
+    let config = match flag("config", "").as_str() {
+        "" | "/dev/null" => None,
+        path => Some(
+            match (Path::new(path).strip_prefix(CONTAINER_RUNS), env.get("RUNS_DIR")) {
+                (Ok(inside), Some(runs)) => Path::new(runs).join(inside),
+                _ => PathBuf::from(path),
+            },
+        ),
     };
     Ok(spec::Layers {
-        task: flag("task")?,
-        gains: "train".into(),
-        rewards: "isaaclab".into(),
-        model: flag("model")?,
-        config: Some(PathBuf::from(flag("config")?)).filter(|c| c != Path::new("/dev/null")),
+        task: flag("task", "flat"),
+        gains: flag("gains", "train"),
+        rewards: flag("rewards", "isaaclab"),
+        model: flag("model", "mlp"),
+        config,
         overrides: flags
             .iter()
             .filter_map(|f| f.strip_prefix("set="))
@@ -225,21 +235,21 @@ fn check_swarm(image: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Refuses a cell whose directory holds a run started with another configuration than its
-/// stack's (another budget's preset, or trained in process): its learner would refuse to resume
-/// it, restart after restart.
+/// Refuses a cell whose directory holds a checkpointed run started with another configuration
+/// than its stack's (trained in process, or on a swarm with another `--actors`): its learner
+/// would refuse to resume it, restart after restart. A run with no checkpoint yet starts afresh.
 fn check_resumable(p: &Preset, cell: &Cell, env: &[(String, String)], study_dir: &Path) -> anyhow::Result<()> {
     let run_dir = study_dir.join(cell_run_id(cell));
-    if !run_dir.join("config.toml").exists() {
+    if learner::latest_checkpoint(&run_dir.join("ckpt"))?.is_none() {
         return Ok(());
     }
-    stack_learner_layers(env, study_dir)?
+    stack_learner_layers(env)?
         .resolve_run()?
         .check_resume(&run_dir)
         .with_context(|| {
             format!(
-                "{} was started with another configuration than its stack's: move {} away to train it afresh, \
-                 or finish it without --swarm",
+                "{} was started with another configuration than its stack's: train it as it was started (without \
+                 --swarm, or with the --actors it was started with), or move {} away to train it afresh",
                 cell.run_name(p.name),
                 run_dir.display()
             )
@@ -263,7 +273,6 @@ fn deploy(
     let stack = stack_name(p.name, cell);
     let port = FIRST_ROUTER_PORT + port_slot as u16;
     let env = stack_env(p, cell, opts, study_dir, port);
-    check_resumable(p, cell, &env, study_dir)?;
     let template = study_dir.join("stack.yml");
     std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
     let template_arg = template.display().to_string();
@@ -354,6 +363,15 @@ pub fn train_cells(
     check_swarm(&opts.image)?;
     let study_dir = std::path::absolute(super::study_dir(p))?;
     std::fs::create_dir_all(&study_dir).with_context(|| format!("creating {}", study_dir.display()))?;
+    // Every cell is checked before any is deployed, so that a refused one leaves nothing running.
+    for cell in &cells {
+        check_resumable(
+            p,
+            cell,
+            &stack_env(p, cell, opts, &study_dir, FIRST_ROUTER_PORT),
+            &study_dir,
+        )?;
+    }
     let mut pending: VecDeque<Cell> = cells.into();
     let mut running: Vec<Deployed> = Vec::new();
     let mut failed = Vec::new();
@@ -491,7 +509,7 @@ mod tests {
         std::fs::write(&protocol, p.protocol).expect("protocol");
         // Cells of every model and every seed (the grid is seed-major).
         for cell in p.cells().into_iter().step_by(4) {
-            let stack = stack_learner_layers(&stack_env(&p, &cell, &opts(), &dir, 17447), &dir)
+            let stack = stack_learner_layers(&stack_env(&p, &cell, &opts(), &dir, 17447))
                 .expect("the stack's layers")
                 .resolve_run()
                 .expect("the stack's configuration");
@@ -515,10 +533,26 @@ mod tests {
         let cell = p.cells()[0].clone();
         let dir = std::env::temp_dir().join(format!("dynamite-swarm-resumable-{}", std::process::id()));
         let run_dir = dir.join(cell_run_id(&cell));
-        std::fs::create_dir_all(&run_dir).expect("dir");
+        std::fs::create_dir_all(run_dir.join("ckpt")).expect("dir");
         let env = stack_env(&p, &cell, &opts(), &dir, 17447);
         assert!(check_resumable(&p, &cell, &env, &dir).is_ok(), "nothing started yet");
-        let own = stack_learner_layers(&env, &dir)
+        let in_process = super::super::training_layers(&p, &cell, None)
+            .resolve_run()
+            .expect("config");
+        std::fs::write(run_dir.join("config.toml"), in_process.to_toml().expect("toml")).expect("write");
+        assert!(
+            check_resumable(&p, &cell, &env, &dir).is_ok(),
+            "no checkpoint yet: the learner starts afresh"
+        );
+        for file in ["v000010.json", "v000010.safetensors", "v000010.train.json"] {
+            std::fs::write(run_dir.join("ckpt").join(file), b"").expect("checkpoint file");
+        }
+        let err = format!(
+            "{:#}",
+            check_resumable(&p, &cell, &env, &dir).expect_err("another configuration")
+        );
+        assert!(err.contains("move") && err.contains("--actors"), "{err}");
+        let own = stack_learner_layers(&env)
             .expect("layers")
             .resolve_run()
             .expect("config");
@@ -527,15 +561,6 @@ mod tests {
             check_resumable(&p, &cell, &env, &dir).is_ok(),
             "the stack's own run resumes"
         );
-        let in_process = super::super::training_layers(&p, &cell, None)
-            .resolve_run()
-            .expect("config");
-        std::fs::write(run_dir.join("config.toml"), in_process.to_toml().expect("toml")).expect("write");
-        let err = format!(
-            "{:#}",
-            check_resumable(&p, &cell, &env, &dir).expect_err("another configuration")
-        );
-        assert!(err.contains("move") && err.contains("without --swarm"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
     }
 
