@@ -95,9 +95,15 @@ pub struct Cell {
 }
 
 impl Cell {
+    /// The run's id (`<task>-<model>-s<seed>`): its directory under the study directory, and its
+    /// run id on the bus of its stack.
+    pub fn id(&self) -> String {
+        format!("{}-{}-s{}", self.task, self.model, self.seed)
+    }
+
     /// Run name under `runs/`.
     pub fn run_name(&self, preset: &str) -> String {
-        format!("study-{preset}/{}-{}-s{}", self.task, self.model, self.seed)
+        format!("study-{preset}/{}", self.id())
     }
 }
 
@@ -267,6 +273,12 @@ fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
     Ok(Some((it, stem)))
 }
 
+/// The newest checkpoint of run directory `dir` if it has reached the budget of `p`, with its
+/// iteration.
+fn finished(p: &Preset, dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
+    Ok(trained_iterations(dir)?.filter(|(it, _)| *it >= p.iterations))
+}
+
 /// The layers a cell's checkpoints are evaluated with: the task as its preset defines it and the
 /// cell's model, budget and seed.
 fn config_layers(p: &Preset, cell: &Cell) -> spec::Layers {
@@ -316,14 +328,11 @@ fn training_layers(p: &Preset, cell: &Cell, protocol: Option<&Path>) -> spec::La
 fn train_cell(p: &Preset, cell: &Cell, protocol: Option<&Path>, build: &str) -> anyhow::Result<PathBuf> {
     let name = cell.run_name(p.name);
     let dir = PathBuf::from("runs").join(&name);
-    let done = trained_iterations(&dir)?;
-    if let Some((it, stem)) = &done
-        && *it >= p.iterations
-    {
+    if let Some((it, stem)) = finished(p, &dir)? {
         println!("{name}: trained ({it} iterations), skipped");
-        return Ok(stem.clone());
+        return Ok(stem);
     }
-    let resume = done.is_some();
+    let resume = trained_iterations(&dir)?.is_some();
     println!("{name}: {}", if resume { "resuming" } else { "training" });
     crate::train::run(&crate::train::TrainRun {
         layers: training_layers(p, cell, protocol),
@@ -416,12 +425,12 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
             let mut to_train = Vec::new();
             for cell in p.cells() {
                 let dir = PathBuf::from("runs").join(cell.run_name(p.name));
-                match trained_iterations(&dir)? {
-                    Some((it, stem)) if it >= p.iterations => {
+                match finished(&p, &dir)? {
+                    Some((it, stem)) => {
                         println!("{}: trained ({it} iterations), skipped", cell.run_name(p.name));
                         evaluate_cell(&p, &cell, &stem, args.threads)?;
                     }
-                    _ => to_train.push(cell),
+                    None => to_train.push(cell),
                 }
             }
             write_report(&p)?;

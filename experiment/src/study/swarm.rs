@@ -71,11 +71,6 @@ pub fn stack_name(preset: &str, cell: &Cell) -> String {
         .collect()
 }
 
-/// The run id of a cell on its stack's bus, and its directory under the study directory.
-pub fn cell_run_id(cell: &Cell) -> String {
-    format!("{}-{}-s{}", cell.task, cell.model, cell.seed)
-}
-
 /// The environment `docker stack deploy` gets for `cell`: the stack's settings, which resolve
 /// to the configuration the study trains every cell with (`super::training_layers`) plus how
 /// the batch is split between the actors.
@@ -83,12 +78,9 @@ pub fn stack_env(p: &Preset, cell: &Cell, opts: &SwarmOptions, study_dir: &Path,
     let actor_envs = p.n_envs.div_ceil(opts.actors.max(1));
     [
         ("IMAGE", opts.image.clone()),
-        ("RUN", cell_run_id(cell)),
+        ("RUN", cell.id()),
         ("RUNS_DIR", study_dir.display().to_string()),
-        (
-            "BUS",
-            study_dir.join(cell_run_id(cell)).join("bus").display().to_string(),
-        ),
+        ("BUS", study_dir.join(cell.id()).join("bus").display().to_string()),
         ("TASK", cell.task.to_string()),
         ("MODEL", cell.model.to_string()),
         ("SEED", cell.seed.to_string()),
@@ -239,7 +231,7 @@ fn check_swarm(image: &str) -> anyhow::Result<()> {
 /// than its stack's (trained in process, or on a swarm with another `--actors`): its learner
 /// would refuse to resume it, restart after restart. A run with no checkpoint yet starts afresh.
 fn check_resumable(p: &Preset, cell: &Cell, env: &[(String, String)], study_dir: &Path) -> anyhow::Result<()> {
-    let run_dir = study_dir.join(cell_run_id(cell));
+    let run_dir = study_dir.join(cell.id());
     if learner::latest_checkpoint(&run_dir.join("ckpt"))?.is_none() {
         return Ok(());
     }
@@ -264,7 +256,7 @@ fn deploy(
     study_dir: &Path,
     port_slot: usize,
 ) -> anyhow::Result<Deployed> {
-    let run_dir = study_dir.join(cell_run_id(cell));
+    let run_dir = study_dir.join(cell.id());
     let bus_dir = run_dir.join("bus");
     if !bus_dir.join("ca.pem").exists() {
         bus::secure::Credentials::generate(&bus_dir, &["router".to_string()])
@@ -273,10 +265,8 @@ fn deploy(
     let stack = stack_name(p.name, cell);
     let port = FIRST_ROUTER_PORT + port_slot as u16;
     let env = stack_env(p, cell, opts, study_dir, port);
-    let template = study_dir.join("stack.yml");
-    std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
-    let template_arg = template.display().to_string();
-    docker_with_env(&["stack", "deploy", "--compose-file", &template_arg, &stack], &env)?;
+    let template = study_dir.join("stack.yml").display().to_string();
+    docker_with_env(&["stack", "deploy", "--compose-file", &template, &stack], &env)?;
     println!(
         "{}: deployed as stack {stack} (actors: {}, router port: {port})",
         cell.run_name(p.name),
@@ -316,10 +306,8 @@ fn learner_tasks(stack: &str) -> anyhow::Result<Vec<(String, String, String)>> {
 /// Whether the deployed cell is still training, has reached its budget, or has failed (its
 /// learner is no longer meant to run, and the budget is not reached).
 fn look_at(p: &Preset, d: &Deployed, study_dir: &Path) -> anyhow::Result<CellState> {
-    let dir = study_dir.join(cell_run_id(&d.cell));
-    if let Some((it, stem)) = super::trained_iterations(&dir)?
-        && it >= p.iterations
-    {
+    let dir = study_dir.join(d.cell.id());
+    if let Some((_, stem)) = super::finished(p, &dir)? {
         return Ok(CellState::Trained(stem));
     }
     let tasks = learner_tasks(&d.stack)?;
@@ -363,6 +351,9 @@ pub fn train_cells(
     check_swarm(&opts.image)?;
     let study_dir = std::path::absolute(super::study_dir(p))?;
     std::fs::create_dir_all(&study_dir).with_context(|| format!("creating {}", study_dir.display()))?;
+    // The file every cell's stack is deployed from (`deploy` reads it there).
+    let template = study_dir.join("stack.yml");
+    std::fs::write(&template, STACK_TEMPLATE).with_context(|| format!("writing {}", template.display()))?;
     // Every cell is checked before any is deployed, so that a refused one leaves nothing running.
     for cell in &cells {
         check_resumable(
@@ -527,19 +518,23 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// Writes the resolved `layers` as the run's `config.toml`, as a started run has it.
+    fn write_config(run_dir: &Path, layers: &spec::Layers) {
+        let config = layers.resolve_run().expect("config").to_toml().expect("toml");
+        std::fs::write(run_dir.join("config.toml"), config).expect("write");
+    }
+
     #[test]
     fn a_cell_started_with_another_configuration_is_refused_before_it_is_deployed() {
         let p = super::super::preset("smoke").expect("smoke");
         let cell = p.cells()[0].clone();
         let dir = std::env::temp_dir().join(format!("dynamite-swarm-resumable-{}", std::process::id()));
-        let run_dir = dir.join(cell_run_id(&cell));
+        let run_dir = dir.join(cell.id());
         std::fs::create_dir_all(run_dir.join("ckpt")).expect("dir");
         let env = stack_env(&p, &cell, &opts(), &dir, 17447);
         assert!(check_resumable(&p, &cell, &env, &dir).is_ok(), "nothing started yet");
-        let in_process = super::super::training_layers(&p, &cell, None)
-            .resolve_run()
-            .expect("config");
-        std::fs::write(run_dir.join("config.toml"), in_process.to_toml().expect("toml")).expect("write");
+        let in_process = super::super::training_layers(&p, &cell, None);
+        write_config(&run_dir, &in_process);
         assert!(
             check_resumable(&p, &cell, &env, &dir).is_ok(),
             "no checkpoint yet: the learner starts afresh"
@@ -552,11 +547,7 @@ mod tests {
             check_resumable(&p, &cell, &env, &dir).expect_err("another configuration")
         );
         assert!(err.contains("move") && err.contains("--actors"), "{err}");
-        let own = stack_learner_layers(&env)
-            .expect("layers")
-            .resolve_run()
-            .expect("config");
-        std::fs::write(run_dir.join("config.toml"), own.to_toml().expect("toml")).expect("write");
+        write_config(&run_dir, &stack_learner_layers(&env).expect("layers"));
         assert!(
             check_resumable(&p, &cell, &env, &dir).is_ok(),
             "the stack's own run resumes"
