@@ -92,15 +92,21 @@ enum Command {
     Study(study::StudyArgs),
 }
 
+/// mimalloc's `mi_option_purge_delay` (`mimalloc.h`, the same index in its v2 and v3; the sys
+/// crate names the options around it but not this one).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 /// Keeps mimalloc from returning freed pages to the OS: a candle update frees and re-allocates
 /// the same large buffers every minibatch, and re-faulting them (the kernel zeroes each page) cost
-/// a fifth of an LSTM update. mimalloc reads the option lazily, on the first large free, so setting
-/// it first thing in `main` takes effect; an explicit `MIMALLOC_PURGE_DELAY` is kept.
+/// a tenth to a fifth of an update. Set through mimalloc's API, not its environment variable:
+/// mimalloc 3 reads its options when it starts, before `main`, so a variable set here would be
+/// ignored (it was, from the mimalloc 3 upgrade on: 368 purges in an LSTM benchmark). An explicit
+/// `MIMALLOC_PURGE_DELAY` is kept.
 #[allow(unsafe_code)]
 fn keep_freed_pages() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-        // SAFETY: first thing in `main`, before this process starts any other thread.
-        unsafe { std::env::set_var("MIMALLOC_PURGE_DELAY", "-1") };
+        // SAFETY: setting an option is an atomic store that mimalloc allows at any time.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
 }
 
@@ -150,6 +156,27 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::from(2)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    #[allow(unsafe_code)]
+    fn freed_pages_are_kept_after_startup() {
+        // The index is the one before `mi_option_use_numa_nodes`, as in mimalloc.h.
+        assert_eq!(
+            super::MI_OPTION_PURGE_DELAY + 1,
+            libmimalloc_sys::mi_option_use_numa_nodes
+        );
+        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+            super::keep_freed_pages();
+            // SAFETY: reading an option.
+            assert_eq!(
+                unsafe { libmimalloc_sys::mi_option_get(super::MI_OPTION_PURGE_DELAY) },
+                -1
+            );
         }
     }
 }

@@ -41,7 +41,8 @@ pub fn obs_input(raw: &[f32], normalizer: &ObsNormalizer) -> anyhow::Result<Poli
 
 /// Values of a batch of inputs.
 pub fn values(model: &ActorCritic, input: &PolicyInput) -> anyhow::Result<Vec<f32>> {
-    Ok(model.forward_input(input)?.value.to_vec1()?)
+    let out = model.forward_sharded(input, None, policy::sharded::INFERENCE_SHARDS)?;
+    Ok(out.value.to_vec1()?)
 }
 
 /// How actions are chosen.
@@ -67,7 +68,7 @@ pub fn act_clamped(
     sampling: Sampling<'_>,
     clamp: Option<&policy::LatentClamp>,
 ) -> anyhow::Result<Acted> {
-    let out = model.forward_clamped(input, clamp)?;
+    let out = model.forward_sharded(input, clamp, policy::sharded::INFERENCE_SHARDS)?;
     let mean = out.mean.detach();
     let means: Vec<f32> = mean.flatten_all()?.to_vec1()?;
     let std: Vec<f32> = model.log_std().exp()?.to_vec1()?;

@@ -343,19 +343,7 @@ fn select_sequences(b: &PpoBatch, envs: &[u32], t_len: usize, n_env: usize) -> R
         &row_idx,
     )?;
     mb.input = match &b.input {
-        PolicyInput::Sequence {
-            obs,
-            prev_act,
-            first,
-            h0,
-            c0,
-        } => PolicyInput::Sequence {
-            obs: obs.index_select(&env_idx, 0)?,
-            prev_act: prev_act.index_select(&env_idx, 0)?,
-            first: first.index_select(&env_idx, 0)?,
-            h0: h0.index_select(&env_idx, 0)?,
-            c0: c0.index_select(&env_idx, 0)?,
-        },
+        seq @ PolicyInput::Sequence { .. } => seq.map_batch(|t| t.index_select(&env_idx, 0))?,
         other => other.clone(),
     };
     Ok(mb)

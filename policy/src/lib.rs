@@ -11,6 +11,7 @@ pub mod mlp;
 pub mod model;
 pub mod normalizer;
 pub mod ops;
+pub mod sharded;
 pub mod transformer;
 
 pub use model::{ActorCritic, HeadInput, LatentClamp, LatentKind, ModelKind, PolicyConfig, PolicyInput, PolicyOutput};
