@@ -101,11 +101,15 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 /// a tenth to a fifth of an update. Set through mimalloc's API, not its environment variable:
 /// mimalloc 3 reads its options when it starts, before `main`, so a variable set here would be
 /// ignored (it was, from the mimalloc 3 upgrade on: 368 purges in an LSTM benchmark). An explicit
-/// `MIMALLOC_PURGE_DELAY` is kept.
+/// `MIMALLOC_PURGE_DELAY` (or its old name `MIMALLOC_RESET_DELAY`) is kept.
 #[allow(unsafe_code)]
 fn keep_freed_pages() {
-    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-        // SAFETY: setting an option is an atomic store that mimalloc allows at any time.
+    let explicit = ["MIMALLOC_PURGE_DELAY", "MIMALLOC_RESET_DELAY"]
+        .iter()
+        .any(|name| std::env::var_os(name).is_some());
+    if !explicit {
+        // SAFETY: first thing in `main`, before this process starts any other thread (mimalloc 3
+        // writes the option without synchronization).
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
 }

@@ -6,8 +6,9 @@
 //! row), so the shards' outputs, concatenated, are the unsharded forward's up to float rounding:
 //! the matrix products' summation order may depend on the number of rows (the value head's
 //! single output column differs in the last bit). The split is therefore a constant,
-//! [`INFERENCE_SHARDS`], not the machine's core count, so that a run's actions are the same on
-//! every machine.
+//! [`INFERENCE_SHARDS`], not the machine's core count, so that a run's actions do not depend on
+//! how many cores it runs on (the matrix kernels themselves still differ between CPUs with and
+//! without AVX-512).
 
 use candle_core::{D, Result, Tensor};
 
@@ -17,8 +18,8 @@ use crate::model::{ActorCritic, LatentClamp, PolicyInput, PolicyOutput};
 const MIN_ROWS_PER_SHARD: usize = 64;
 
 /// Shards of an inference batch: the cores of the machines this runs on (2). A constant, so that
-/// results do not depend on the machine (see the module doc); on more cores the simulation uses
-/// them between forward passes.
+/// results do not depend on the core count (see the module doc); on more cores the simulation
+/// uses them between forward passes.
 pub const INFERENCE_SHARDS: usize = 2;
 
 impl PolicyInput {
@@ -106,7 +107,8 @@ fn concat(parts: &[PolicyOutput], steps: usize) -> Result<PolicyOutput> {
 
 impl ActorCritic {
     /// [`ActorCritic::forward_clamped`] with the batch split into up to `shards` consecutive
-    /// shards (at least 64 rows each), each computed on its own thread; the result equals the
+    /// shards of `ceil(batch / shards)` rows (the last one the rest; no split where a shard
+    /// would get fewer than 64 rows), each computed on its own thread; the result equals the
     /// unsharded forward up to float rounding and depends only on the batch and `shards`. For
     /// inference: the graph of a sharded forward is not one to differentiate through.
     pub fn forward_sharded(
@@ -184,7 +186,7 @@ mod tests {
         (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
     }
 
-    /// Every output of `a` within 1e-5 of `b`'s (`tol` 0: bit for bit).
+    /// Every output of `a` within `tol` of `b`'s (`tol` 0: bit for bit).
     fn close(a: &PolicyOutput, b: &PolicyOutput, tol: f32) -> Result<()> {
         let mut pairs = vec![
             ("mean", a.mean.clone(), b.mean.clone()),
