@@ -92,6 +92,13 @@ enum Command {
     Study(study::StudyArgs),
 }
 
+/// Whether the user set mimalloc's purge delay in the environment (under its name or its old one).
+fn purge_delay_set_by_user() -> bool {
+    ["MIMALLOC_PURGE_DELAY", "MIMALLOC_RESET_DELAY"]
+        .iter()
+        .any(|name| std::env::var_os(name).is_some())
+}
+
 /// mimalloc's `mi_option_purge_delay` (`mimalloc.h`, the same index in its v2 and v3; the sys
 /// crate names the options around it but not this one).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
@@ -104,10 +111,7 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 /// `MIMALLOC_PURGE_DELAY` (or its old name `MIMALLOC_RESET_DELAY`) is kept.
 #[allow(unsafe_code)]
 fn keep_freed_pages() {
-    let explicit = ["MIMALLOC_PURGE_DELAY", "MIMALLOC_RESET_DELAY"]
-        .iter()
-        .any(|name| std::env::var_os(name).is_some());
-    if !explicit {
+    if !purge_delay_set_by_user() {
         // SAFETY: first thing in `main`, before this process starts any other thread (mimalloc 3
         // writes the option without synchronization).
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
@@ -174,7 +178,7 @@ mod tests {
             super::MI_OPTION_PURGE_DELAY + 1,
             libmimalloc_sys::mi_option_use_numa_nodes
         );
-        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        if !super::purge_delay_set_by_user() {
             super::keep_freed_pages();
             // SAFETY: reading an option.
             assert_eq!(

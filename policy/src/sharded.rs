@@ -65,42 +65,53 @@ impl PolicyInput {
     }
 }
 
-/// The shards' outputs concatenated along the batch. A recurrent output is time-major (row
-/// `t * B + b`), so its per-step rows are concatenated step by step.
+/// Per-shard tensors `[T * B_i, ..]` joined along the batch into `[T * B, ..]`. A recurrent
+/// output is time-major (row `t * B + b`), so the rows are joined step by step.
+fn join_rows(tensors: Vec<Tensor>, steps: usize) -> Result<Tensor> {
+    let per_step = tensors
+        .iter()
+        .map(|t| {
+            let mut dims = t.dims().to_vec();
+            dims[0] /= steps;
+            dims.insert(0, steps);
+            t.reshape(dims)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let joined = Tensor::cat(&per_step, 1)?;
+    let mut dims = joined.dims()[1..].to_vec();
+    dims[0] *= steps;
+    joined.reshape(dims)
+}
+
+/// The shards' outputs concatenated along the batch (an optional output is present when every
+/// shard has it).
 fn concat(parts: &[PolicyOutput], steps: usize) -> Result<PolicyOutput> {
-    let rows = |pick: &dyn Fn(&PolicyOutput) -> Tensor| -> Result<Tensor> {
-        let tensors: Vec<Tensor> = parts
+    let optional = |pick: fn(&PolicyOutput) -> Option<Tensor>| -> Result<Option<Tensor>> {
+        parts
             .iter()
-            .map(|p| {
-                let t = pick(p);
-                let mut dims = t.dims().to_vec();
-                dims[0] /= steps;
-                dims.insert(0, steps);
-                t.reshape(dims)
-            })
-            .collect::<Result<_>>()?;
-        let joined = Tensor::cat(&tensors, 1)?;
-        let mut dims = joined.dims()[1..].to_vec();
-        dims[0] *= steps;
-        joined.reshape(dims)
+            .map(pick)
+            .collect::<Option<Vec<_>>>()
+            .map(|t| join_rows(t, steps))
+            .transpose()
     };
-    let optional = |pick: &dyn Fn(&PolicyOutput) -> Option<Tensor>| -> Result<Option<Tensor>> {
-        if parts.iter().any(|p| pick(p).is_none()) {
-            return Ok(None);
-        }
-        rows(&|p| pick(p).expect("checked above")).map(Some)
-    };
-    let state = if parts.iter().all(|p| p.state.is_some()) {
-        let (h, c): (Vec<Tensor>, Vec<Tensor>) = parts.iter().map(|p| p.state.clone().expect("checked above")).unzip();
-        Some((Tensor::cat(&h, 0)?, Tensor::cat(&c, 0)?))
-    } else {
-        None
-    };
+    let values = parts
+        .iter()
+        .map(|p| p.value.unsqueeze(D::Minus1))
+        .collect::<Result<Vec<_>>>()?;
+    let state = parts
+        .iter()
+        .map(|p| p.state.clone())
+        .collect::<Option<Vec<_>>>()
+        .map(|states| -> Result<(Tensor, Tensor)> {
+            let (h, c): (Vec<Tensor>, Vec<Tensor>) = states.into_iter().unzip();
+            Ok((Tensor::cat(&h, 0)?, Tensor::cat(&c, 0)?))
+        })
+        .transpose()?;
     Ok(PolicyOutput {
-        mean: rows(&|p| p.mean.clone())?,
-        value: rows(&|p| p.value.unsqueeze(D::Minus1).expect("a rank-1 value"))?.squeeze(D::Minus1)?,
-        features: optional(&|p| p.features.clone())?,
-        aux: optional(&|p| p.aux.clone())?,
+        mean: join_rows(parts.iter().map(|p| p.mean.clone()).collect(), steps)?,
+        value: join_rows(values, steps)?.squeeze(D::Minus1)?,
+        features: optional(|p| p.features.clone())?,
+        aux: optional(|p| p.aux.clone())?,
         state,
     })
 }
