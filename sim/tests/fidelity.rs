@@ -368,3 +368,74 @@ fn a_nudged_ankle_roll_in_the_air_settles_under_the_hold_gains() {
     assert!(peak_torque < 5.0, "the nudge drove the ankle to {peak_torque} N m");
     assert!(speed < 1e-2, "the ankle still moves at {speed} rad/s after 2 s");
 }
+
+/// The joint-space mass matrix rapier factorizes for the solver is the one of rigid-body
+/// mechanics, M = Σ_links Jᵀ diag(m, m, m, I_world) J + diag(armature), at a bent, moving
+/// configuration: checked through diag(M⁻¹) (rapier's `dof_inverse_inertia`, which assembles M
+/// and solves with its factorization) against a dense f64 reference built from each link's body
+/// Jacobian and mass properties. The vendored rapier assembles M on each link's ancestor DoFs
+/// only (`vendor/patches/rapier3d`); leaving even the base's first DoF out of every link's list
+/// moves diag(M⁻¹) of that DoF by 16 %. (This covers the plain mass matrix; the Coriolis and
+/// gyroscopic parts the solver adds for the acceleration solve are not reachable from rapier's
+/// public API.)
+#[test]
+fn the_factorized_mass_matrix_is_the_sum_over_links_of_jt_m_j() {
+    let cfg = config(TRAIN, 0.005);
+    let gains = PdGains::new(&cfg.actuation, &DynamicsParams::nominal());
+    let mut w = world_in_the_air(&cfg, true);
+    let q0 = cfg.actuation.default_pose.joint_angles();
+    // Every joint bent and moving, so that no Jacobian entry is zero by symmetry.
+    for k in 0..100 {
+        let t = k as f32 * 0.005;
+        let targets = std::array::from_fn(|j| q0[j] + 0.4 * (6.0 * t + j as f32).sin());
+        w.substep(&targets, &gains);
+    }
+    let physics = w.physics_world_mut();
+    let bodies = &physics.bodies;
+    let index = bodies
+        .iter()
+        .find_map(|(h, _)| physics.multibody_joints.rigid_body_link(h))
+        .expect("the robot is a multibody")
+        .multibody;
+    let mb = physics
+        .multibody_joints
+        .get_multibody_mut(index)
+        .expect("the robot's multibody exists");
+    let inv_diag = mb.dof_inverse_inertia(bodies);
+    let n = mb.ndofs();
+    assert_eq!(n, 6 + N_JOINTS, "a free base and the 12 leg joints");
+
+    let mut m = rapier3d::na::DMatrix::<f64>::zeros(n, n);
+    for (i, link) in mb.links().enumerate() {
+        let props = bodies[link.rigid_body_handle()].mass_properties();
+        let mass = props.effective_mass();
+        let inertia = props.effective_angular_inertia();
+        let mut spatial = rapier3d::na::Matrix6::<f64>::zeros();
+        for (a, v) in [mass.x, mass.y, mass.z].into_iter().enumerate() {
+            spatial[(a, a)] = v as f64;
+        }
+        let rows = [
+            [inertia.m11, inertia.m12, inertia.m13],
+            [inertia.m12, inertia.m22, inertia.m23],
+            [inertia.m13, inertia.m23, inertia.m33],
+        ];
+        for (a, row) in rows.iter().enumerate() {
+            for (b, v) in row.iter().enumerate() {
+                spatial[(3 + a, 3 + b)] = *v as f64;
+            }
+        }
+        let j = mb.body_jacobian(i).map(|v| v as f64);
+        m += j.transpose() * spatial * &j;
+    }
+    for (d, a) in mb.armature().iter().enumerate() {
+        m[(d, d)] += *a as f64;
+    }
+    let reference = m.try_inverse().expect("the mass matrix is invertible");
+    for d in 0..n {
+        let (ours, expected) = (inv_diag[d] as f64, reference[(d, d)]);
+        assert!(
+            (ours - expected).abs() <= 1e-3 * expected.abs(),
+            "DoF {d}: diag(M^-1) = {ours:.6e}, the dense reference {expected:.6e}"
+        );
+    }
+}

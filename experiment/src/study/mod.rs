@@ -188,10 +188,10 @@ impl Preset {
 
 /// Training cost on a 2-core machine, seconds per 1,000 env steps, split into the part actor
 /// machines share (simulation and inference) and the part the learner does alone (the PPO
-/// update). Measured (BENCHMARKS.md): MLP 1.85 s + 0.86 s per 12,288 steps (`flat`, 512 envs,
-/// quiet machine); LSTM 0.96 s + 0.27 s per 6,144 steps (the pilot's `randomized` runs, 256
-/// envs); DynaMITE 3.00 s + 8.57 s per 12,288 steps (`flat`, 512 envs, iterations 506-600 of
-/// `flat-dynamite-cap` on an idle machine). The other attention models are costed as DynaMITE.
+/// update). Measured on `randomized` with 512 envs and the study's protocol (medians of
+/// iterations 3-7 of a 7-iteration `dynamite train` per model, idle AMD EPYC 2-core machine,
+/// build `4244410`; BENCHMARKS.md, "Study cost"): MLP 1.95 s + 0.64 s per 12,288 steps, LSTM
+/// 1.93 s + 0.54 s, DynaMITE 2.88 s + 10.3 s. The other attention models are costed as DynaMITE.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct StepCost {
     collect_s: f64,
@@ -201,16 +201,16 @@ struct StepCost {
 fn step_cost(model: &str) -> StepCost {
     match model {
         "mlp" => StepCost {
-            collect_s: 0.151,
-            update_s: 0.070,
+            collect_s: 0.159,
+            update_s: 0.052,
         },
         "lstm" => StepCost {
-            collect_s: 0.156,
+            collect_s: 0.157,
             update_s: 0.044,
         },
         _ => StepCost {
-            collect_s: 0.244,
-            update_s: 0.697,
+            collect_s: 0.234,
+            update_s: 0.838,
         },
     }
 }
