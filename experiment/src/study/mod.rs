@@ -71,12 +71,21 @@ pub struct Preset {
 
 /// The protocol the gate found for training on `randomized` (docs/runs/LEDGER.md), one rule for
 /// every arm: the randomization ranges and the push magnitudes grow from the nominal point to the
-/// task's full width as the runs walk, and the entropy coefficient drops from 0.01 to 0.002 once
-/// the curriculum has reached scale 0.9.
+/// task's full width as the runs walk, the entropy coefficient drops from 0.01 to 0.002 once
+/// the curriculum has reached scale 0.9, and the adaptive learning rate stays in [1e-5, 1e-3].
+///
+/// The rate's cap was first set for the attention models alone, after they failed without it
+/// (BENCHMARKS.md, "learning-rate bound"); here it is one bound for every arm. It costs the MLP
+/// and the LSTM next to nothing: their KL rule held them under 1e-3 in all but their first few
+/// iterations (the MLP gate run exceeded it in 6 of 3,001 iterations, the LSTM's in 9 of 1,802,
+/// all within the first 15).
 pub const GATE_PROTOCOL: &str = "\
 [task.randomization_curriculum]
 enabled = true
 scale_pushes = true
+
+[ppo]
+lr_bounds = [1e-5, 1e-3]
 
 [ppo.late_entropy]
 coef = 0.002
@@ -470,6 +479,35 @@ mod tests {
         assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
         assert_eq!(p.env_steps_per_run(), 36_864_000, "the MLP gate's budget");
         assert_eq!(p.protocol, GATE_PROTOCOL);
+    }
+
+    #[test]
+    fn the_gate_protocol_trains_every_arm_by_one_rule() {
+        let dir = std::env::temp_dir().join(format!("dynamite-protocol-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("protocol.toml");
+        std::fs::write(&path, GATE_PROTOCOL).expect("protocol");
+        let p = preset("paper").expect("paper");
+        let mut seen = Vec::new();
+        for cell in p.cells().into_iter().filter(|c| c.seed == 42) {
+            let cfg = training_layers(&p, &cell, Some(&path)).resolve_run().expect("config");
+            let rule = (
+                cfg.ppo.lr_bounds,
+                cfg.ppo.entropy_coef,
+                cfg.ppo.late_entropy,
+                cfg.sim.task.randomization_curriculum.enabled,
+                cfg.sim.task.randomization_curriculum.scale_pushes,
+            );
+            assert_eq!(rule.0, [1e-5, 1e-3], "{}: the rate's bounds", cell.model);
+            assert!(rule.3 && rule.4, "{}: the curriculum", cell.model);
+            seen.push((cell.model, format!("{rule:?}")));
+        }
+        assert_eq!(seen.len(), MAIN_MODELS.len() + ABLATIONS.len());
+        assert!(
+            seen.windows(2).all(|w| w[0].1 == w[1].1),
+            "one rule for every arm: {seen:#?}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
