@@ -240,13 +240,19 @@ fn config_flags(c: &ConfigArgs) -> Vec<String> {
     v
 }
 
-/// `up`'s own training defaults, for sample efficiency in its ten minutes: half the envs, so
-/// twice the gradient steps per env step at about the same cost per step, and a KL target twice
-/// rsl_rl's, so that each update moves the policy further (BENCHMARKS.md, "`up` in ten
-/// minutes"). They were measured with the MLP on `flat`. Each applies unless the run's
-/// `--config` file or a `--set` gives its key; `dynamite train` and the study's presets do not
-/// use them (the study trains every arm by one protocol).
-pub const UP_DEFAULTS: &[(&str, &str)] = &[("ppo.n_envs", "256"), ("ppo.desired_kl", "0.02")];
+/// `up`'s own training defaults, for sample efficiency in its minutes: half the envs, so twice
+/// the gradient steps per env step at about the same cost per step; a KL target twice rsl_rl's,
+/// so that each update moves the policy further; and half the entropy bonus, so that the action
+/// noise falls as the gait forms (BENCHMARKS.md, "`up`: walking in fewer env steps"). Measured
+/// with the MLP on `flat`: it walks after ~2.8-3.1 M env steps, where the plain defaults need
+/// ~7.4 M. Each applies unless the run's `--config` file or a `--set` gives its key;
+/// `dynamite train` and the study's presets do not use them (the study trains every arm by one
+/// protocol).
+pub const UP_DEFAULTS: &[(&str, &str)] = &[
+    ("ppo.n_envs", "256"),
+    ("ppo.desired_kl", "0.02"),
+    ("ppo.entropy_coef", "0.005"),
+];
 
 /// `config` with each of [`UP_DEFAULTS`] the user did not set put first among its overrides,
 /// so that presets lose to it and everything the user gives wins over it.
@@ -593,6 +599,7 @@ mod tests {
         let plain = with_up_defaults(&args(None, &[])).expect("defaults").resolve_run().expect("config");
         assert_eq!(plain.ppo.n_envs, 256);
         assert_eq!(plain.ppo.desired_kl, 0.02);
+        assert_eq!(plain.ppo.entropy_coef, 0.005);
 
         let set = with_up_defaults(&args(None, &["ppo.n_envs=512"])).expect("defaults");
         let cfg = set.resolve_run().expect("config");
