@@ -243,7 +243,7 @@ fn config_flags(c: &ConfigArgs) -> Vec<String> {
 /// `up`'s own training defaults, for sample efficiency in its minutes: half the envs, so twice
 /// the gradient steps per env step at about the same cost per step; a KL target twice rsl_rl's,
 /// so that each update moves the policy further; and half the entropy bonus, so that the action
-/// noise falls as the gait forms (BENCHMARKS.md, "`up`: walking in fewer env steps"). Measured
+/// noise falls as the gait forms (BENCHMARKS.md, "`up`, walking in fewer env steps"). Measured
 /// with the MLP on `flat`: it walks after ~2.8-3.1 M env steps, where the plain defaults need
 /// ~7.4 M. Each applies unless the run's `--config` file or a `--set` gives its key;
 /// `dynamite train` and the study's presets do not use them (the study trains every arm by one
@@ -596,27 +596,43 @@ mod tests {
 
     #[test]
     fn ups_defaults_apply_unless_the_user_sets_the_key() {
-        let plain = with_up_defaults(&args(None, &[])).expect("defaults").resolve_run().expect("config");
+        let plain = with_up_defaults(&args(None, &[]))
+            .expect("defaults")
+            .resolve_run()
+            .expect("config");
         assert_eq!(plain.ppo.n_envs, 256);
         assert_eq!(plain.ppo.desired_kl, 0.02);
         assert_eq!(plain.ppo.entropy_coef, 0.005);
 
         let set = with_up_defaults(&args(None, &["ppo.n_envs=512"])).expect("defaults");
         let cfg = set.resolve_run().expect("config");
-        assert_eq!((cfg.ppo.n_envs, cfg.ppo.desired_kl), (512, 0.02), "--set wins, the rest applies");
+        assert_eq!(
+            (cfg.ppo.n_envs, cfg.ppo.desired_kl),
+            (512, 0.02),
+            "--set wins, the rest applies"
+        );
 
         let dir = std::env::temp_dir().join(format!("dynamite-up-defaults-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
         let file = dir.join("run.toml");
         std::fs::write(&file, "[ppo]\ndesired_kl = 0.01\n").expect("config file");
-        let cfg = with_up_defaults(&args(Some(file), &[])).expect("defaults").resolve_run().expect("config");
-        assert_eq!((cfg.ppo.n_envs, cfg.ppo.desired_kl), (256, 0.01), "the --config file wins");
+        let cfg = with_up_defaults(&args(Some(file), &[]))
+            .expect("defaults")
+            .resolve_run()
+            .expect("config");
+        assert_eq!(
+            (cfg.ppo.n_envs, cfg.ppo.desired_kl),
+            (256, 0.01),
+            "the --config file wins"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
     fn dotted_keys_are_found_only_where_they_name_a_value() {
-        let t: toml::Table = "[ppo]\nn_envs = 64\n[ppo.late_entropy]\ncoef = 0.1\n".parse().expect("toml");
+        let t: toml::Table = "[ppo]\nn_envs = 64\n[ppo.late_entropy]\ncoef = 0.1\n"
+            .parse()
+            .expect("toml");
         assert!(toml_has_key(&t, "ppo.n_envs"));
         assert!(toml_has_key(&t, "ppo.late_entropy.coef"));
         assert!(!toml_has_key(&t, "ppo.desired_kl"));
