@@ -71,6 +71,8 @@ enum Command {
     /// Policy inference and PPO minibatch timings per model.
     BenchPolicy(bench_policy::BenchPolicyArgs),
     /// A whole experiment on this machine: router, learner, actors and evaluator processes.
+    /// Trains with `up`'s own defaults (256 envs, KL target 0.02, entropy 0.005) unless
+    /// `--set` or `--config` gives those keys.
     Up(up::UpArgs),
     /// A zenoh router for the run's services.
     Router(router::RouterArgs),

@@ -245,7 +245,10 @@ fn config_flags(c: &ConfigArgs) -> Vec<String> {
 /// so that each update moves the policy further; and half the entropy bonus, so that the action
 /// noise falls as the gait forms (BENCHMARKS.md, "`up`, walking in fewer env steps"). Measured
 /// with the MLP on `flat`: it walks after ~2.8-3.1 M env steps, where the plain defaults need
-/// ~7.4 M. Each applies unless the run's `--config` file or a `--set` gives its key;
+/// ~7.4 M. They apply to every task and model `up` runs, though only the MLP on `flat` was
+/// measured. Each applies unless the run's `--config` file or a `--set` gives its key (a
+/// `--set` would win anyway; leaving the default out keeps the command lines and `config.toml`
+/// free of a key given twice);
 /// `dynamite train` and the study's presets do not use them (the study trains every arm by one
 /// protocol).
 pub const UP_DEFAULTS: &[(&str, &str)] = &[
@@ -638,5 +641,10 @@ mod tests {
         assert!(!toml_has_key(&t, "ppo.desired_kl"));
         assert!(!toml_has_key(&t, "ppo.n_envs.x"));
         assert!(!toml_has_key(&t, "train"));
+        let dotted: toml::Table = "ppo.desired_kl = 0.01\n".parse().expect("toml");
+        assert!(
+            toml_has_key(&dotted, "ppo.desired_kl"),
+            "a top-level dotted key is a nested table"
+        );
     }
 }
