@@ -248,9 +248,8 @@ fn config_flags(c: &ConfigArgs) -> Vec<String> {
 /// ~7.4 M. They apply to every task and model `up` runs, though only the MLP on `flat` was
 /// measured. Each applies unless the run's `--config` file or a `--set` gives its key (a
 /// `--set` would win anyway; leaving the default out keeps the command lines and `config.toml`
-/// free of a key given twice);
-/// `dynamite train` and the study's presets do not use them (the study trains every arm by one
-/// protocol).
+/// free of a key given twice). `dynamite train` and the study's presets do not use them (the
+/// study trains every arm by one protocol).
 pub const UP_DEFAULTS: &[(&str, &str)] = &[
     ("ppo.n_envs", "256"),
     ("ppo.desired_kl", "0.02"),
