@@ -54,6 +54,9 @@ pub struct ActorRecord {
     pub last_heard: Instant,
     /// Its latest heartbeat (default until one arrives).
     pub heartbeat: Heartbeat,
+    /// Whether a heartbeat of it has arrived: its join is counted with the first one, which
+    /// may come after its first chunks.
+    pub joined: bool,
     /// The sequence number of its latest chunk.
     pub last_seq: Option<u64>,
     /// Whether it is dropped from iterations until heard from again.
@@ -65,6 +68,7 @@ impl ActorRecord {
         Self {
             last_heard: now,
             heartbeat: Heartbeat::default(),
+            joined: false,
             last_seq: None,
             lost: false,
         }
@@ -232,10 +236,13 @@ impl IterationGate {
     pub fn heartbeat(&mut self, hb: Heartbeat, now: Instant) {
         match self.actors.get_mut(&hb.actor_id) {
             Some(a) => {
-                if a.lost {
-                    a.lost = false;
+                if !a.joined {
+                    a.joined = true;
+                    self.counters.add(Counter::ActorsJoined, 1);
+                } else if a.lost {
                     self.counters.add(Counter::ActorsRejoined, 1);
                 }
+                a.lost = false;
                 a.last_heard = now;
                 a.heartbeat = hb;
             }
@@ -246,6 +253,7 @@ impl IterationGate {
                 self.counters.add(Counter::ActorsJoined, 1);
                 let mut a = ActorRecord::heard(now);
                 a.heartbeat = hb.clone();
+                a.joined = true;
                 self.actors.insert(hb.actor_id, a);
             }
         }
@@ -404,6 +412,21 @@ mod tests {
         assert_eq!(batch.len(), 2);
         assert_eq!(g.pending_envs(), 0);
         assert_eq!(g.counters().get(Counter::ActorsJoined), 2);
+    }
+
+    /// An actor's chunks may reach the learner before its first heartbeat: it joins once, when
+    /// the heartbeat comes, and never counts as rejoined.
+    #[test]
+    fn an_actor_heard_first_by_its_chunk_joins_with_its_first_heartbeat() {
+        let t0 = Instant::now();
+        let mut g = IterationGate::new(rules(8, 0), t0);
+        g.begin(3, t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), t0);
+        assert_eq!(g.counters().get(Counter::ActorsJoined), 0);
+        g.on(Event::Heartbeat(heartbeat("a")), t0);
+        g.on(Event::Heartbeat(heartbeat("a")), t0);
+        assert_eq!(g.counters().get(Counter::ActorsJoined), 1);
+        assert_eq!(g.counters().get(Counter::ActorsRejoined), 0);
     }
 
     #[test]
