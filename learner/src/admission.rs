@@ -18,7 +18,10 @@
 //!   heartbeat or chunk within `actor_timeout`) and every live actor has contributed
 //!   (`iterations_short`); or after `iteration_timeout` with at least one chunk
 //!   (`iterations_timed_out`).
-//! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`).
+//! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`); and once
+//!   per iteration as soon as a live actor's heartbeats have said, for `missing_chunk_grace`,
+//!   that it sent this version's chunk and the chunk has not come: a chunk lost on the way
+//!   then costs a collection, not `resend_after` (the actor collects again on re-sent weights).
 //! - The learner knows at most `max_actors` actors: a newcomer to a full table takes the place
 //!   of the actor lost longest ago (`actors_evicted`), or is refused with its chunks
 //!   (`actors_refused`) while every known actor is live, so that a flood of made-up ids cannot
@@ -43,6 +46,9 @@ pub struct AdmissionRules {
     pub iteration_timeout: Duration,
     /// Wait between re-sends of the weights (`dist.resend_after_s`).
     pub resend_after: Duration,
+    /// How long heartbeats must say an actor sent a chunk that never came before the weights
+    /// are re-sent for it (two heartbeat periods: a heartbeat may overtake its chunk).
+    pub missing_chunk_grace: Duration,
     /// The most actors the learner keeps track of (twice the actors the batch needs).
     pub max_actors: usize,
 }
@@ -59,6 +65,9 @@ pub struct ActorRecord {
     pub joined: bool,
     /// The sequence number of its latest chunk.
     pub last_seq: Option<u64>,
+    /// Since when its heartbeats say it sent a chunk of the current version that has not
+    /// arrived (`None`: nothing owed).
+    pub chunk_missing_since: Option<Instant>,
     /// Whether it is dropped from iterations until heard from again.
     pub lost: bool,
 }
@@ -70,6 +79,7 @@ impl ActorRecord {
             heartbeat: Heartbeat::default(),
             joined: false,
             last_seq: None,
+            chunk_missing_since: None,
             lost: false,
         }
     }
@@ -140,6 +150,8 @@ pub struct IterationGate {
     version: u64,
     started: Instant,
     round: u32,
+    /// Whether this iteration's weights were already re-sent for a missing chunk.
+    resent_for_missing_chunk: bool,
     actors: BTreeMap<String, ActorRecord>,
     pending: Vec<TrajectoryChunk>,
     carried: Vec<TrajectoryChunk>,
@@ -156,6 +168,7 @@ impl IterationGate {
             version: 0,
             started: now,
             round: 0,
+            resent_for_missing_chunk: false,
             actors: BTreeMap::new(),
             pending: Vec::new(),
             carried: Vec::new(),
@@ -170,6 +183,10 @@ impl IterationGate {
         self.version = version;
         self.started = now;
         self.round = 0;
+        self.resent_for_missing_chunk = false;
+        for a in self.actors.values_mut() {
+            a.chunk_missing_since = None;
+        }
         self.pending.clear();
         let lag = self.rules.max_policy_lag;
         self.pending = std::mem::take(&mut self.carried)
@@ -205,6 +222,7 @@ impl IterationGate {
             .entry(c.actor_id.clone())
             .or_insert_with(|| ActorRecord::heard(now));
         a.last_heard = now;
+        a.chunk_missing_since = None;
         match a.last_seq {
             Some(last) if c.seq > last + 1 => self.counters.add(Counter::ChunksLost, c.seq - last - 1),
             Some(last) if c.seq <= last => self.counters.add(Counter::ActorRestarts, 1),
@@ -234,8 +252,19 @@ impl IterationGate {
 
     /// Records a heartbeat: a new actor joins, a lost one is back.
     pub fn heartbeat(&mut self, hb: Heartbeat, now: Instant) {
+        let has_pending = self.pending.iter().any(|c| c.actor_id == hb.actor_id);
+        let version = self.version;
         match self.actors.get_mut(&hb.actor_id) {
             Some(a) => {
+                // The chunks it says it sent, against those that came: a chunk of this version
+                // sent but not here may be on its way (a heartbeat can overtake it) or lost.
+                let received = a.last_seq.map_or(0, |s| s + 1);
+                let owes = hb.policy_version == version && hb.chunks_sent > received && !has_pending;
+                a.chunk_missing_since = if owes {
+                    a.chunk_missing_since.or(Some(now))
+                } else {
+                    None
+                };
                 if !a.joined {
                     a.joined = true;
                     self.counters.add(Counter::ActorsJoined, 1);
@@ -300,6 +329,16 @@ impl IterationGate {
         std::mem::take(&mut self.newly_lost)
     }
 
+    /// Whether a live actor's heartbeats have said for longer than `missing_chunk_grace` that
+    /// it sent a chunk of this version that has not arrived.
+    fn a_chunk_is_missing(&self, now: Instant) -> bool {
+        self.actors.values().any(|a| {
+            !a.lost
+                && a.chunk_missing_since
+                    .is_some_and(|t| now.saturating_duration_since(t) > self.rules.missing_chunk_grace)
+        })
+    }
+
     /// Whether the batch is ready, the weights are due again, or neither.
     pub fn decide(&mut self, now: Instant) -> Step {
         if self.pending_envs() >= self.rules.target_envs {
@@ -317,6 +356,12 @@ impl IterationGate {
         if !self.pending.is_empty() && waited > self.rules.iteration_timeout {
             self.counters.add(Counter::IterationsTimedOut, 1);
             return Step::Ready(Completion::TimedOut);
+        }
+        if !self.resent_for_missing_chunk && self.a_chunk_is_missing(now) {
+            self.resent_for_missing_chunk = true;
+            self.round += 1;
+            self.counters.add(Counter::WeightsResent, 1);
+            return Step::Resend { round: self.round };
         }
         if waited > self.rules.resend_after * (self.round + 1) {
             self.round += 1;
@@ -363,6 +408,7 @@ mod tests {
             actor_timeout: Duration::from_secs(3),
             iteration_timeout: Duration::from_secs(60),
             resend_after: Duration::from_secs(10),
+            missing_chunk_grace: Duration::from_secs(2),
             max_actors: 4,
         }
     }
@@ -561,6 +607,62 @@ mod tests {
             g.on(Event::Chunk(Box::new(chunk("b", 0, 3, 4, 4))), secs(t0, 4.6)),
             Step::Ready(Completion::Short)
         );
+    }
+
+    /// A heartbeat that says actor `id` runs `version` and has sent `chunks_sent` chunks.
+    fn heartbeat_after(id: &str, version: u64, chunks_sent: u64) -> Heartbeat {
+        Heartbeat {
+            policy_version: version,
+            chunks_sent,
+            ..heartbeat(id)
+        }
+    }
+
+    /// In synchronous mode an actor that sent its chunk waits for the next weights: a chunk
+    /// lost on the way would hold the iteration until the timed re-send. Its heartbeats say it
+    /// was sent, so the weights go out again after the grace, once, and its new chunk fills
+    /// the batch.
+    #[test]
+    fn a_chunk_the_heartbeats_say_was_sent_but_never_came_is_asked_for_again_once() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 0.1));
+        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 0.5));
+        assert_eq!(
+            g.on(Event::Tick, secs(t0, 2.0)),
+            Step::Wait,
+            "within the grace it may be on its way"
+        );
+        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 1.5));
+        assert_eq!(g.on(Event::Tick, secs(t0, 2.6)), Step::Resend { round: 1 });
+        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 3.0));
+        assert_eq!(
+            g.on(Event::Tick, secs(t0, 6.0)),
+            Step::Wait,
+            "one such re-send per iteration"
+        );
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("b", 1, 3, 4, 4))), secs(t0, 6.5)),
+            Step::Ready(Completion::Full)
+        );
+        assert_eq!(g.counters().get(Counter::WeightsResent), 1);
+    }
+
+    /// Nothing is owed by an actor whose chunk is here, one still collecting (its count not yet
+    /// raised) or one on older weights: no early re-send.
+    #[test]
+    fn heartbeats_of_actors_that_owe_no_chunk_of_this_version_do_not_resend() {
+        let t0 = Instant::now();
+        let mut g = gate_with_two_actors(rules(12, 0), 3, t0);
+        g.on(Event::Heartbeat(heartbeat("c")), t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 0.1));
+        for t in [0.5, 1.5, 2.5, 3.5] {
+            g.on(Event::Heartbeat(heartbeat_after("a", 3, 1)), secs(t0, t));
+            g.on(Event::Heartbeat(heartbeat_after("b", 3, 0)), secs(t0, t));
+            g.on(Event::Heartbeat(heartbeat_after("c", 2, 5)), secs(t0, t));
+        }
+        assert_eq!(g.on(Event::Tick, secs(t0, 4.0)), Step::Wait);
+        assert_eq!(g.counters().get(Counter::WeightsResent), 0);
     }
 
     #[test]

@@ -105,6 +105,7 @@ fn admission_rules(cfg: &RunConfig) -> AdmissionRules {
         actor_timeout: Duration::from_secs_f64(d.heartbeat_s * f64::from(d.missed_heartbeats)),
         iteration_timeout: Duration::from_secs_f64(d.iteration_timeout_s),
         resend_after: Duration::from_secs_f64(d.resend_after_s),
+        missing_chunk_grace: Duration::from_secs_f64(2.0 * d.heartbeat_s),
         // Room for every actor the batch needs and as many again (restarts under new ids,
         // spares), and no more.
         max_actors: 2 * cfg.ppo.n_envs.div_ceil(d.envs_per_actor(cfg.ppo.n_envs)),
