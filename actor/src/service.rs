@@ -237,6 +237,8 @@ struct Status {
     version: AtomicU64,
     newest_seen: AtomicU64,
     chunks_sent: AtomicU64,
+    /// The policy version of the last chunk sent, plus one (0: none sent yet).
+    last_chunk_version_plus_1: AtomicU64,
     steps_per_s_milli: AtomicU64,
     weights_latency_us: AtomicU64,
     /// Set by the heartbeat thread when the learner says the slot is another process's.
@@ -450,6 +452,9 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         last_collected = Some(policy.identity);
         let rate = (rollout.storage.t * rollout.storage.n) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
         status.steps_per_s_milli.store((rate * 1000.0) as u64, Ordering::SeqCst);
+        status
+            .last_chunk_version_plus_1
+            .store(policy.version + 1, Ordering::SeqCst);
         status.chunks_sent.store(seq, Ordering::SeqCst);
     }
     heartbeat.stop();
@@ -506,6 +511,7 @@ fn spawn_heartbeat(
                 policy_version: version,
                 lag: status.newest_seen.load(Ordering::SeqCst).saturating_sub(version),
                 chunks_sent: status.chunks_sent.load(Ordering::SeqCst),
+                last_chunk_version: status.last_chunk_version_plus_1.load(Ordering::SeqCst).checked_sub(1),
                 weights_latency_ms: status.weights_latency_us.load(Ordering::SeqCst) as f64 / 1000.0,
                 ..who.clone()
             };

@@ -18,10 +18,11 @@
 //!   heartbeat or chunk within `actor_timeout`) and every live actor has contributed
 //!   (`iterations_short`); or after `iteration_timeout` with at least one chunk
 //!   (`iterations_timed_out`).
-//! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`); and once
-//!   per iteration as soon as a live actor's heartbeats have said, for `missing_chunk_grace`,
-//!   that it sent this version's chunk and the chunk has not come: a chunk lost on the way
-//!   then costs a collection, not `resend_after` (the actor collects again on re-sent weights).
+//! - While it waits, the weights are re-sent every `resend_after` (`weights_resent`); and, in
+//!   synchronous mode, once per iteration as soon as a live actor's heartbeats have said for
+//!   `missing_chunk_grace` that it sent this version's chunk and the chunk has not come: a
+//!   chunk lost on the way then costs a collection, not `resend_after` (the actor collects
+//!   again on re-sent weights; with lag allowed it sends its next chunk anyway).
 //! - The learner knows at most `max_actors` actors: a newcomer to a full table takes the place
 //!   of the actor lost longest ago (`actors_evicted`), or is refused with its chunks
 //!   (`actors_refused`) while every known actor is live, so that a flood of made-up ids cannot
@@ -150,6 +151,8 @@ pub struct IterationGate {
     version: u64,
     started: Instant,
     round: u32,
+    /// Re-sends of this iteration's weights by the timer (`resend_after`).
+    timed_resends: u32,
     /// Whether this iteration's weights were already re-sent for a missing chunk.
     resent_for_missing_chunk: bool,
     actors: BTreeMap<String, ActorRecord>,
@@ -168,6 +171,7 @@ impl IterationGate {
             version: 0,
             started: now,
             round: 0,
+            timed_resends: 0,
             resent_for_missing_chunk: false,
             actors: BTreeMap::new(),
             pending: Vec::new(),
@@ -183,6 +187,7 @@ impl IterationGate {
         self.version = version;
         self.started = now;
         self.round = 0;
+        self.timed_resends = 0;
         self.resent_for_missing_chunk = false;
         for a in self.actors.values_mut() {
             a.chunk_missing_since = None;
@@ -253,13 +258,21 @@ impl IterationGate {
     /// Records a heartbeat: a new actor joins, a lost one is back.
     pub fn heartbeat(&mut self, hb: Heartbeat, now: Instant) {
         let has_pending = self.pending.iter().any(|c| c.actor_id == hb.actor_id);
-        let version = self.version;
+        let (version, synchronous) = (self.version, self.rules.max_policy_lag == 0);
         match self.actors.get_mut(&hb.actor_id) {
             Some(a) => {
-                // The chunks it says it sent, against those that came: a chunk of this version
-                // sent but not here may be on its way (a heartbeat can overtake it) or lost.
-                let received = a.last_seq.map_or(0, |s| s + 1);
-                let owes = hb.policy_version == version && hb.chunks_sent > received && !has_pending;
+                // The chunks it says it sent, against those that came (counted once one came
+                // to this learner process): a chunk of this version sent but not here may be on
+                // its way (a heartbeat can overtake it) or lost.
+                let owes = match a.last_seq {
+                    Some(last) => {
+                        synchronous
+                            && hb.last_chunk_version == Some(version)
+                            && hb.chunks_sent > last + 1
+                            && !has_pending
+                    }
+                    None => false,
+                };
                 a.chunk_missing_since = if owes {
                     a.chunk_missing_since.or(Some(now))
                 } else {
@@ -363,7 +376,8 @@ impl IterationGate {
             self.counters.add(Counter::WeightsResent, 1);
             return Step::Resend { round: self.round };
         }
-        if waited > self.rules.resend_after * (self.round + 1) {
+        if waited > self.rules.resend_after * (self.timed_resends + 1) {
+            self.timed_resends += 1;
             self.round += 1;
             self.counters.add(Counter::WeightsResent, 1);
             return Step::Resend { round: self.round };
@@ -609,60 +623,94 @@ mod tests {
         );
     }
 
-    /// A heartbeat that says actor `id` runs `version` and has sent `chunks_sent` chunks.
-    fn heartbeat_after(id: &str, version: u64, chunks_sent: u64) -> Heartbeat {
+    /// A heartbeat of actor `id`: it runs `version`, has sent `chunks_sent` chunks, the last one
+    /// made with `last_chunk_version`.
+    fn heartbeat_after(id: &str, version: u64, chunks_sent: u64, last_chunk_version: Option<u64>) -> Heartbeat {
         Heartbeat {
             policy_version: version,
             chunks_sent,
+            last_chunk_version,
             ..heartbeat(id)
         }
     }
 
+    /// A gate at version 3 whose actors `a` and `b` each delivered chunk 0 for version 2.
+    fn gate_after_one_iteration(r: AdmissionRules, t0: Instant) -> IterationGate {
+        let mut g = gate_with_two_actors(r, 2, t0);
+        g.offer(chunk("a", 0, 2, 0, 4), t0);
+        g.offer(chunk("b", 0, 2, 4, 4), t0);
+        g.take_batch();
+        g.begin(3, t0);
+        g
+    }
+
     /// In synchronous mode an actor that sent its chunk waits for the next weights: a chunk
     /// lost on the way would hold the iteration until the timed re-send. Its heartbeats say it
-    /// was sent, so the weights go out again after the grace, once, and its new chunk fills
-    /// the batch.
+    /// was sent, so the weights go out again after the grace, once, without putting off the
+    /// timed re-sends, and its new chunk fills the batch.
     #[test]
     fn a_chunk_the_heartbeats_say_was_sent_but_never_came_is_asked_for_again_once() {
         let t0 = Instant::now();
-        let mut g = gate_with_two_actors(rules(8, 0), 3, t0);
-        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 0.1));
-        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 0.5));
+        let mut g = gate_after_one_iteration(rules(8, 0), t0);
+        g.on(Event::Chunk(Box::new(chunk("a", 1, 3, 0, 4))), secs(t0, 0.1));
+        let b_sent_chunk_1 = || Event::Heartbeat(heartbeat_after("b", 3, 2, Some(3)));
+        g.on(b_sent_chunk_1(), secs(t0, 0.5));
+        g.on(b_sent_chunk_1(), secs(t0, 1.5));
         assert_eq!(
-            g.on(Event::Tick, secs(t0, 2.0)),
+            g.on(Event::Tick, secs(t0, 2.4)),
             Step::Wait,
             "within the grace it may be on its way"
         );
-        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 1.5));
         assert_eq!(g.on(Event::Tick, secs(t0, 2.6)), Step::Resend { round: 1 });
-        g.on(Event::Heartbeat(heartbeat_after("b", 3, 1)), secs(t0, 3.0));
+        g.on(b_sent_chunk_1(), secs(t0, 3.0));
         assert_eq!(
             g.on(Event::Tick, secs(t0, 6.0)),
             Step::Wait,
             "one such re-send per iteration"
         );
         assert_eq!(
-            g.on(Event::Chunk(Box::new(chunk("b", 1, 3, 4, 4))), secs(t0, 6.5)),
+            g.on(Event::Tick, secs(t0, 10.5)),
+            Step::Resend { round: 2 },
+            "the timed re-send keeps its time"
+        );
+        assert_eq!(
+            g.on(Event::Chunk(Box::new(chunk("b", 2, 3, 4, 4))), secs(t0, 11.0)),
             Step::Ready(Completion::Full)
         );
-        assert_eq!(g.counters().get(Counter::WeightsResent), 1);
+        assert_eq!(g.counters().get(Counter::ChunksLost), 1, "chunk 1 of b");
+        assert_eq!(g.counters().get(Counter::WeightsResent), 2);
+        // The next iteration may re-send for a missing chunk again.
+        g.take_batch();
+        g.begin(4, secs(t0, 11.0));
+        g.on(Event::Chunk(Box::new(chunk("a", 2, 4, 0, 4))), secs(t0, 11.1));
+        g.on(Event::Heartbeat(heartbeat_after("b", 4, 4, Some(4))), secs(t0, 11.5));
+        assert_eq!(g.on(Event::Tick, secs(t0, 13.6)), Step::Resend { round: 1 });
     }
 
-    /// Nothing is owed by an actor whose chunk is here, one still collecting (its count not yet
-    /// raised) or one on older weights: no early re-send.
+    /// Nothing is owed by an actor whose chunk is here, one still collecting (its last chunk, of
+    /// older weights, lost on the way), one this learner process has had no chunk from yet (a restarted learner
+    /// cannot compare counts), or any actor when lag is allowed (actors do not wait for weights
+    /// then): no early re-send.
     #[test]
     fn heartbeats_of_actors_that_owe_no_chunk_of_this_version_do_not_resend() {
         let t0 = Instant::now();
-        let mut g = gate_with_two_actors(rules(12, 0), 3, t0);
+        let mut g = gate_after_one_iteration(rules(12, 0), t0);
         g.on(Event::Heartbeat(heartbeat("c")), t0);
-        g.on(Event::Chunk(Box::new(chunk("a", 0, 3, 0, 4))), secs(t0, 0.1));
+        g.on(Event::Chunk(Box::new(chunk("a", 1, 3, 0, 4))), secs(t0, 0.1));
         for t in [0.5, 1.5, 2.5, 3.5] {
-            g.on(Event::Heartbeat(heartbeat_after("a", 3, 1)), secs(t0, t));
-            g.on(Event::Heartbeat(heartbeat_after("b", 3, 0)), secs(t0, t));
-            g.on(Event::Heartbeat(heartbeat_after("c", 2, 5)), secs(t0, t));
+            g.on(Event::Heartbeat(heartbeat_after("a", 3, 2, Some(3))), secs(t0, t));
+            g.on(Event::Heartbeat(heartbeat_after("b", 3, 2, Some(2))), secs(t0, t));
+            g.on(Event::Heartbeat(heartbeat_after("c", 3, 50, Some(3))), secs(t0, t));
         }
         assert_eq!(g.on(Event::Tick, secs(t0, 4.0)), Step::Wait);
         assert_eq!(g.counters().get(Counter::WeightsResent), 0);
+
+        let mut lagged = gate_after_one_iteration(rules(8, 1), t0);
+        lagged.on(Event::Chunk(Box::new(chunk("a", 1, 3, 0, 4))), secs(t0, 0.1));
+        for t in [0.5, 1.5, 2.5] {
+            lagged.on(Event::Heartbeat(heartbeat_after("b", 3, 2, Some(3))), secs(t0, t));
+        }
+        assert_eq!(lagged.on(Event::Tick, secs(t0, 3.0)), Step::Wait);
     }
 
     #[test]

@@ -97,8 +97,8 @@ pub struct DistConfig {
     /// An actor that misses this many heartbeats is dropped from the iteration (counted).
     pub missed_heartbeats: u32,
     /// If chunks are missing after this many seconds, the weights are re-sent with a new round
-    /// number so actors whose chunk was lost collect again. (Once per iteration they are also
-    /// re-sent as soon as an actor's heartbeats have said for two periods that it sent a chunk
+    /// number so actors whose chunk was lost collect again. (In synchronous mode, once per iteration,
+    /// they are also re-sent as soon as an actor's heartbeats have said for two periods that it sent a chunk
     /// of the current version that never came.)
     pub resend_after_s: f64,
     /// Largest message accepted, MiB.
