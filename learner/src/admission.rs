@@ -150,7 +150,6 @@ pub struct IterationGate {
     rules: AdmissionRules,
     version: u64,
     started: Instant,
-    round: u32,
     /// Re-sends of this iteration's weights by the timer (`resend_after`).
     timed_resends: u32,
     /// Whether this iteration's weights were already re-sent for a missing chunk.
@@ -170,7 +169,6 @@ impl IterationGate {
             rules,
             version: 0,
             started: now,
-            round: 0,
             timed_resends: 0,
             resent_for_missing_chunk: false,
             actors: BTreeMap::new(),
@@ -186,7 +184,6 @@ impl IterationGate {
     pub fn begin(&mut self, version: u64, now: Instant) {
         self.version = version;
         self.started = now;
-        self.round = 0;
         self.timed_resends = 0;
         self.resent_for_missing_chunk = false;
         for a in self.actors.values_mut() {
@@ -255,50 +252,46 @@ impl IterationGate {
         }
     }
 
-    /// Records a heartbeat: a new actor joins, a lost one is back.
+    /// Records a heartbeat: a new actor joins (also one first heard by its chunks), a lost one
+    /// is back.
     pub fn heartbeat(&mut self, hb: Heartbeat, now: Instant) {
-        let has_pending = self.pending.iter().any(|c| c.actor_id == hb.actor_id);
-        let (version, synchronous) = (self.version, self.rules.max_policy_lag == 0);
-        match self.actors.get_mut(&hb.actor_id) {
-            Some(a) => {
-                // The chunks it says it sent, against those that came (counted once one came
-                // to this learner process): a chunk of this version sent but not here may be on
-                // its way (a heartbeat can overtake it) or lost.
-                let owes = match a.last_seq {
-                    Some(last) => {
-                        synchronous
-                            && hb.last_chunk_version == Some(version)
-                            && hb.chunks_sent > last + 1
-                            && !has_pending
-                    }
-                    None => false,
-                };
-                a.chunk_missing_since = if owes {
-                    a.chunk_missing_since.or(Some(now))
-                } else {
-                    None
-                };
-                if !a.joined {
-                    a.joined = true;
-                    self.counters.add(Counter::ActorsJoined, 1);
-                } else if a.lost {
-                    self.counters.add(Counter::ActorsRejoined, 1);
-                }
-                a.lost = false;
-                a.last_heard = now;
-                a.heartbeat = hb;
-            }
-            None => {
-                if !self.make_room_for(&hb.actor_id) {
-                    return;
-                }
-                self.counters.add(Counter::ActorsJoined, 1);
-                let mut a = ActorRecord::heard(now);
-                a.heartbeat = hb.clone();
-                a.joined = true;
-                self.actors.insert(hb.actor_id, a);
-            }
+        if !self.make_room_for(&hb.actor_id) {
+            return;
         }
+        let owes = self.owes_a_chunk(&hb);
+        let a = self
+            .actors
+            .entry(hb.actor_id.clone())
+            .or_insert_with(|| ActorRecord::heard(now));
+        a.chunk_missing_since = if owes {
+            a.chunk_missing_since.or(Some(now))
+        } else {
+            None
+        };
+        if !a.joined {
+            a.joined = true;
+            self.counters.add(Counter::ActorsJoined, 1);
+        } else if a.lost {
+            self.counters.add(Counter::ActorsRejoined, 1);
+        }
+        a.lost = false;
+        a.last_heard = now;
+        a.heartbeat = hb;
+    }
+
+    /// Whether heartbeat `hb` says its actor sent a chunk of this version that is not here: it
+    /// may be on its way (a heartbeat can overtake its chunk) or lost. Only in synchronous mode
+    /// (with lag allowed the actor's next chunk comes anyway), and only once a chunk of that
+    /// actor came to this learner process (a restarted one cannot compare the counts).
+    fn owes_a_chunk(&self, hb: &Heartbeat) -> bool {
+        let received = match self.actors.get(&hb.actor_id).and_then(|a| a.last_seq) {
+            Some(last) => last + 1,
+            None => return false,
+        };
+        self.rules.max_policy_lag == 0
+            && hb.last_chunk_version == Some(self.version)
+            && hb.chunks_sent > received
+            && !self.pending.iter().any(|c| c.actor_id == hb.actor_id)
     }
 
     /// Whether actor `id` has (or now gets) a place in the table: a known actor, a free place,
@@ -352,6 +345,11 @@ impl IterationGate {
         })
     }
 
+    /// Re-sends of this iteration's weights so far, of either kind: the round of the latest.
+    fn resends(&self) -> u32 {
+        self.timed_resends + u32::from(self.resent_for_missing_chunk)
+    }
+
     /// Whether the batch is ready, the weights are due again, or neither.
     pub fn decide(&mut self, now: Instant) -> Step {
         if self.pending_envs() >= self.rules.target_envs {
@@ -372,15 +370,13 @@ impl IterationGate {
         }
         if !self.resent_for_missing_chunk && self.a_chunk_is_missing(now) {
             self.resent_for_missing_chunk = true;
-            self.round += 1;
             self.counters.add(Counter::WeightsResent, 1);
-            return Step::Resend { round: self.round };
+            return Step::Resend { round: self.resends() };
         }
         if waited > self.rules.resend_after * (self.timed_resends + 1) {
             self.timed_resends += 1;
-            self.round += 1;
             self.counters.add(Counter::WeightsResent, 1);
-            return Step::Resend { round: self.round };
+            return Step::Resend { round: self.resends() };
         }
         Step::Wait
     }
