@@ -11,8 +11,15 @@
 //! at random 5-10 s intervals (the first after 5-10 s). A policy walks under randomization when,
 //! with pushes, at least 80 % of the episodes reach the time limit and the mean tracking error
 //! (t >= 2 s, leaving out the 2 s after each push) is at most 0.25 m/s.
+//!
+//! Each randomized condition also says where its falls come from ([`Falls`]): how many came
+//! within 3 s of a push, the fall rate per push-speed band, and per dynamics factor the fall rate
+//! of the episodes drawn from the low and the high third of its range, so a result reads as
+//! "the 2 m/s pushes fell it" or "low friction fell it", not only as a survival figure.
 
 use serde::{Deserialize, Serialize};
+use sim::config::RandomizationConfig;
+use sim::dynamics::{N_TARGETS, TARGET_NAMES, normalize_targets};
 use sim::{EpisodeSummary, SimConfig, VecEnv};
 use spec::json::finite;
 
@@ -82,6 +89,72 @@ pub struct RandomizedOutcome {
     pub tracking_error_xy_outside_pushes: Option<f64>,
     /// >= 80 % full episodes and tracking error <= 0.25 m/s.
     pub meets_criterion: bool,
+    /// Where the falls came from (absent from evaluations written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub falls: Option<Falls>,
+}
+
+/// Where the falls of one randomized condition came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Falls {
+    /// Episodes that ended in a fall (a termination, diverged physics included).
+    pub total: usize,
+    /// Falls within [`FALL_AFTER_PUSH_S`] of the episode's latest push, put down to that push.
+    pub after_a_push: usize,
+    /// Per push-speed band (the condition's push range in thirds): the pushes given and the
+    /// falls put down to one of them.
+    pub by_push_speed: Vec<PushBand>,
+    /// Per randomized dynamics factor: the episodes drawn from the low and the high third of its
+    /// range, and how many of them fell.
+    pub by_factor: Vec<FactorFalls>,
+}
+
+/// The pushes of one speed band and the falls put down to them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PushBand {
+    /// The band's speeds, m/s (`lo` <= speed < `hi`; the last band includes `hi`).
+    pub speed_m_s: [f32; 2],
+    /// Pushes in the band.
+    pub pushes: usize,
+    /// Falls within [`FALL_AFTER_PUSH_S`] of a push in the band.
+    pub falls_after: usize,
+}
+
+/// One dynamics factor's falls at the two ends of its range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FactorFalls {
+    /// Factor (`sim::dynamics::TARGET_NAMES`).
+    pub factor: String,
+    /// Episodes drawn from the low third of the range.
+    pub low_third: ThirdFalls,
+    /// Episodes drawn from the high third of the range.
+    pub high_third: ThirdFalls,
+}
+
+/// The episodes in one third of a factor's range and their falls.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ThirdFalls {
+    /// Episodes whose factor lay in the third.
+    pub episodes: usize,
+    /// The fraction of them that fell (`None`: no episode).
+    pub fall_rate: Option<f64>,
+}
+
+/// A fall this soon after a push is put down to it, s.
+pub const FALL_AFTER_PUSH_S: f32 = 3.0;
+
+/// How far inside a third a normalized factor value must be: integer factors (the action delay
+/// over 0..=3) land exactly on the thirds' edges, and rounding must not put one edge in and
+/// the other out.
+const THIRD_EDGE_TOLERANCE: f32 = 1e-3;
+
+/// One finished evaluation episode: its summary, its tracking error outside the pushes' windows
+/// (NaN if no step counted) and its pushes (episode step, speed change in m/s).
+#[derive(Debug, Clone)]
+struct EpisodeRecord {
+    summary: EpisodeSummary,
+    tracking_outside_pushes: f64,
+    pushes: Vec<(u32, f32)>,
 }
 
 /// Seconds after a push that the randomized criterion's tracking error leaves out.
@@ -98,7 +171,10 @@ pub fn evaluate(
     threads: usize,
 ) -> anyhow::Result<WalkingEval> {
     let cfg = in_distribution(task);
-    let (eps, _) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
+    let eps: Vec<EpisodeSummary> = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?
+        .into_iter()
+        .map(|r| r.summary)
+        .collect();
     let (full, mean_return) = outcome_shares(&eps);
     let mean_track = mean_finite(eps.iter().map(|e| e.tracking_error_xy as f64));
     Ok(WalkingEval {
@@ -134,9 +210,15 @@ pub fn evaluate_under_randomization(
 ) -> anyhow::Result<UnderRandomization> {
     let mut outcome = |pushes: bool| -> anyhow::Result<RandomizedOutcome> {
         let cfg = under_randomization(task.clone(), pushes)?;
-        let (eps, track) = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
+        let dt = cfg.control_dt_s();
+        let randomization = cfg.task.randomization.clone();
+        let push_magnitude = cfg.task.pushes.magnitude;
+        let records = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
+        let after_push_steps = (FALL_AFTER_PUSH_S / dt).round() as u32;
+        let falls = falls(&records, after_push_steps, push_magnitude, &randomization);
+        let eps: Vec<EpisodeSummary> = records.iter().map(|r| r.summary.clone()).collect();
         let (full, mean_return) = outcome_shares(&eps);
-        let mean_track = mean_finite(track.into_iter());
+        let mean_track = mean_finite(records.iter().map(|r| r.tracking_outside_pushes));
         Ok(RandomizedOutcome {
             episodes: eps.len(),
             full_episode_fraction: full,
@@ -144,6 +226,7 @@ pub fn evaluate_under_randomization(
             mean_return,
             tracking_error_xy_outside_pushes: finite(mean_track),
             meets_criterion: full >= 0.8 && mean_track <= 0.25,
+            falls: Some(falls),
         })
     };
     let with_pushes = outcome(true)?;
@@ -164,9 +247,81 @@ fn mean_finite(values: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// Where the falls of `records` came from: a fall within `after_push_steps` of the episode's
+/// latest push is put down to that push; push bands are `push_magnitude` in thirds; factor thirds
+/// are of `randomization`'s ranges.
+fn falls(
+    records: &[EpisodeRecord],
+    after_push_steps: u32,
+    push_magnitude: [f32; 2],
+    randomization: &RandomizationConfig,
+) -> Falls {
+    let fell = |r: &EpisodeRecord| r.summary.reason.is_termination();
+    let [lo, hi] = push_magnitude;
+    let width = (hi - lo) / 3.0;
+    // Speeds outside the range (none under the protocol) go to the nearest band.
+    let band_of = |speed: f32| (((speed - lo) / width).floor().max(0.0) as usize).min(2);
+    let mut by_push_speed: Vec<PushBand> = (0..3)
+        .map(|k| PushBand {
+            speed_m_s: [lo + k as f32 * width, lo + (k + 1) as f32 * width],
+            pushes: 0,
+            falls_after: 0,
+        })
+        .collect();
+    let mut after_a_push = 0;
+    for r in records {
+        for &(_, speed) in &r.pushes {
+            by_push_speed[band_of(speed)].pushes += 1;
+        }
+        let latest = r
+            .pushes
+            .last()
+            .filter(|(step, _)| r.summary.length.saturating_sub(*step) <= after_push_steps);
+        if let (true, Some(&(_, speed))) = (fell(r), latest) {
+            after_a_push += 1;
+            by_push_speed[band_of(speed)].falls_after += 1;
+        }
+    }
+    let normalized: Vec<[f32; N_TARGETS]> = records
+        .iter()
+        .map(|r| normalize_targets(&r.summary.dynamics.targets(), randomization).0)
+        .collect();
+    let (_, randomized) = normalize_targets(&[0.0; N_TARGETS], randomization);
+    let third = |k: usize, in_third: fn(f32) -> bool| {
+        let outcomes: Vec<bool> = records
+            .iter()
+            .zip(&normalized)
+            .filter(|(_, n)| in_third(n[k]))
+            .map(|(r, _)| fell(r))
+            .collect();
+        let episodes = outcomes.len();
+        let falls = outcomes.iter().filter(|f| **f).count();
+        ThirdFalls {
+            episodes,
+            fall_rate: (episodes > 0).then(|| falls as f64 / episodes as f64),
+        }
+    };
+    let by_factor = (0..N_TARGETS)
+        .filter(|&k| randomized[k])
+        .map(|k| FactorFalls {
+            factor: TARGET_NAMES[k].to_string(),
+            low_third: third(k, |x| x < -1.0 / 3.0 - THIRD_EDGE_TOLERANCE),
+            high_third: third(k, |x| x > 1.0 / 3.0 + THIRD_EDGE_TOLERANCE),
+        })
+        .collect();
+    Falls {
+        total: records.iter().filter(|r| fell(r)).count(),
+        after_a_push,
+        by_push_speed,
+        by_factor,
+    }
+}
+
 /// Runs `episodes` full episodes (each env exactly its share, so short episodes do not crowd out
-/// long ones). Returns their summaries and, per episode, its mean tracking error over the steps
-/// at t >= 2 s that are not within `PUSH_EXCLUSION_S` of a push (NaN if there were none).
+/// long ones). Returns, per episode, its summary, its mean tracking error over the steps at
+/// t >= 2 s that are not within `PUSH_EXCLUSION_S` of a push (NaN if there were none), and its
+/// pushes. A push is seen on the step after it; one on an episode's last step (pushes come 5-10 s
+/// apart, so rarely) is not recorded, and of two in the same step only one is.
 fn run_full_episodes(
     driver: &mut CheckpointDriver,
     cfg: SimConfig,
@@ -174,7 +329,7 @@ fn run_full_episodes(
     envs: usize,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<(Vec<EpisodeSummary>, Vec<f64>)> {
+) -> anyhow::Result<Vec<EpisodeRecord>> {
     let dt = cfg.control_dt_s();
     let from_step = (2.0 / dt).round() as u32;
     let exclusion = (PUSH_EXCLUSION_S / dt).round() as u32;
@@ -184,9 +339,11 @@ fn run_full_episodes(
         .collect();
     let mut venv = VecEnv::new(cfg, n_envs, seed, 0, threads)?;
     driver.reset(n_envs);
-    let mut done: Vec<Vec<(EpisodeSummary, f64)>> = vec![Vec::new(); n_envs];
-    // Per env: (sum, count) of the tracking errors of the current episode's counted steps.
+    let mut done: Vec<Vec<EpisodeRecord>> = vec![Vec::new(); n_envs];
+    // Per env: (sum, count) of the tracking errors of the current episode's counted steps, and
+    // the episode's pushes so far.
     let mut acc = vec![(0.0f64, 0u32); n_envs];
+    let mut pushes: Vec<Vec<(u32, f32)>> = vec![Vec::new(); n_envs];
     let mut obs = venv.observations();
     while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
         let actions = driver.act(&obs)?;
@@ -201,14 +358,127 @@ fn run_full_episodes(
                 acc[i].0 += env.tracking_error_xy() as f64;
                 acc[i].1 += 1;
             }
+            if let (false, Some(since), Some(speed)) = (ended[i], env.steps_since_push(), env.last_push_speed()) {
+                let at = env.step_in_episode() - since;
+                if pushes[i].last().map(|p| p.0) != Some(at) {
+                    pushes[i].push((at, speed));
+                }
+            }
         }
-        for (i, ep) in step.episodes {
+        for (i, summary) in step.episodes {
             let (sum, count) = std::mem::take(&mut acc[i]);
+            let pushes = std::mem::take(&mut pushes[i]);
             if done[i].len() < per_env[i] {
-                done[i].push((ep, if count > 0 { sum / count as f64 } else { f64::NAN }));
+                let tracking_outside_pushes = if count > 0 { sum / count as f64 } else { f64::NAN };
+                done[i].push(EpisodeRecord {
+                    summary,
+                    tracking_outside_pushes,
+                    pushes,
+                });
             }
         }
         obs = step.obs;
     }
-    Ok(done.into_iter().flatten().unzip())
+    Ok(done.into_iter().flatten().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim::EndReason;
+    use sim::dynamics::{DynamicsParams, target_ranges};
+
+    /// An episode of `length` steps that fell (or timed out), with `friction` and `pushes`.
+    fn record(length: u32, fell: bool, friction: f32, pushes: &[(u32, f32)]) -> EpisodeRecord {
+        EpisodeRecord {
+            summary: EpisodeSummary {
+                length,
+                reason: if fell {
+                    EndReason::BodyContact
+                } else {
+                    EndReason::TimeLimit
+                },
+                total_reward: 0.0,
+                terms: vec![],
+                tracking_error_xy: 0.1,
+                tracking_error_yaw: 0.1,
+                distance_m: 1.0,
+                dynamics: DynamicsParams {
+                    friction,
+                    ..DynamicsParams::nominal()
+                },
+            },
+            tracking_outside_pushes: 0.1,
+            pushes: pushes.to_vec(),
+        }
+    }
+
+    #[test]
+    fn falls_are_put_down_to_the_latest_push_by_speed_band_and_to_the_factor_thirds() {
+        let randomization = spec::task_randomization("randomized").expect("the randomized preset");
+        let [lo, hi] = target_ranges(&randomization)[0];
+        let at = |x: f32| lo + x * (hi - lo);
+        let (low, mid, high) = (at(0.05), at(0.5), at(0.95));
+        let after_push = 150;
+        let records = [
+            // Survived pushes at each band's lower edge and at the top of the range.
+            record(1000, false, high, &[(300, 0.5), (500, 1.0), (700, 1.5), (900, 2.0)]),
+            // Fell exactly 3 s after a 1.7 m/s push: put down to it.
+            record(450, true, low, &[(300, 1.7)]),
+            // Fell 12 s after a 1.2 m/s push: not put down to it.
+            record(900, true, low, &[(300, 1.2)]),
+            // Fell before any push.
+            record(200, true, high, &[]),
+            // Fell 1 s after its second push (1.2 m/s), 9 s after its first (0.7): the latest.
+            record(750, true, mid, &[(300, 0.7), (700, 1.2)]),
+        ];
+        let f = falls(&records, after_push, [0.5, 2.0], &randomization);
+        assert_eq!((f.total, f.after_a_push), (4, 2));
+        let bands: Vec<(usize, usize)> = f.by_push_speed.iter().map(|b| (b.pushes, b.falls_after)).collect();
+        assert_eq!(bands, [(2, 0), (3, 1), (3, 1)]);
+        assert_eq!(f.by_push_speed[1].speed_m_s, [1.0, 1.5]);
+        let friction = f
+            .by_factor
+            .iter()
+            .find(|x| x.factor == "friction")
+            .expect("friction is randomized");
+        // The mid-range episode is in neither third.
+        assert_eq!(
+            friction.low_third,
+            ThirdFalls {
+                episodes: 2,
+                fall_rate: Some(1.0)
+            }
+        );
+        assert_eq!(
+            friction.high_third,
+            ThirdFalls {
+                episodes: 2,
+                fall_rate: Some(0.5)
+            }
+        );
+        let (_, randomized) = normalize_targets(&[0.0; N_TARGETS], &randomization);
+        assert_eq!(f.by_factor.len(), randomized.iter().filter(|r| **r).count());
+    }
+
+    #[test]
+    fn an_integer_factor_on_the_thirds_edges_puts_neither_edge_in_a_third() {
+        let randomization = spec::task_randomization("randomized").expect("the randomized preset");
+        let [lo, hi] = randomization.delay_steps;
+        assert_eq!((lo, hi), (0, 3), "the test assumes delays of 0..=3 steps");
+        let records: Vec<EpisodeRecord> = (0..=3)
+            .map(|d| {
+                let mut r = record(1000, false, 1.0, &[]);
+                r.summary.dynamics.delay_steps = d;
+                r
+            })
+            .collect();
+        let f = falls(&records, 150, [0.5, 2.0], &randomization);
+        let delay = f
+            .by_factor
+            .iter()
+            .find(|x| x.factor == "delay_steps")
+            .expect("delay is randomized");
+        assert_eq!((delay.low_third.episodes, delay.high_third.episodes), (1, 1));
+    }
 }

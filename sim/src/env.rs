@@ -54,6 +54,10 @@ pub struct G1Env {
     next_random_push: u32,
     /// The episode step of the latest push of this episode (random, scheduled or evaluation).
     last_push_step: Option<u32>,
+    /// The speed change of that push, m/s. It only describes the episode (evaluations attribute
+    /// falls to pushes by it), so it is not saved: saved env states keep their format.
+    #[serde(skip)]
+    last_push_speed: Option<f32>,
     eval_pushes: Vec<PushEvent>,
     fifo: VecDeque<[f32; N_JOINTS]>,
     last_action: [f32; N_JOINTS],
@@ -161,6 +165,7 @@ impl G1Env {
             time_limit,
             next_random_push: u32::MAX,
             last_push_step: None,
+            last_push_speed: None,
             eval_pushes: Vec::new(),
             fifo: VecDeque::with_capacity(MAX_DELAY_STEPS as usize + 1),
             last_action: [0.0; N_JOINTS],
@@ -208,6 +213,12 @@ impl G1Env {
     /// Control steps since the latest push of the current episode (None before its first).
     pub fn steps_since_push(&self) -> Option<u32> {
         self.last_push_step.map(|s| self.step_in_episode - s)
+    }
+
+    /// The speed change of the latest push of the current episode, m/s (None before its first,
+    /// and in an episode restored from a saved state until its next push).
+    pub fn last_push_speed(&self) -> Option<f32> {
+        self.last_push_step.and(self.last_push_speed)
     }
 
     /// Control steps into the current episode.
@@ -314,6 +325,7 @@ impl G1Env {
         self.world = G1World::build(&self.robot, &self.cfg.physics, &self.dynamics, &self.ground, pose, &q);
         self.step_in_episode = 0;
         self.last_push_step = None;
+        self.last_push_speed = None;
         self.fifo.clear();
         self.last_action = [0.0; N_JOINTS];
         self.prev_qd = self.world.joint_velocities();
@@ -401,6 +413,7 @@ impl G1Env {
             if mag > 0.0 {
                 self.world.push(Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
                 self.last_push_step = Some(step);
+                self.last_push_speed = Some(mag);
             }
             if random_due {
                 self.schedule_random_push();
@@ -410,6 +423,7 @@ impl G1Env {
         for e in evals {
             self.world.push(Vector::new(e.dv[0], e.dv[1], 0.0));
             self.last_push_step = Some(step);
+            self.last_push_speed = Some(e.dv[0].hypot(e.dv[1]));
         }
     }
 

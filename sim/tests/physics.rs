@@ -521,6 +521,29 @@ fn a_push_scaling_curriculum_gives_no_push_at_zero_and_half_pushes_at_half_scale
     assert!((half / full - 0.5).abs() < 0.1, "half {half} vs full {full}");
 }
 
+/// The env reports the speed change of its latest push as applied (the curriculum's scale
+/// included), which the evaluation puts falls down to, and forgets it at a reset.
+#[test]
+fn the_latest_push_speed_is_the_one_applied_and_a_reset_clears_it() {
+    let mut cfg = config(HOLD);
+    cfg.task.pushes.enabled = true;
+    cfg.task.pushes.magnitude = [1.0, 1.0];
+    cfg.task.pushes.interval_s = [0.1, 0.1];
+    cfg.task.pushes.scheduled_steps = vec![];
+    cfg.task.randomization_curriculum.enabled = true;
+    cfg.task.randomization_curriculum.scale_pushes = true;
+    let mut env = env_with(cfg, DynamicsPins::default());
+    env.set_randomization_scale(0.5);
+    env.reset();
+    assert_eq!(env.last_push_speed(), None, "no push before the first");
+    while env.steps_since_push().is_none() {
+        env.step(&[0.0; 12]);
+    }
+    assert_eq!(env.last_push_speed(), Some(0.5), "a 1 m/s push at scale 0.5");
+    env.reset();
+    assert_eq!(env.last_push_speed(), None, "a reset forgets the last episode's push");
+}
+
 /// Everything a randomized rollout of flailing, falling, pushed robots produces lies within the
 /// bounds its configuration implies (`sim::bounds`), which the learner checks chunks against:
 /// the bounds never reject a real env's data.
