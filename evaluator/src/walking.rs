@@ -104,6 +104,10 @@ pub struct Falls {
     /// Per push-speed band (the condition's push range in thirds): the pushes given and the
     /// falls put down to one of them.
     pub by_push_speed: Vec<PushBand>,
+    /// The same per push direction in the robot's yaw frame ([`PUSH_SECTORS`]: a quarter of the
+    /// circle each, "forward" pushing the robot the way it faces).
+    #[serde(default)]
+    pub by_push_direction: Vec<PushSector>,
     /// Per randomized dynamics factor: the episodes drawn from the low and the high third of its
     /// range, and how many of them fell.
     pub by_factor: Vec<FactorFalls>,
@@ -118,6 +122,28 @@ pub struct PushBand {
     pub pushes: usize,
     /// Falls within [`FALL_AFTER_PUSH_S`] of a push in the band.
     pub falls_after: usize,
+}
+
+/// The pushes of one direction sector and the falls put down to them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PushSector {
+    /// Sector ([`PUSH_SECTORS`]).
+    pub sector: String,
+    /// Pushes in the sector.
+    pub pushes: usize,
+    /// Falls within [`FALL_AFTER_PUSH_S`] of a push in the sector.
+    pub falls_after: usize,
+}
+
+/// Push-direction sectors, counter-clockwise from the robot's facing direction.
+pub const PUSH_SECTORS: [&str; 4] = ["forward", "left", "backward", "right"];
+
+/// The sector of a push of `dv` (forward, left) in the robot's yaw frame.
+fn sector_of([forward, left]: [f32; 2]) -> usize {
+    let quarter = std::f32::consts::FRAC_PI_2;
+    // Sector 0 is centred on the facing direction: shift by half a quarter before binning.
+    let angle = (left.atan2(forward) + quarter / 2.0).rem_euclid(std::f32::consts::TAU);
+    ((angle / quarter) as usize).min(3)
 }
 
 /// One dynamics factor's falls at the two ends of its range.
@@ -149,12 +175,13 @@ pub const FALL_AFTER_PUSH_S: f32 = 3.0;
 const THIRD_EDGE_TOLERANCE: f32 = 1e-3;
 
 /// One finished evaluation episode: its summary, its tracking error outside the pushes' windows
-/// (NaN if no step counted) and its pushes (episode step, speed change in m/s).
+/// (NaN if no step counted) and its pushes (episode step, velocity change (forward, left) in
+/// the robot's yaw frame, m/s).
 #[derive(Debug, Clone)]
 struct EpisodeRecord {
     summary: EpisodeSummary,
     tracking_outside_pushes: f64,
-    pushes: Vec<(u32, f32)>,
+    pushes: Vec<(u32, [f32; 2])>,
 }
 
 /// Seconds after a push that the randomized criterion's tracking error leaves out.
@@ -268,18 +295,28 @@ fn falls(
             falls_after: 0,
         })
         .collect();
+    let mut by_push_direction: Vec<PushSector> = PUSH_SECTORS
+        .iter()
+        .map(|s| PushSector {
+            sector: s.to_string(),
+            pushes: 0,
+            falls_after: 0,
+        })
+        .collect();
     let mut after_a_push = 0;
     for r in records {
-        for &(_, speed) in &r.pushes {
-            by_push_speed[band_of(speed)].pushes += 1;
+        for &(_, [f, l]) in &r.pushes {
+            by_push_speed[band_of(f.hypot(l))].pushes += 1;
+            by_push_direction[sector_of([f, l])].pushes += 1;
         }
         let latest = r
             .pushes
             .last()
             .filter(|(step, _)| r.summary.length.saturating_sub(*step) <= after_push_steps);
-        if let (true, Some(&(_, speed))) = (fell(r), latest) {
+        if let (true, Some(&(_, [f, l]))) = (fell(r), latest) {
             after_a_push += 1;
-            by_push_speed[band_of(speed)].falls_after += 1;
+            by_push_speed[band_of(f.hypot(l))].falls_after += 1;
+            by_push_direction[sector_of([f, l])].falls_after += 1;
         }
     }
     let normalized: Vec<[f32; N_TARGETS]> = records
@@ -313,6 +350,7 @@ fn falls(
         total: records.iter().filter(|r| fell(r)).count(),
         after_a_push,
         by_push_speed,
+        by_push_direction,
         by_factor,
     }
 }
@@ -343,7 +381,7 @@ fn run_full_episodes(
     // Per env: (sum, count) of the tracking errors of the current episode's counted steps, and
     // the episode's pushes so far.
     let mut acc = vec![(0.0f64, 0u32); n_envs];
-    let mut pushes: Vec<Vec<(u32, f32)>> = vec![Vec::new(); n_envs];
+    let mut pushes: Vec<Vec<(u32, [f32; 2])>> = vec![Vec::new(); n_envs];
     let mut obs = venv.observations();
     while done.iter().zip(&per_env).any(|(d, n)| d.len() < *n) {
         let actions = driver.act(&obs)?;
@@ -358,10 +396,10 @@ fn run_full_episodes(
                 acc[i].0 += env.tracking_error_xy() as f64;
                 acc[i].1 += 1;
             }
-            if let (false, Some(since), Some(speed)) = (ended[i], env.steps_since_push(), env.last_push_speed()) {
+            if let (false, Some(since), Some(dv)) = (ended[i], env.steps_since_push(), env.last_push_dv()) {
                 let at = env.step_in_episode() - since;
                 if pushes[i].last().map(|p| p.0) != Some(at) {
-                    pushes[i].push((at, speed));
+                    pushes[i].push((at, dv));
                 }
             }
         }
@@ -388,8 +426,18 @@ mod tests {
     use sim::EndReason;
     use sim::dynamics::{DynamicsParams, target_ranges};
 
-    /// An episode of `length` steps that fell (or timed out), with `friction` and `pushes`.
+    /// An episode of `length` steps that fell (or timed out), with `friction` and forward
+    /// `pushes` (episode step, speed).
     fn record(length: u32, fell: bool, friction: f32, pushes: &[(u32, f32)]) -> EpisodeRecord {
+        record_dv(
+            length,
+            fell,
+            friction,
+            &pushes.iter().map(|&(s, v)| (s, [v, 0.0])).collect::<Vec<_>>(),
+        )
+    }
+
+    fn record_dv(length: u32, fell: bool, friction: f32, pushes: &[(u32, [f32; 2])]) -> EpisodeRecord {
         EpisodeRecord {
             summary: EpisodeSummary {
                 length,
@@ -429,14 +477,24 @@ mod tests {
             record(900, true, low, &[(300, 1.2)]),
             // Fell before any push.
             record(200, true, high, &[]),
-            // Fell 1 s after its second push (1.2 m/s), 9 s after its first (0.7): the latest.
-            record(750, true, mid, &[(300, 0.7), (700, 1.2)]),
+            // Fell 1 s after its second push (1.2 m/s, to its left), 9 s after its first (0.7
+            // m/s, forward): put down to the latest.
+            record_dv(750, true, mid, &[(300, [0.7, 0.0]), (700, [0.0, 1.2])]),
         ];
         let f = falls(&records, after_push, [0.5, 2.0], &randomization);
         assert_eq!((f.total, f.after_a_push), (4, 2));
         let bands: Vec<(usize, usize)> = f.by_push_speed.iter().map(|b| (b.pushes, b.falls_after)).collect();
         assert_eq!(bands, [(2, 0), (3, 1), (3, 1)]);
         assert_eq!(f.by_push_speed[1].speed_m_s, [1.0, 1.5]);
+        let sectors: Vec<(&str, usize, usize)> = f
+            .by_push_direction
+            .iter()
+            .map(|d| (d.sector.as_str(), d.pushes, d.falls_after))
+            .collect();
+        assert_eq!(
+            sectors,
+            [("forward", 7, 1), ("left", 1, 1), ("backward", 0, 0), ("right", 0, 0)]
+        );
         let friction = f
             .by_factor
             .iter()
@@ -480,5 +538,23 @@ mod tests {
             .find(|x| x.factor == "delay_steps")
             .expect("delay is randomized");
         assert_eq!((delay.low_third.episodes, delay.high_third.episodes), (1, 1));
+    }
+
+    #[test]
+    fn push_sectors_are_quarters_centred_on_the_robots_four_directions() {
+        let cases = [
+            ([1.0, 0.0], "forward"),
+            ([1.0, 0.9], "forward"),
+            ([1.0, -0.9], "forward"),
+            ([1.0, 1.1], "left"),
+            ([0.0, 1.0], "left"),
+            ([-1.0, 0.1], "backward"),
+            ([-1.0, -0.1], "backward"),
+            ([0.0, -1.0], "right"),
+            ([1.0, -1.1], "right"),
+        ];
+        for (dv, sector) in cases {
+            assert_eq!(PUSH_SECTORS[sector_of(dv)], sector, "{dv:?}");
+        }
     }
 }

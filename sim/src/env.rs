@@ -54,10 +54,11 @@ pub struct G1Env {
     next_random_push: u32,
     /// The episode step of the latest push of this episode (random, scheduled or evaluation).
     last_push_step: Option<u32>,
-    /// The speed change of that push, m/s. It only describes the episode (evaluations attribute
-    /// falls to pushes by it), so it is not saved: saved env states keep their format.
+    /// The velocity change of that push in the base's yaw frame at the push (forward, left),
+    /// m/s. It only describes the episode (evaluations put falls down to pushes by it), so it is
+    /// not saved: saved env states keep their format.
     #[serde(skip)]
-    last_push_speed: Option<f32>,
+    last_push_dv: Option<[f32; 2]>,
     eval_pushes: Vec<PushEvent>,
     fifo: VecDeque<[f32; N_JOINTS]>,
     last_action: [f32; N_JOINTS],
@@ -165,7 +166,7 @@ impl G1Env {
             time_limit,
             next_random_push: u32::MAX,
             last_push_step: None,
-            last_push_speed: None,
+            last_push_dv: None,
             eval_pushes: Vec::new(),
             fifo: VecDeque::with_capacity(MAX_DELAY_STEPS as usize + 1),
             last_action: [0.0; N_JOINTS],
@@ -215,10 +216,17 @@ impl G1Env {
         self.last_push_step.map(|s| self.step_in_episode - s)
     }
 
-    /// The speed change of the latest push of the current episode, m/s (None before its first,
-    /// and in an episode restored from a saved state until its next push).
+    /// The velocity change of the latest push of the current episode in the base's yaw frame
+    /// at the push, (forward, left) in m/s (None before its first, and in an episode restored
+    /// from a saved state until its next push).
+    pub fn last_push_dv(&self) -> Option<[f32; 2]> {
+        self.last_push_step.and(self.last_push_dv)
+    }
+
+    /// The speed change of the latest push of the current episode, m/s (None as for
+    /// [`Self::last_push_dv`]).
     pub fn last_push_speed(&self) -> Option<f32> {
-        self.last_push_step.and(self.last_push_speed)
+        self.last_push_dv().map(|[f, l]| f.hypot(l))
     }
 
     /// Control steps into the current episode.
@@ -325,7 +333,7 @@ impl G1Env {
         self.world = G1World::build(&self.robot, &self.cfg.physics, &self.dynamics, &self.ground, pose, &q);
         self.step_in_episode = 0;
         self.last_push_step = None;
-        self.last_push_speed = None;
+        self.last_push_dv = None;
         self.fifo.clear();
         self.last_action = [0.0; N_JOINTS];
         self.prev_qd = self.world.joint_velocities();
@@ -411,9 +419,7 @@ impl G1Env {
             // A curriculum at scale 0 draws the push (the random stream stays the same) but
             // gives none: the episode has not been pushed.
             if mag > 0.0 {
-                self.world.push(Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
-                self.last_push_step = Some(step);
-                self.last_push_speed = Some(mag);
+                self.record_push(step, Vector::new(mag * dir.cos(), mag * dir.sin(), 0.0));
             }
             if random_due {
                 self.schedule_random_push();
@@ -421,10 +427,17 @@ impl G1Env {
         }
         let evals: Vec<PushEvent> = self.eval_pushes.iter().filter(|e| e.step == step).copied().collect();
         for e in evals {
-            self.world.push(Vector::new(e.dv[0], e.dv[1], 0.0));
-            self.last_push_step = Some(step);
-            self.last_push_speed = Some(e.dv[0].hypot(e.dv[1]));
+            self.record_push(step, Vector::new(e.dv[0], e.dv[1], 0.0));
         }
+    }
+
+    /// Pushes the base by `dv` (world frame) at episode step `step`, and remembers the push.
+    fn record_push(&mut self, step: u32, dv: Vector) {
+        let yaw = Rotation::from_rotation_z(yaw_of(&self.world.base_pose().rotation));
+        let [forward, left, _] = rotate_inv(&yaw, dv);
+        self.world.push(dv);
+        self.last_push_step = Some(step);
+        self.last_push_dv = Some([forward, left]);
     }
 
     /// The action the motors act on now: the one from `delay_steps` control steps ago (zero

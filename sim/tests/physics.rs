@@ -539,9 +539,42 @@ fn the_latest_push_speed_is_the_one_applied_and_a_reset_clears_it() {
     while env.steps_since_push().is_none() {
         env.step(&[0.0; 12]);
     }
-    assert_eq!(env.last_push_speed(), Some(0.5), "a 1 m/s push at scale 0.5");
+    let speed = env.last_push_speed().expect("pushed");
+    assert!((speed - 0.5).abs() < 1e-5, "a 1 m/s push at scale 0.5: {speed}");
     env.reset();
     assert_eq!(env.last_push_speed(), None, "a reset forgets the last episode's push");
+}
+
+/// An evaluation push to the robot's left reads as a push to its left in the yaw frame
+/// (`last_push_dv` is (forward, left)), whatever way the robot faces in the world.
+#[test]
+fn a_push_to_the_robots_left_is_reported_in_its_own_frame() {
+    let mut cfg = config(HOLD);
+    cfg.task.reset.random_yaw = true;
+    let mut env = env_with(cfg, DynamicsPins::default());
+    let heading_now = |env: &G1Env| {
+        let facing = env.world().base_pose().rotation * Vector::X;
+        Vector::new(facing.x, facing.y, 0.0).normalize()
+    };
+    // Face well away from the world's x axis, so the world and the robot's frames differ.
+    env.reset();
+    while heading_now(&env).y.abs() < 0.5 {
+        env.reset();
+    }
+    let heading = heading_now(&env);
+    let left = Vector::new(-heading.y, heading.x, 0.0) * 1.5;
+    env.set_eval_pushes(vec![PushEvent {
+        step: 1,
+        dv: [left.x, left.y],
+    }]);
+    while env.steps_since_push().is_none() {
+        env.step(&[0.0; 12]);
+    }
+    let [forward, leftward] = env.last_push_dv().expect("pushed");
+    assert!(
+        forward.abs() < 1e-3 && (leftward - 1.5).abs() < 1e-3,
+        "{forward}, {leftward}"
+    );
 }
 
 /// Everything a randomized rollout of flailing, falling, pushed robots produces lies within the
