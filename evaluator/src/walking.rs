@@ -13,9 +13,10 @@
 //! (t >= 2 s, leaving out the 2 s after each push) is at most 0.25 m/s.
 //!
 //! Each randomized condition also says where its falls come from ([`Falls`]): how many came
-//! within 3 s of a push, the fall rate per push-speed band, and per dynamics factor the fall rate
-//! of the episodes drawn from the low and the high third of its range, so a result reads as
-//! "the 2 m/s pushes fell it" or "low friction fell it", not only as a survival figure.
+//! within 3 s of a push, the pushes and the falls after them per push-speed band and per push
+//! direction in the robot's frame, and per dynamics factor the fall rate of the episodes drawn
+//! from the low and the high third of its range, so a result reads as "the 2 m/s pushes against
+//! its walk fell it" or "low friction fell it", not only as a survival figure.
 
 use serde::{Deserialize, Serialize};
 use sim::config::RandomizationConfig;
@@ -105,7 +106,8 @@ pub struct Falls {
     /// falls put down to one of them.
     pub by_push_speed: Vec<PushBand>,
     /// The same per push direction in the robot's yaw frame ([`PUSH_SECTORS`]: a quarter of the
-    /// circle each, "forward" pushing the robot the way it faces).
+    /// circle each; "forward" is a velocity change toward the way the robot faces, "backward"
+    /// one toward its back, against its walk).
     #[serde(default)]
     pub by_push_direction: Vec<PushSector>,
     /// Per randomized dynamics factor: the episodes drawn from the low and the high third of its
@@ -135,7 +137,9 @@ pub struct PushSector {
     pub falls_after: usize,
 }
 
-/// Push-direction sectors, counter-clockwise from the robot's facing direction.
+/// Push-direction sectors of the velocity change, counter-clockwise from the robot's facing
+/// direction; a push exactly on a boundary (±45°, ±135°) goes to the next sector
+/// counter-clockwise.
 pub const PUSH_SECTORS: [&str; 4] = ["forward", "left", "backward", "right"];
 
 /// The sector of a push of `dv` (forward, left) in the robot's yaw frame.

@@ -556,15 +556,16 @@ fn a_push_to_the_robots_left_is_reported_in_its_own_frame() {
         let facing = env.world().base_pose().rotation * Vector::X;
         Vector::new(facing.x, facing.y, 0.0).normalize()
     };
-    // Face well away from the world's x axis, so the world and the robot's frames differ.
+    // Face away from both world axes, so that neither the world frame nor a rotation the wrong
+    // way gives the robot's frame.
     env.reset();
-    while heading_now(&env).y.abs() < 0.5 {
+    while heading_now(&env).x.abs() < 0.3 || heading_now(&env).y.abs() < 0.3 {
         env.reset();
     }
     let heading = heading_now(&env);
     let left = Vector::new(-heading.y, heading.x, 0.0) * 1.5;
     env.set_eval_pushes(vec![PushEvent {
-        step: 1,
+        step: 0,
         dv: [left.x, left.y],
     }]);
     while env.steps_since_push().is_none() {
