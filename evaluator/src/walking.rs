@@ -202,18 +202,15 @@ pub fn evaluate(
     threads: usize,
 ) -> anyhow::Result<WalkingEval> {
     let cfg = in_distribution(task);
-    let eps: Vec<EpisodeSummary> = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?
-        .into_iter()
-        .map(|r| r.summary)
-        .collect();
-    let (full, mean_return) = outcome_shares(&eps);
-    let mean_track = mean_finite(eps.iter().map(|e| e.tracking_error_xy as f64));
+    let records = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
+    let (full, mean_return) = outcome_shares(&records);
+    let mean_track = mean_finite(records.iter().map(|r| r.summary.tracking_error_xy as f64));
     Ok(WalkingEval {
         policy_version: driver.policy_version(),
-        episodes: eps.len(),
+        episodes: records.len(),
         eval_seed: seed,
         timeout_fraction: full,
-        mean_length: eps.iter().map(|e| e.length as f64).sum::<f64>() / eps.len() as f64,
+        mean_length: records.iter().map(|r| r.summary.length as f64).sum::<f64>() / records.len() as f64,
         mean_return,
         tracking_error_xy: finite(mean_track),
         walking: full >= 0.95 && mean_track <= 0.15,
@@ -222,11 +219,14 @@ pub fn evaluate(
     })
 }
 
-/// The fraction of `eps` that reached the time limit, and their mean return.
-fn outcome_shares(eps: &[EpisodeSummary]) -> (f64, f64) {
-    let n = eps.len() as f64;
-    let full = eps.iter().filter(|e| !e.reason.is_termination()).count() as f64 / n;
-    (full, eps.iter().map(|e| e.total_reward as f64).sum::<f64>() / n)
+/// The fraction of `records` that reached the time limit, and their mean return.
+fn outcome_shares(records: &[EpisodeRecord]) -> (f64, f64) {
+    let n = records.len() as f64;
+    let full = records.iter().filter(|r| !r.summary.reason.is_termination()).count() as f64 / n;
+    (
+        full,
+        records.iter().map(|r| r.summary.total_reward as f64).sum::<f64>() / n,
+    )
 }
 
 /// The "walks under randomization" evaluation: the episodes of `evaluate` under the `randomized`
@@ -247,13 +247,15 @@ pub fn evaluate_under_randomization(
         let records = run_full_episodes(driver, cfg, episodes, envs, seed, threads)?;
         let after_push_steps = (FALL_AFTER_PUSH_S / dt).round() as u32;
         let falls = falls(&records, after_push_steps, push_magnitude, &randomization);
-        let eps: Vec<EpisodeSummary> = records.iter().map(|r| r.summary.clone()).collect();
-        let (full, mean_return) = outcome_shares(&eps);
+        let (full, mean_return) = outcome_shares(&records);
         let mean_track = mean_finite(records.iter().map(|r| r.tracking_outside_pushes));
         Ok(RandomizedOutcome {
-            episodes: eps.len(),
+            episodes: records.len(),
             full_episode_fraction: full,
-            diverged: eps.iter().filter(|e| e.reason == sim::EndReason::Diverged).count(),
+            diverged: records
+                .iter()
+                .filter(|r| r.summary.reason == sim::EndReason::Diverged)
+                .count(),
             mean_return,
             tracking_error_xy_outside_pushes: finite(mean_track),
             meets_criterion: full >= 0.8 && mean_track <= 0.25,

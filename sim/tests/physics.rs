@@ -488,9 +488,9 @@ fn the_randomization_scale_decides_the_sampled_dynamics() {
     );
 }
 
-/// Horizontal base speed at the end of the first control step that pushed, with random pushes
-/// of exactly 1 m/s every 0.1 s under a curriculum that scales pushes, at `scale`.
-fn speed_after_first_push(scale: f32) -> Option<f32> {
+/// A freshly reset env with random pushes of exactly 1 m/s every 0.1 s under a curriculum that
+/// scales pushes, at `scale`.
+fn env_pushed_every_tenth_of_a_second(scale: f32) -> G1Env {
     let mut cfg = config(HOLD);
     cfg.task.pushes.enabled = true;
     cfg.task.pushes.magnitude = [1.0, 1.0];
@@ -501,6 +501,13 @@ fn speed_after_first_push(scale: f32) -> Option<f32> {
     let mut env = env_with(cfg, DynamicsPins::default());
     env.set_randomization_scale(scale);
     env.reset();
+    env
+}
+
+/// Horizontal base speed at the end of the first control step that pushed, in
+/// [`env_pushed_every_tenth_of_a_second`] at `scale`.
+fn speed_after_first_push(scale: f32) -> Option<f32> {
+    let mut env = env_pushed_every_tenth_of_a_second(scale);
     for _ in 0..30 {
         env.step(&[0.0; 12]);
         if env.steps_since_push().is_some() {
@@ -525,16 +532,7 @@ fn a_push_scaling_curriculum_gives_no_push_at_zero_and_half_pushes_at_half_scale
 /// included), which the evaluation puts falls down to, and forgets it at a reset.
 #[test]
 fn the_latest_push_speed_is_the_one_applied_and_a_reset_clears_it() {
-    let mut cfg = config(HOLD);
-    cfg.task.pushes.enabled = true;
-    cfg.task.pushes.magnitude = [1.0, 1.0];
-    cfg.task.pushes.interval_s = [0.1, 0.1];
-    cfg.task.pushes.scheduled_steps = vec![];
-    cfg.task.randomization_curriculum.enabled = true;
-    cfg.task.randomization_curriculum.scale_pushes = true;
-    let mut env = env_with(cfg, DynamicsPins::default());
-    env.set_randomization_scale(0.5);
-    env.reset();
+    let mut env = env_pushed_every_tenth_of_a_second(0.5);
     assert_eq!(env.last_push_speed(), None, "no push before the first");
     while env.steps_since_push().is_none() {
         env.step(&[0.0; 12]);
