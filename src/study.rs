@@ -4,7 +4,7 @@
 #[derive(Debug, clap::Args)]
 pub struct StudyArgs {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget the MLP needed to
-    /// walk under randomization (36.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// walk under randomization (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines; `smoke`: two
     /// MLP seeds on `flat` in minutes, a check that a machine or a swarm runs a study end to end.
     #[arg(long, value_parser = ["pilot", "paper", "smoke"])]

@@ -131,6 +131,11 @@ impl Collector {
         self.venv.set_randomization_scale(scale);
     }
 
+    /// Switches the envs' pushes to the task's late regime (`task.pushes.late`) or back.
+    pub fn set_late_pushes(&mut self, late: bool) {
+        self.venv.set_late_pushes(late);
+    }
+
     /// Envs whose physics diverged so far.
     pub fn n_diverged(&self) -> u64 {
         self.venv.n_diverged()

@@ -52,6 +52,8 @@ struct Policy {
     sent_unix_ns: u64,
     /// The randomization curriculum's scale to collect with.
     randomization_scale: f32,
+    /// Whether to collect with the task's late push regime.
+    late_pushes: bool,
 }
 
 fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
@@ -63,6 +65,7 @@ fn policy_from(w: &Weights, sim_preset: &str) -> anyhow::Result<Policy> {
         identity: (w.learner_epoch, w.version, w.round),
         sent_unix_ns: w.sent_unix_ns,
         randomization_scale: w.randomization_scale,
+        late_pushes: w.late_pushes,
     })
 }
 
@@ -431,6 +434,7 @@ pub fn run(bus: Bus, keys: Keys, args: &ActorRun, shutdown: &Shutdown) -> anyhow
         }
         let t0 = Instant::now();
         collector.set_randomization_scale(policy.randomization_scale);
+        collector.set_late_pushes(policy.late_pushes);
         let rollout = collector.collect(&policy.model, &policy.normalizer)?;
         let origin = ChunkOrigin {
             header: &header,
@@ -573,7 +577,11 @@ mod tests {
                 .collect();
             normalizer.update(&batch);
             let header = Header::new("r", 5);
-            let w = rollout::weights_message(&model, &normalizer, 42, &header, (7, 1), 1.0)?;
+            let collect = rollout::CollectWith {
+                randomization_scale: 0.75,
+                late_pushes: true,
+            };
+            let w = rollout::weights_message(&model, &normalizer, 42, &header, (7, 1), collect)?;
             let expect = Expect {
                 run_id: "r".into(),
                 config_hash: 5,
@@ -582,6 +590,8 @@ mod tests {
             let w = decode_weights(&w.encode_to_vec(), &expect)?;
             let p = policy_from(&w, "flat/train/isaaclab")?;
             assert_eq!((p.version, p.identity), (42, (7, 42, 1)));
+            // How the learner asked for this version's rollouts to be collected.
+            assert_eq!((p.randomization_scale, p.late_pushes), (0.75, true));
             assert_eq!(p.normalizer.count, normalizer.count);
             assert_eq!(p.normalizer.mean, normalizer.mean);
             assert_eq!(p.normalizer.variance(), normalizer.variance());

@@ -34,5 +34,7 @@ pub fn under_randomization(task: SimConfig, pushes: bool) -> anyhow::Result<SimC
     p.magnitude = [0.5, 2.0];
     p.scheduled_steps = vec![];
     p.interval_s = [5.0, 10.0];
+    // Whatever regime the training used late: the criterion's pushes are these.
+    p.late = None;
     Ok(cfg)
 }

@@ -176,6 +176,8 @@ fn train(
         // blow up the inputs of the first rollout.
         let frozen = trainer.normalizer().clone();
         collector.set_randomization_scale(randomization_scale);
+        let late_pushes = cfg.sim.task.pushes.late_at(trainer.env_steps());
+        collector.set_late_pushes(late_pushes);
         let rollout = collector.collect(trainer.model(), &frozen)?;
         let mut agg = EpisodeAgg::default();
         for (_, ep) in &rollout.episodes {
@@ -196,6 +198,7 @@ fn train(
             build,
         );
         line.randomization_scale = Some(randomization_scale);
+        line.late_pushes = cfg.sim.task.pushes.late.map(|_| late_pushes);
         randomization_scale = agg.next_randomization_scale(cfg, randomization_scale);
         let path = || format!("writing {}", dir.join("metrics.jsonl").display());
         writeln!(metrics, "{}", line.to_json()).with_context(path)?;

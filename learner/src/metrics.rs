@@ -79,6 +79,10 @@ pub struct IterationMetrics {
     /// The randomization curriculum's scale the iteration collected at.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub randomization_scale: Option<f32>,
+    /// Whether the iteration collected with the task's late push regime (absent where the task
+    /// has none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub late_pushes: Option<bool>,
     /// Time the learner waited for chunks, s (the learner service).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_waiting_s: Option<f64>,
@@ -270,6 +274,7 @@ pub fn metrics_line(
         action_std: report.action_std,
         diverged_total,
         randomization_scale: None,
+        late_pushes: None,
         time_waiting_s: None,
         ingest: None,
         bus: None,

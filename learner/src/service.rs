@@ -463,7 +463,10 @@ impl Learner {
             self.trainer.iteration(),
             &self.header,
             (self.epoch, round),
-            self.randomization_scale,
+            rollout::CollectWith {
+                randomization_scale: self.randomization_scale,
+                late_pushes: self.cfg.sim.task.pushes.late_at(self.trainer.env_steps()),
+            },
         )?;
         Ok(w.encode_to_vec())
     }
@@ -722,6 +725,8 @@ impl Learner {
         let history_len = self.shape.history_len;
         let assembled = crate::ingest::assemble(&refs, history_len, self.cfg.model.obs_dim, self.cfg.model.act_dim);
         let t_wait = t_iter.elapsed().as_secs_f64();
+        // The push regime the weights were broadcast with, which the actors collected with.
+        let late_pushes = self.cfg.sim.task.pushes.late_at(self.trainer.env_steps());
         // At the scale the weights were broadcast with, which the actors collected at.
         let report = self
             .trainer
@@ -755,6 +760,7 @@ impl Learner {
         );
         line.time_waiting_s = Some(t_wait);
         line.randomization_scale = Some(self.randomization_scale);
+        line.late_pushes = self.cfg.sim.task.pushes.late.map(|_| late_pushes);
         self.randomization_scale = agg.next_randomization_scale(&self.cfg, self.randomization_scale);
         let (secs, bytes, msgs) = std::mem::take(&mut self.ingest);
         line.ingest = Some(Ingest {

@@ -16,4 +16,4 @@ pub mod weights;
 
 pub use history::{TokenStream, window};
 pub use storage::{HistoryStore, RecurrentStore, RolloutStorage, history_input};
-pub use weights::{ReceivedPolicy, policy_from_checkpoint, policy_from_weights, unix_ns, weights_message};
+pub use weights::{CollectWith, ReceivedPolicy, policy_from_checkpoint, policy_from_weights, unix_ns, weights_message};

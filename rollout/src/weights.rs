@@ -8,16 +8,26 @@ use policy::checkpoint::{MODEL_FORMAT_VERSION, ModelMeta, model_from_bytes, weig
 use policy::{ActorCritic, ObsNormalizer};
 use proto::{CheckpointBytes, Header, Weights};
 
-/// The weights message of `model` at `version`, with the normalizer frozen for it and the
-/// randomization curriculum's `randomization_scale` for the rollouts of this version;
-/// `(epoch, round)` identify the learner process and the re-send.
+/// How the rollouts of one weights version are collected: the randomization curriculum's
+/// scale, and whether pushes follow the task's late regime.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CollectWith {
+    /// The randomization curriculum's scale.
+    pub randomization_scale: f32,
+    /// Whether pushes follow `task.pushes.late`.
+    pub late_pushes: bool,
+}
+
+/// The weights message of `model` at `version`, with the normalizer frozen for it and how the
+/// rollouts of this version are collected; `(epoch, round)` identify the learner process and
+/// the re-send.
 pub fn weights_message(
     model: &ActorCritic,
     normalizer: &ObsNormalizer,
     version: u64,
     header: &Header,
     (epoch, round): (u64, u32),
-    randomization_scale: f32,
+    collect: CollectWith,
 ) -> anyhow::Result<Weights> {
     let safetensors = weights_bytes(model)?;
     Ok(Weights {
@@ -30,7 +40,8 @@ pub fn weights_message(
         learner_epoch: epoch,
         round,
         sent_unix_ns: unix_ns(),
-        randomization_scale,
+        randomization_scale: collect.randomization_scale,
+        late_pushes: collect.late_pushes,
     })
 }
 

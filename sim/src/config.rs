@@ -585,6 +585,9 @@ pub struct PushConfig {
     pub scheduled_steps: Vec<u32>,
     /// Interval range between random pushes, seconds.
     pub interval_s: Range,
+    /// A second push regime for training once a policy walks (absent: one regime throughout).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub late: Option<LatePushes>,
 }
 
 impl Default for PushConfig {
@@ -594,6 +597,36 @@ impl Default for PushConfig {
             magnitude: [0.0, 0.0],
             scheduled_steps: vec![],
             interval_s: [5.0, 10.0],
+            late: None,
+        }
+    }
+}
+
+/// Harder, more frequent pushes late in training: once a run has trained `from_env_steps` env
+/// steps, every push of a training env (random or scheduled) draws its magnitude from
+/// `magnitude` and the time to the next random push from `interval_s`. Why: a policy that walks under randomization falls
+/// mostly to the strongest pushes of the task's range (docs/runs/LEDGER.md, `gate-mlp-entfork`),
+/// and in 20 s episodes with pushes 5-10 s apart it meets few of them. The trainer (`dynamite
+/// train`, the learner service) switches the regime by the env steps trained, so a resume is
+/// exact; evaluations never use it.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LatePushes {
+    /// The env steps a run has trained before its rollouts use this regime (the default: the
+    /// 3,000 iterations of 12,288 env steps the gate's MLP walked under randomization with).
+    pub from_env_steps: u64,
+    /// Push magnitude range (horizontal velocity change) in m/s.
+    pub magnitude: Range,
+    /// Interval range between random pushes, seconds.
+    pub interval_s: Range,
+}
+
+impl Default for LatePushes {
+    fn default() -> Self {
+        Self {
+            from_env_steps: 36_864_000,
+            magnitude: [0.5, 2.5],
+            interval_s: [2.5, 5.0],
         }
     }
 }
@@ -601,7 +634,25 @@ impl Default for PushConfig {
 impl PushConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         check_range(self.magnitude, "task.pushes.magnitude", [0.0, 20.0])?;
-        check_range(self.interval_s, "task.pushes.interval_s", [0.1, 1000.0])
+        check_range(self.interval_s, "task.pushes.interval_s", [0.1, 1000.0])?;
+        if let Some(late) = &self.late {
+            check_range(late.magnitude, "task.pushes.late.magnitude", [0.0, 20.0])?;
+            check_range(late.interval_s, "task.pushes.late.interval_s", [0.1, 1000.0])?;
+        }
+        Ok(())
+    }
+
+    /// Whether the rollouts collected after `env_steps_trained` env steps use the late regime.
+    pub fn late_at(&self, env_steps_trained: u64) -> bool {
+        self.late.is_some_and(|late| env_steps_trained >= late.from_env_steps)
+    }
+
+    /// The magnitude and interval ranges of a push under the late regime or not.
+    pub fn ranges(&self, late: bool) -> (Range, Range) {
+        match self.late {
+            Some(l) if late => (l.magnitude, l.interval_s),
+            _ => (self.magnitude, self.interval_s),
+        }
     }
 }
 

@@ -59,6 +59,11 @@ pub struct G1Env {
     /// not saved: saved env states keep their format.
     #[serde(skip)]
     last_push_dv: Option<[f32; 2]>,
+    /// Whether pushes follow the task's late regime (`task.pushes.late`). The trainer sets it
+    /// before every rollout from the iteration, so it is not saved: saved env states keep their
+    /// format.
+    #[serde(skip)]
+    late_pushes: bool,
     eval_pushes: Vec<PushEvent>,
     fifo: VecDeque<[f32; N_JOINTS]>,
     last_action: [f32; N_JOINTS],
@@ -167,6 +172,7 @@ impl G1Env {
             next_random_push: u32::MAX,
             last_push_step: None,
             last_push_dv: None,
+            late_pushes: false,
             eval_pushes: Vec::new(),
             fifo: VecDeque::with_capacity(MAX_DELAY_STEPS as usize + 1),
             last_action: [0.0; N_JOINTS],
@@ -278,6 +284,12 @@ impl G1Env {
         self.randomization_scale = scale.clamp(0.0, 1.0);
     }
 
+    /// Switches pushes to the task's late regime (`task.pushes.late`) or back; the push already
+    /// scheduled stays, the ones after it follow the regime.
+    pub fn set_late_pushes(&mut self, late: bool) {
+        self.late_pushes = late;
+    }
+
     /// Pins factors for every following episode (takes effect at the next reset).
     pub fn set_pins(&mut self, pins: DynamicsPins) {
         self.pins = pins;
@@ -386,10 +398,11 @@ impl G1Env {
         let p = &self.cfg.task.pushes;
         self.next_random_push = if p.enabled {
             let dt = self.cfg.control_dt_s();
-            let s = if p.interval_s[0] < p.interval_s[1] {
-                self.rng.random_range(p.interval_s[0]..=p.interval_s[1])
+            let (_, interval_s) = p.ranges(self.late_pushes);
+            let s = if interval_s[0] < interval_s[1] {
+                self.rng.random_range(interval_s[0]..=interval_s[1])
             } else {
-                p.interval_s[0]
+                interval_s[0]
             };
             self.step_in_episode + (s / dt).round().max(1.0) as u32
         } else {
@@ -413,7 +426,7 @@ impl G1Env {
         let random_due = step >= self.next_random_push;
         let scheduled = p.enabled && p.scheduled_steps.contains(&step);
         if random_due || scheduled {
-            let [lo, hi] = p.magnitude;
+            let ([lo, hi], _) = p.ranges(self.late_pushes);
             let mag = if lo < hi { self.rng.random_range(lo..=hi) } else { lo } * self.push_scale();
             let dir = self.rng.random_range(0.0..std::f32::consts::TAU);
             // A curriculum at scale 0 draws the push (the random stream stays the same) but

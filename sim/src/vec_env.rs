@@ -122,6 +122,13 @@ impl VecEnv {
         }
     }
 
+    /// Switches every env's pushes to the task's late regime or back (`G1Env::set_late_pushes`).
+    pub fn set_late_pushes(&mut self, late: bool) {
+        for e in &mut self.envs {
+            e.set_late_pushes(late);
+        }
+    }
+
     /// Resets every env now.
     pub fn reset_all(&mut self) {
         self.pool.install(|| self.envs.par_iter_mut().for_each(|e| e.reset()));

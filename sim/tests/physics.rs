@@ -543,6 +543,60 @@ fn the_latest_push_speed_is_the_one_applied_and_a_reset_clears_it() {
     assert_eq!(env.last_push_speed(), None, "a reset forgets the last episode's push");
 }
 
+/// The late push regime, once switched on, sets the magnitude of every following push and the
+/// interval after the push already scheduled; without the switch the task's own regime holds.
+#[test]
+fn the_late_push_regime_sets_magnitudes_and_intervals_once_switched_on() {
+    let mut cfg = config(HOLD);
+    cfg.task.pushes.enabled = true;
+    cfg.task.pushes.magnitude = [0.2, 0.2];
+    cfg.task.pushes.interval_s = [0.1, 0.1];
+    cfg.task.pushes.scheduled_steps = vec![];
+    cfg.task.pushes.late = Some(sim::config::LatePushes {
+        from_env_steps: 0,
+        magnitude: [0.3, 0.3],
+        interval_s: [0.3, 0.3],
+    });
+    // (control steps since the env started, push speed) of each push within `steps` steps,
+    // switching the late regime on right after the first push when `switch` is set.
+    let pushes = |switch: bool, steps: u32| {
+        let mut env = env_with(cfg.clone(), DynamicsPins::default());
+        env.reset();
+        let mut out: Vec<(u32, f32)> = vec![];
+        let mut since = None;
+        for step in 0..steps {
+            env.step(&[0.0; 12]);
+            let now = env.steps_since_push();
+            if now.is_some() && (since.is_none() || now < since) {
+                out.push((step, env.last_push_speed().expect("pushed")));
+                if switch && out.len() == 1 {
+                    env.set_late_pushes(true);
+                }
+            }
+            since = now;
+        }
+        out
+    };
+    let base = pushes(false, 40);
+    assert!(base.len() >= 7, "a push every 5 steps: {base:?}");
+    assert!(base.iter().all(|&(_, s)| (s - 0.2).abs() < 1e-5), "{base:?}");
+    assert!(base.windows(2).all(|w| w[1].0 - w[0].0 == 5), "{base:?}");
+    let late = pushes(true, 40);
+    assert!(late.len() >= 3, "{late:?}");
+    let first = late[0].0;
+    let steps: Vec<u32> = late.iter().map(|&(s, _)| s - first).collect();
+    assert_eq!(
+        &steps[..3],
+        &[0, 5, 20],
+        "the scheduled push, then one every 15 steps: {late:?}"
+    );
+    assert!(
+        (late[0].1 - 0.2).abs() < 1e-5,
+        "the first push came before the switch: {late:?}"
+    );
+    assert!(late[1..].iter().all(|&(_, s)| (s - 0.3).abs() < 1e-5), "{late:?}");
+}
+
 /// An evaluation push to the robot's left reads as a push to its left in the yaw frame
 /// (`last_push_dv` is (forward, left)), whatever way the robot faces in the world.
 #[test]

@@ -474,6 +474,15 @@ fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
         let defaults = Table::try_from(ppo::LateEntropy::default()).context("ppo.late_entropy defaults")?;
         ppo.insert("late_entropy".into(), Value::Table(defaults));
     }
+    if let Some(rest) = path.strip_prefix("task.pushes.late.")
+        && !rest.is_empty()
+        && let Some(Value::Table(task)) = table.get_mut("task")
+        && let Some(Value::Table(pushes)) = task.get_mut("pushes")
+        && !pushes.contains_key("late")
+    {
+        let defaults = Table::try_from(sim::config::LatePushes::default()).context("task.pushes.late defaults")?;
+        pushes.insert("late".into(), Value::Table(defaults));
+    }
     Ok(())
 }
 
@@ -590,7 +599,7 @@ mod tests {
     /// trains on NaN).
     #[test]
     fn out_of_range_values_are_refused_naming_the_key() {
-        let cases: [(&str, &str, &str); 35] = [
+        let cases: [(&str, &str, &str); 37] = [
             ("dynamite", "model.n_heads=0", "model.n_heads"),
             ("dynamite", "model.n_heads=3", "model.n_heads"),
             ("transformer", "model.history_len=0", "model.history_len"),
@@ -618,6 +627,16 @@ mod tests {
             ("mlp", "ppo.entropy_coef=nan", "ppo.entropy_coef"),
             ("mlp", "ppo.late_entropy.coef=-0.1", "ppo.late_entropy.coef"),
             ("mlp", "ppo.late_entropy.from_scale=1.5", "ppo.late_entropy.from_scale"),
+            (
+                "mlp",
+                "task.pushes.late.magnitude=[2.0, 1.0]",
+                "task.pushes.late.magnitude",
+            ),
+            (
+                "mlp",
+                "task.pushes.late.interval_s=[0.0, 1.0]",
+                "task.pushes.late.interval_s",
+            ),
             ("mlp", "ppo.value_coef=-1.0", "ppo.value_coef"),
             ("dynamite", "ppo.aux_weight=-0.1", "ppo.aux_weight"),
             ("mlp", "ppo.max_grad_norm=-1.0", "ppo.max_grad_norm"),
@@ -713,6 +732,35 @@ mod tests {
         let text = late.to_toml().expect("toml");
         assert!(text.contains("late_entropy"), "{text}");
         assert_eq!(RunConfig::from_toml(&text).expect("read back").ppo, late.ppo);
+    }
+
+    #[test]
+    fn late_pushes_apply_from_their_env_steps_and_are_written_only_when_set() {
+        let plain = args("randomized", &[]).resolve_run().expect("plain");
+        let pushes = &plain.sim.task.pushes;
+        assert!(!pushes.late_at(0) && !pushes.late_at(u64::MAX));
+        assert_eq!(pushes.ranges(true), (pushes.magnitude, pushes.interval_s));
+        assert!(
+            !plain.to_toml().expect("toml").contains("[task.pushes.late]"),
+            "a configuration without them keeps its text, so runs started before them still resume"
+        );
+        let late = args("randomized", &["task.pushes.late.from_env_steps=1000"])
+            .resolve_run()
+            .expect("late");
+        let pushes = &late.sim.task.pushes;
+        assert_eq!(
+            (pushes.late_at(999), pushes.late_at(1000), pushes.late_at(1001)),
+            (false, true, true)
+        );
+        assert_eq!(pushes.ranges(false), ([0.5, 2.0], [5.0, 10.0]), "the task's own regime");
+        assert_eq!(
+            pushes.ranges(true),
+            ([0.5, 2.5], [2.5, 5.0]),
+            "the late regime's defaults"
+        );
+        let text = late.to_toml().expect("toml");
+        assert!(text.contains("[task.pushes.late]"), "{text}");
+        assert_eq!(RunConfig::from_toml(&text).expect("read back").sim.task.pushes, *pushes);
     }
 
     #[test]

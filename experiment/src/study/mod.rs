@@ -26,7 +26,7 @@ const CHECKPOINT_EVERY: u64 = 20;
 #[derive(Debug, Clone)]
 pub struct StudyRun {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget the MLP needed to
-    /// walk under randomization (36.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// walk under randomization (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
     pub preset: String,
     /// Print the grid and its estimated cost; run nothing.
@@ -72,7 +72,13 @@ pub struct Preset {
 /// The protocol the gate found for training on `randomized` (docs/runs/LEDGER.md), one rule for
 /// every arm: the randomization ranges and the push magnitudes grow from the nominal point to the
 /// task's full width as the runs walk, the entropy coefficient drops from 0.01 to 0.002 once
-/// the curriculum has reached scale 0.9, and the adaptive learning rate stays in [1e-5, 1e-3].
+/// the curriculum has reached scale 0.9, the adaptive learning rate stays in [1e-5, 1e-3], and
+/// after 36.9 M env steps (the budget the MLP walked under randomization with) pushes come
+/// harder and more often (`task.pushes.late`: U(0.5, 2.5) m/s every 2.5-5 s instead of
+/// U(0.5, 2.0) every 5-10 s). Why the last: the walking policies fell mostly to the top third
+/// of the evaluation's push range, and 6 M more env steps at the task's own pushes did not
+/// change that (the LSTM's push survival fell from 65 % to 53 %); 3 M env steps under the late
+/// regime took the MLP from 76.5 % to 88.5 % (docs/runs/LEDGER.md, `gate-mlp-latepush`).
 ///
 /// The rate's cap was first set for the attention models alone, after they failed without it
 /// (BENCHMARKS.md, "learning-rate bound"); here it is one bound for every arm. It costs the MLP
@@ -90,6 +96,11 @@ lr_bounds = [1e-5, 1e-3]
 [ppo.late_entropy]
 coef = 0.002
 from_scale = 0.9
+
+[task.pushes.late]
+from_env_steps = 36864000
+magnitude = [0.5, 2.5]
+interval_s = [2.5, 5.0]
 ";
 
 /// One run of the grid.
@@ -129,9 +140,11 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
                 .collect(),
             tasks: vec!["randomized"],
             // The budget the MLP needed to walk under randomization in the gate (3,000 iterations
-            // of 512 envs, 36.9 M env steps).
+            // of 512 envs, 36.9 M env steps), then 250 iterations (3.1 M) under the protocol's
+            // late pushes, after which its gate run met the pushed criterion (88.5 % of 200
+            // episodes; docs/runs/LEDGER.md, `gate-mlp-latepush`).
             n_envs: 512,
-            iterations: 3000,
+            iterations: 3250,
             episodes_per_level: 6,
             id_episodes: 24,
             eval_seed: 42,
@@ -477,7 +490,11 @@ mod tests {
             [("mlp", 1), ("lstm", 1), ("dynamite", 1)]
         );
         assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
-        assert_eq!(p.env_steps_per_run(), 36_864_000, "the MLP gate's budget");
+        assert_eq!(
+            p.env_steps_per_run(),
+            39_936_000,
+            "the MLP gate's budget, late pushes included"
+        );
         assert_eq!(p.protocol, GATE_PROTOCOL);
     }
 
@@ -497,9 +514,17 @@ mod tests {
                 cfg.ppo.late_entropy,
                 cfg.sim.task.randomization_curriculum.enabled,
                 cfg.sim.task.randomization_curriculum.scale_pushes,
+                cfg.sim.task.pushes.late,
             );
             assert_eq!(rule.0, [1e-5, 1e-3], "{}: the rate's bounds", cell.model);
             assert!(rule.3 && rule.4, "{}: the curriculum", cell.model);
+            let late = rule.5.expect("the late push regime");
+            assert_eq!(
+                (late.from_env_steps, late.magnitude, late.interval_s),
+                (36_864_000, [0.5, 2.5], [2.5, 5.0]),
+                "{}: the late pushes",
+                cell.model
+            );
             seen.push((cell.model, format!("{rule:?}")));
         }
         assert_eq!(seen.len(), MAIN_MODELS.len() + ABLATIONS.len());
