@@ -3,8 +3,8 @@
 /// Arguments of `dynamite study`.
 #[derive(Debug, clap::Args)]
 pub struct StudyArgs {
-    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget the MLP needed to
-    /// walk under randomization (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget after which the
+    /// MLP walked under randomization with pushes (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines; `smoke`: two
     /// MLP seeds on `flat` in minutes, a check that a machine or a swarm runs a study end to end.
     #[arg(long, value_parser = ["pilot", "paper", "smoke"])]

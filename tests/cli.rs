@@ -165,15 +165,29 @@ fn untimed(line: &serde_json::Value) -> serde_json::Value {
     serde_json::json!({
         "iteration": line["iteration"], "env_steps": line["env_steps"], "episode": line["episode"],
         "loss": line["loss"], "gradient_flow": line["gradient_flow"], "action_std": line["action_std"],
-        "randomization_scale": line["randomization_scale"],
+        "randomization_scale": line["randomization_scale"], "late_pushes": line["late_pushes"],
     })
 }
 
 #[test]
 fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupted_run() {
     // The MLP also runs the randomization curriculum, gated so that it widens after every
-    // iteration in which an episode ends: its scale must survive the resume too.
+    // iteration in which an episode ends: its scale must survive the resume too. And its pushes
+    // come every 0.1 s, 2 m/s instead of 0.5 from its third iteration on (the late regime from
+    // two iterations' env steps): the resume lands on the switch.
+    let late_pushes = [
+        "--set",
+        "task.pushes.late.from_env_steps=256",
+        "--set",
+        "task.pushes.late.magnitude=[2.0, 2.0]",
+        "--set",
+        "task.pushes.late.interval_s=[0.1, 0.1]",
+    ];
     let curriculum = [
+        "--set",
+        "task.pushes.interval_s=[0.1, 0.1]",
+        "--set",
+        "task.pushes.magnitude=[0.5, 0.5]",
         "--set",
         "task.randomization_curriculum.enabled=true",
         "--set",
@@ -186,6 +200,7 @@ fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupt
     for model in ["mlp", "lstm", "dynamite"] {
         let dir = scratch(&format!("exact-{model}"));
         let with_curriculum: &[&str] = if model == "mlp" { &curriculum } else { &[] };
+        let with_late: &[&str] = if model == "mlp" { &late_pushes } else { &[] };
         let common = [
             &[
                 "train",
@@ -208,7 +223,7 @@ fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupt
         ]
         .concat();
         let run = |name: &str, extra: &[&str]| {
-            let args = [&common[..], &["--run", name], extra].concat();
+            let args = [&common[..], with_late, &["--run", name], extra].concat();
             let out = dynamite(&dir, &args);
             assert!(
                 out.status.success(),
@@ -236,6 +251,20 @@ fn stopping_and_resuming_gives_bitwise_the_same_next_iteration_as_an_uninterrupt
         if model == "mlp" {
             assert_eq!(scales[0], 0.0, "the curriculum starts at the nominal point");
             assert!(scales[2] > scales[0], "and widens: {scales:?}");
+            let late: Vec<&serde_json::Value> = whole.iter().map(|l| &l["late_pushes"]).collect();
+            assert_eq!(late, [false, false, true], "the late pushes from 256 env steps on");
+            // Without the late section the third iteration is another one: the regime acts.
+            let args = [&common[..], &["--run", "plain", "--set", "train.iterations=3"]].concat();
+            let out = dynamite(&dir, &args);
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            let plain = lines("plain");
+            let episodes = |l: &[serde_json::Value]| l.iter().map(|x| x["episode"].clone()).collect::<Vec<_>>();
+            assert_eq!(
+                episodes(&plain[..2]),
+                episodes(&whole[..2]),
+                "the same run before the switch"
+            );
+            assert_ne!(plain[2]["loss"], whole[2]["loss"], "harder pushes from the third");
         } else {
             assert_eq!(scales, [1.0; 3], "without the curriculum, the full ranges");
         }

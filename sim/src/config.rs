@@ -604,7 +604,9 @@ impl Default for PushConfig {
 
 /// Harder, more frequent pushes late in training: once a run has trained `from_env_steps` env
 /// steps, every push of a training env (random or scheduled) draws its magnitude from
-/// `magnitude` and the time to the next random push from `interval_s`. Why: a policy that walks under randomization falls
+/// `magnitude` (times the curriculum's push scale where the curriculum scales pushes, as the
+/// task's own magnitudes are: 1 once it has reached the task's full ranges) and the time to the
+/// next random push from `interval_s`. It acts only where `enabled` is set. Why: a policy that walks under randomization falls
 /// mostly to the strongest pushes of the task's range (docs/runs/LEDGER.md, `gate-mlp-entfork`),
 /// and in 20 s episodes with pushes 5-10 s apart it meets few of them. The trainer (`dynamite
 /// train`, the learner service) switches the regime by the env steps trained, so a resume is

@@ -60,7 +60,7 @@ pub struct G1Env {
     #[serde(skip)]
     last_push_dv: Option<[f32; 2]>,
     /// Whether pushes follow the task's late regime (`task.pushes.late`). The trainer sets it
-    /// before every rollout from the iteration, so it is not saved: saved env states keep their
+    /// before every rollout from the env steps trained, so it is not saved: saved env states keep their
     /// format.
     #[serde(skip)]
     late_pushes: bool,

@@ -25,8 +25,8 @@ const CHECKPOINT_EVERY: u64 = 20;
 /// What `dynamite study` does.
 #[derive(Debug, Clone)]
 pub struct StudyRun {
-    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget the MLP needed to
-    /// walk under randomization (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget after which the
+    /// MLP walked under randomization with pushes (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
     pub preset: String,
     /// Print the grid and its estimated cost; run nothing.
@@ -78,7 +78,10 @@ pub struct Preset {
 /// U(0.5, 2.0) every 5-10 s). Why the last: the walking policies fell mostly to the top third
 /// of the evaluation's push range, and 6 M more env steps at the task's own pushes did not
 /// change that (the LSTM's push survival fell from 65 % to 53 %); 3 M env steps under the late
-/// regime took the MLP from 76.5 % to 88.5 % (docs/runs/LEDGER.md, `gate-mlp-latepush`).
+/// regime took the MLP from 76.5 % to 88.5 % (docs/runs/LEDGER.md, `gate-mlp-latepush`); they
+/// did not move the LSTM (57-61 %, `gate-lstm-latepush`). The threshold is in env steps, so the
+/// `paper` preset (4,096 envs) reaches it at iteration 375 of its 509, after 8x fewer updates
+/// than the gate's 512-env runs had.
 ///
 /// The rate's cap was first set for the attention models alone, after they failed without it
 /// (BENCHMARKS.md, "learning-rate bound"); here it is one bound for every arm. It costs the MLP
