@@ -6,9 +6,10 @@ Writes <prefix>_episode.png (return, episode length, tracking error, timeout fra
 <prefix>_terms.png (each reward term's mean episode sum) and <prefix>_speed.png (env steps/s and
 the split of iteration time into simulation, inference and update).
 
-       python3 tools/plot_training.py --compare docs/<name>.png LABEL=metrics.jsonl ...
+       python3 tools/plot_training.py --compare docs/<name>.png [--from M] LABEL=metrics.jsonl ...
 Overlays the episode curves of several runs against env steps (e.g. two encoders at equal env
-steps) in one figure. Needs matplotlib.
+steps) in one figure, from M million env steps on if given (e.g. forks of one run). Needs
+matplotlib.
 """
 import json
 import sys
@@ -93,9 +94,12 @@ TOP_LEVEL_PANELS = [("randomization_scale", "randomization curriculum scale"),
                     ("action_std", "mean action std (exploration noise)")]
 
 
-def compare(out, runs):
+def compare(out, runs, from_millions=0.0):
     # With curriculum runs, the scale and the policy's noise are drawn too.
-    loaded = [(spec.split("=", 1)[0], load(spec.split("=", 1)[1])) for spec in runs]
+    loaded = [
+        (label, [r for r in load(path) if r["env_steps"] >= from_millions * 1e6])
+        for label, path in (spec.split("=", 1) for spec in runs)
+    ]
     curriculum = any("randomization_scale" in r for _, rows in loaded for r in rows)
     panels = EPISODE_PANELS + (TOP_LEVEL_PANELS if curriculum else [])
     fig, axes = plt.subplots(2, 3 if curriculum else 2, figsize=(16 if curriculum else 11, 7))
@@ -117,6 +121,9 @@ def compare(out, runs):
 
 if __name__ == "__main__":
     if sys.argv[1] == "--compare":
-        compare(sys.argv[2], sys.argv[3:])
+        if len(sys.argv) > 4 and sys.argv[3] == "--from":
+            compare(sys.argv[2], sys.argv[5:], float(sys.argv[4]))
+        else:
+            compare(sys.argv[2], sys.argv[3:])
     else:
         main(sys.argv[1], sys.argv[2])
