@@ -465,23 +465,38 @@ fn merge(base: &mut Table, top: Table) {
 /// Optional sections are absent from a configuration that does not use them (so its text, and
 /// the resumes of runs started before they existed, stay as they were); a `--set` of one of
 /// their keys adds the section at its defaults first.
+const OPTIONAL_SECTIONS: [(&str, SectionDefaults); 2] = [
+    ("ppo.late_entropy", || Table::try_from(ppo::LateEntropy::default())),
+    ("task.pushes.late", || {
+        Table::try_from(sim::config::LatePushes::default())
+    }),
+];
+
+/// An optional section's defaults as a TOML table.
+type SectionDefaults = fn() -> Result<Table, toml::ser::Error>;
+
+/// Adds the optional section `path` sets a key of, at its defaults, if it is not there yet.
 fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
-    if let Some(rest) = path.strip_prefix("ppo.late_entropy.")
-        && !rest.is_empty()
-        && let Some(Value::Table(ppo)) = table.get_mut("ppo")
-        && !ppo.contains_key("late_entropy")
-    {
-        let defaults = Table::try_from(ppo::LateEntropy::default()).context("ppo.late_entropy defaults")?;
-        ppo.insert("late_entropy".into(), Value::Table(defaults));
-    }
-    if let Some(rest) = path.strip_prefix("task.pushes.late.")
-        && !rest.is_empty()
-        && let Some(Value::Table(task)) = table.get_mut("task")
-        && let Some(Value::Table(pushes)) = task.get_mut("pushes")
-        && !pushes.contains_key("late")
-    {
-        let defaults = Table::try_from(sim::config::LatePushes::default()).context("task.pushes.late defaults")?;
-        pushes.insert("late".into(), Value::Table(defaults));
+    for (section, defaults) in OPTIONAL_SECTIONS {
+        let sets_a_key = path
+            .strip_prefix(section)
+            .and_then(|rest| rest.strip_prefix('.'))
+            .is_some_and(|key| !key.is_empty());
+        if !sets_a_key {
+            continue;
+        }
+        let (parents, name) = section.rsplit_once('.').expect("optional sections are nested");
+        let mut node = &mut *table;
+        for parent in parents.split('.') {
+            match node.get_mut(parent) {
+                Some(Value::Table(t)) => node = t,
+                _ => return Ok(()),
+            }
+        }
+        if !node.contains_key(name) {
+            let defaults = defaults().with_context(|| format!("{section} defaults"))?;
+            node.insert(name.into(), Value::Table(defaults));
+        }
     }
     Ok(())
 }
