@@ -33,6 +33,8 @@ const KEYS: &[(&str, &[&str])] = &[
     ("model.history_len", &["2", "4", "0"]),
     ("model.hidden", &["[16]", "[8, 8]", "[0]", "[]"]),
     ("model.head_hidden", &["16", "0"]),
+    ("model.head_layers", &["[16]", "[8, 8]", "[0]", "[]"]),
+    ("model.heads", &["\"pooled\"", "\"obs_pooled\"", "\"obs_latent\""]),
     ("train.checkpoint_every", &["1", "0"]),
     ("train.sim_threads", &["1", "0"]),
 ];

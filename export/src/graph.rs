@@ -357,7 +357,14 @@ fn lstm_graph(b: &mut Builder, model: &ActorCritic, vars: &Vars, norm: &ObsNorma
     b.node("Add", &[&kept, &added], vec![], Some(OUTPUT_C));
     let tanh_c = b.node("Tanh", &[OUTPUT_C], vec![], None);
     b.node("Mul", &[&out_gate, &tanh_c], vec![], Some(OUTPUT_H));
-    b.mlp(OUTPUT_H, "actor", 2, vars, false, Some(OUTPUT_ACTION_MEAN))?;
+    // The heads read h_t, or [o_t ; h_t] (`obs_pooled`).
+    let head_in = if cfg.head_input().reads_obs() {
+        b.node("Concat", &[&o, OUTPUT_H], vec![int_attr("axis", 1)], None)
+    } else {
+        OUTPUT_H.to_string()
+    };
+    let head_depth = cfg.head_hidden_sizes().len() + 1;
+    b.mlp(&head_in, "actor", head_depth, vars, false, Some(OUTPUT_ACTION_MEAN))?;
     Ok(Interface {
         inputs: vec![
             batch_by(INPUT_OBS, &[cfg.obs_dim]),
@@ -484,7 +491,8 @@ fn history_graph(b: &mut Builder, model: &ActorCritic, vars: &Vars, norm: &ObsNo
         let parts: Vec<&str> = parts.iter().map(String::as_str).collect();
         b.node("Concat", &parts, vec![int_attr("axis", 1)], None)
     };
-    b.mlp(&head_in, "actor", 2, vars, false, Some(OUTPUT_ACTION_MEAN))?;
+    let head_depth = cfg.head_hidden_sizes().len() + 1;
+    b.mlp(&head_in, "actor", head_depth, vars, false, Some(OUTPUT_ACTION_MEAN))?;
     Ok(Interface {
         inputs: vec![
             batch_by(INPUT_OBS_HISTORY, &[l, cfg.obs_dim]),

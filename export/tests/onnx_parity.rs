@@ -33,7 +33,13 @@ fn layers(model: &str) -> spec::Layers {
 /// A checkpoint of a freshly initialized `model` with a normalizer that has seen data, and its
 /// run's `config.toml`, in `dir`; returns the stem.
 fn checkpoint(dir: &Path, model: &str) -> PathBuf {
-    let layers = layers(model);
+    checkpoint_with(dir, model, &[])
+}
+
+/// [`checkpoint`] with `--set` overrides of the model's configuration.
+fn checkpoint_with(dir: &Path, model: &str, overrides: &[&str]) -> PathBuf {
+    let mut layers = layers(model);
+    layers.overrides = overrides.iter().map(|o| o.to_string()).collect();
     let mut cfg = layers.resolve_run().expect("config");
     // Action means of order 1 (not the 0.01 of a fresh policy), so that the tolerance is tight.
     cfg.model.output_gain = 1.0;
@@ -241,8 +247,22 @@ fn short_episodes() -> sim::G1Env {
 /// zeroed at each reset, as the spec says.
 #[test]
 fn an_exported_lstm_tracks_the_candle_model_over_a_thousand_steps_with_resets() {
-    let dir = scratch("lstm");
-    let stem = checkpoint(&dir, "lstm");
+    lstm_tracks_the_candle_model("pooled", &[]);
+}
+
+/// The same for an LSTM whose heads read `[o_t ; h_t]` through hidden layers of their own.
+#[test]
+fn an_exported_lstm_with_obs_pooled_deeper_heads_tracks_the_candle_model() {
+    lstm_tracks_the_candle_model("obs_pooled", &["model.head_layers=[64, 32]"]);
+}
+
+fn lstm_tracks_the_candle_model(heads: &str, overrides: &[&str]) {
+    let dir = scratch(&format!("lstm-{heads}"));
+    let heads_set = format!("model.heads=\"{heads}\"");
+    let sets: Vec<&str> = std::iter::once(heads_set.as_str())
+        .chain(overrides.iter().copied())
+        .collect();
+    let stem = checkpoint_with(&dir, "lstm", &sets);
     let done = export::export(&stem, &dir.join("config.toml"), &dir.join("out")).expect("exports");
     let (model, meta) = policy::checkpoint::load_model(&stem, &spec::obs_layout(), None, &Device::Cpu).expect("load");
     let h = meta.policy.d_model;
@@ -291,7 +311,12 @@ fn an_exported_lstm_tracks_the_candle_model_over_a_thousand_steps_with_resets() 
             prev = mean;
         }
     }
-    println!("LSTM: max |candle - tract| = {err:e} over 1000 steps, {resets} resets");
+    assert_eq!(
+        meta.policy.head_input().name(),
+        heads,
+        "the checkpoint says what the heads read"
+    );
+    println!("LSTM ({heads} heads): max |candle - tract| = {err:e} over 1000 steps, {resets} resets");
     assert!(resets >= 3, "{resets} resets");
     assert!(err <= 1e-5, "max abs error {err}");
 }

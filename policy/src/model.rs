@@ -32,13 +32,15 @@ pub enum LatentKind {
     Single,
 }
 
-/// What the policy and value heads of a history model read.
+/// What the policy and value heads of a history model (or the LSTM) read.
 ///
 /// The study's paper feeds DynaMITE's heads "the latent z concatenated with the current
 /// observation o_t" (`obs_latent`); its code feeds them the pooled history features and z
 /// (`pooled_latent`), which makes z no bottleneck. The factorial's "no bottleneck" cells read the
 /// pooled features (`pooled`); `obs_pooled` adds o_t to them, so that the bottleneck factor can
-/// be read apart from "the heads see o_t directly".
+/// be read apart from "the heads see o_t directly". The LSTM's "pooled" features are its hidden
+/// state h_t: it reads `pooled` by default and `[o_t ; h_t]` with `obs_pooled`, which gives its
+/// heads the current observation as directly as the MLP's (a lever for reacting to pushes).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HeadInput {
@@ -55,6 +57,11 @@ pub enum HeadInput {
 impl HeadInput {
     /// Every value, for error messages.
     pub const ALL: [&'static str; 4] = ["obs_latent", "pooled_latent", "pooled", "obs_pooled"];
+
+    /// The name a configuration uses (`ALL`'s order is the variants' order).
+    pub fn name(self) -> &'static str {
+        Self::ALL[self as usize]
+    }
 
     /// Whether the heads read the latent (so that clamping it can change the action).
     pub fn reads_latent(self) -> bool {
@@ -116,17 +123,22 @@ pub struct PolicyConfig {
     pub ff_dim: usize,
     /// Encoder layers.
     pub n_layers: usize,
-    /// Hidden width of the policy/value heads of the history models.
+    /// Hidden width of the policy/value heads of the history models and the LSTM (one layer,
+    /// as in the study).
     pub head_hidden: usize,
+    /// The heads' hidden sizes where they are not the study's one layer of `head_hidden`: e.g.
+    /// the MLP's `[256, 256, 128]`, so that the LSTM's heads over `[o_t ; h_t]` are the MLP's
+    /// networks with a memory beside them. `None`: `[head_hidden]`.
+    pub head_layers: Option<Vec<usize>>,
     /// DynaMITE latent organization.
     pub latent: LatentKind,
     /// Latent size per factor (DynaMITE; their sum for `single`).
     pub factor_latent_dims: Vec<usize>,
     /// Auxiliary targets per factor (the simulator's factor contract).
     pub factor_target_dims: Vec<usize>,
-    /// What the policy and value heads of a history model read; `None` is the kind's default:
-    /// `obs_latent` for DynaMITE (the paper), `pooled` for the Transformer. Ignored by the MLP
-    /// and the LSTM.
+    /// What the policy and value heads read; `None` is the kind's default: `obs_latent` for
+    /// DynaMITE (the paper), `pooled` for the Transformer and the LSTM (whose "pooled" features
+    /// are its hidden state h_t; `obs_pooled` gives its heads `[o_t ; h_t]`). Ignored by the MLP.
     pub heads: Option<HeadInput>,
 }
 
@@ -145,6 +157,7 @@ impl Default for PolicyConfig {
             ff_dim: 256,
             n_layers: 2,
             head_hidden: 128,
+            head_layers: None,
             latent: LatentKind::Factorized,
             factor_latent_dims: vec![4, 6, 6, 4, 4],
             factor_target_dims: vec![1, 4, 3, 2, 1],
@@ -172,6 +185,11 @@ impl PolicyConfig {
     /// Size of the DynaMITE latent.
     pub fn latent_dim(&self) -> usize {
         self.factor_latent_dims.iter().sum()
+    }
+
+    /// The hidden sizes of the policy and value heads (history models and the LSTM).
+    pub fn head_hidden_sizes(&self) -> Vec<usize> {
+        self.head_layers.clone().unwrap_or_else(|| vec![self.head_hidden])
     }
 
     /// What the heads read, the kind's default resolved.
@@ -222,6 +240,14 @@ impl PolicyConfig {
             size("d_model", self.d_model)?;
             size("head_hidden", self.head_hidden)?;
         }
+        if let Some(layers) = self.head_layers.as_ref().filter(|_| self.kind != ModelKind::Mlp) {
+            if layers.is_empty() {
+                return Err("invalid config `model.head_layers` = []: allowed one or more layer widths".into());
+            }
+            for (i, &h) in layers.iter().enumerate() {
+                size(&format!("head_layers[{i}]"), h)?;
+            }
+        }
         if self.kind == ModelKind::Dynamite {
             if self.factor_latent_dims.len() != self.factor_target_dims.len() {
                 return Err(format!(
@@ -242,8 +268,9 @@ impl PolicyConfig {
         let heads = self.head_input();
         if heads.reads_latent() && self.kind != ModelKind::Dynamite {
             return Err(format!(
-                "invalid config `model.heads` = {heads:?}: it reads a latent, which only `kind = \"dynamite\"` has; allowed for \
+                "invalid config `model.heads` = \"{}\": it reads a latent, which only `kind = \"dynamite\"` has; allowed for \
                  {:?}: \"pooled\", \"obs_pooled\"",
+                heads.name(),
                 self.kind
             ));
         }
@@ -419,11 +446,14 @@ impl ActorCritic {
                 )
             }
             ModelKind::Lstm => {
+                cfg.validate().map_err(candle_core::Error::Msg)?;
                 let h = cfg.d_model;
                 let embed = candle_nn::linear(cfg.obs_dim + cfg.act_dim, h, vb.pp("embed"))?;
                 let lstm = crate::lstm::Lstm::new(h, h, vb.pp("lstm"))?;
-                let actor = MlpStack::new(h, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
-                let critic = MlpStack::new(h, &[cfg.head_hidden], 1, vb.pp("critic"))?;
+                let head_in = cfg.head_input().width(cfg.obs_dim, h, 0);
+                let sizes = cfg.head_hidden_sizes();
+                let actor = MlpStack::new(head_in, &sizes, cfg.act_dim, vb.pp("actor"))?;
+                let critic = MlpStack::new(head_in, &sizes, 1, vb.pp("critic"))?;
                 (
                     Body::Lstm {
                         embed,
@@ -431,7 +461,7 @@ impl ActorCritic {
                         actor,
                         critic,
                     },
-                    "actor.1.weight".to_string(),
+                    format!("actor.{}.weight", cfg.head_hidden_sizes().len()),
                 )
             }
             ModelKind::Transformer | ModelKind::Dynamite => {
@@ -450,8 +480,9 @@ impl ActorCritic {
                     .transpose()?;
                 cfg.validate().map_err(candle_core::Error::Msg)?;
                 let head_in = cfg.head_input().width(cfg.obs_dim, cfg.d_model, cfg.latent_dim());
-                let actor = MlpStack::new(head_in, &[cfg.head_hidden], cfg.act_dim, vb.pp("actor"))?;
-                let critic = MlpStack::new(head_in, &[cfg.head_hidden], 1, vb.pp("critic"))?;
+                let sizes = cfg.head_hidden_sizes();
+                let actor = MlpStack::new(head_in, &sizes, cfg.act_dim, vb.pp("actor"))?;
+                let critic = MlpStack::new(head_in, &sizes, 1, vb.pp("critic"))?;
                 (
                     Body::History {
                         encoder,
@@ -459,7 +490,7 @@ impl ActorCritic {
                         actor,
                         critic,
                     },
-                    "actor.1.weight".to_string(),
+                    format!("actor.{}.weight", cfg.head_hidden_sizes().len()),
                 )
             }
         };
@@ -547,9 +578,10 @@ impl ActorCritic {
                     .collect();
                 let out = lstm.sequence(&x, h0, c0, keep)?;
                 let (features, h, c) = (out.hidden, out.h, out.c);
+                let head_in = self.recurrent_head_input(obs, &features)?;
                 Ok(PolicyOutput {
-                    mean: actor.forward(&features)?,
-                    value: critic.forward(&features)?.squeeze(1)?,
+                    mean: actor.forward(&head_in)?,
+                    value: critic.forward(&head_in)?.squeeze(1)?,
                     features: Some(features),
                     aux: None,
                     state: Some((h, c)),
@@ -613,6 +645,17 @@ impl ActorCritic {
             return Ok(parts.remove(0));
         }
         Tensor::cat(&parts, D::Minus1)
+    }
+
+    /// The heads' input `[T * B, width]` of the LSTM, time-major like its hidden states
+    /// `features`: `h_t`, or `[o_t ; h_t]` with `obs_pooled` (`obs` is `[B, T, obs]`).
+    fn recurrent_head_input(&self, obs: &Tensor, features: &Tensor) -> Result<Tensor> {
+        if !self.cfg.head_input().reads_obs() {
+            return Ok(features.clone());
+        }
+        let (b, t, o) = obs.dims3()?;
+        let obs = obs.transpose(0, 1)?.contiguous()?.reshape((t * b, o))?;
+        Tensor::cat(&[&obs, features], D::Minus1)
     }
 
     /// Forward pass of a feed-forward model over normalized observations `[B, obs_dim]`.

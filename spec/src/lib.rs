@@ -501,6 +501,11 @@ fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Keys a resolved configuration may lack (their absence is the default), which `--set` accepts
+/// all the same: `model.heads` of the LSTM (and the MLP, which ignores it) and
+/// `model.head_layers`, absent so that the configs of runs started before them stay as they were.
+const OPTIONAL_KEYS: [&str; 2] = ["model.heads", "model.head_layers"];
+
 /// Sets `path` (dotted) to `raw` (a TOML value, or a bare string) in `table`.
 fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
     let value = match format!("v = {raw}").parse::<Table>() {
@@ -513,7 +518,8 @@ fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
         let last = i + 1 == keys.len();
         // Reward weights are a map: new terms may be added; everywhere else the key must exist.
         let open_map = keys.get(i.wrapping_sub(1)) == Some(&"weights");
-        if !node.contains_key(*key) && !open_map {
+        let optional = last && OPTIONAL_KEYS.contains(&path);
+        if !node.contains_key(*key) && !open_map && !optional {
             let allowed: Vec<&String> = node.keys().collect();
             bail!("unknown config key `{path}`: `{key}` is not one of {allowed:?}");
         }
@@ -727,6 +733,24 @@ mod tests {
         assert!(format!("{err:#}").contains("flat"), "{err:#}");
     }
 
+    /// An optional part of the configuration is absent from the text of a configuration that
+    /// does not set it (so runs started before it still resume), present once `sets` set it,
+    /// and read back as written. Returns the configuration with `sets`.
+    fn written_only_when_set(model: &str, sets: &[&str], needle: &str) -> RunConfig {
+        let resolve = |sets: &[&str]| {
+            let mut layers = args("randomized", sets);
+            layers.model = model.into();
+            layers.resolve_run().expect("valid")
+        };
+        let plain = resolve(&[]).to_toml().expect("toml");
+        assert!(!plain.contains(needle), "`{needle}` without {sets:?}: {plain}");
+        let set = resolve(sets);
+        let text = set.to_toml().expect("toml");
+        assert!(text.contains(needle), "`{needle}` with {sets:?}: {text}");
+        assert_eq!(RunConfig::from_toml(&text).expect("read back"), set);
+        set
+    }
+
     #[test]
     fn the_late_entropy_coefficient_applies_from_its_curriculum_scale_and_is_written_only_when_set() {
         let plain = args("randomized", &[]).resolve_run().expect("plain");
@@ -734,19 +758,10 @@ mod tests {
             (plain.ppo.entropy_coef_at(0.0), plain.ppo.entropy_coef_at(1.0)),
             (0.01, 0.01)
         );
-        assert!(
-            !plain.to_toml().expect("toml").contains("late_entropy"),
-            "a configuration without it keeps its text, so runs started before it still resume"
-        );
-        let late = args("randomized", &["ppo.late_entropy.coef=0.002"])
-            .resolve_run()
-            .expect("late");
+        let late = written_only_when_set("mlp", &["ppo.late_entropy.coef=0.002"], "late_entropy");
         assert_eq!(late.ppo.entropy_coef_at(0.89), 0.01);
         assert_eq!(late.ppo.entropy_coef_at(0.9), 0.002, "from_scale defaults to 0.9");
         assert_eq!(late.ppo.entropy_coef_at(1.0), 0.002);
-        let text = late.to_toml().expect("toml");
-        assert!(text.contains("late_entropy"), "{text}");
-        assert_eq!(RunConfig::from_toml(&text).expect("read back").ppo, late.ppo);
     }
 
     #[test]
@@ -755,13 +770,7 @@ mod tests {
         let pushes = &plain.sim.task.pushes;
         assert!(!pushes.late_at(0) && !pushes.late_at(u64::MAX));
         assert_eq!(pushes.ranges(true), (pushes.magnitude, pushes.interval_s));
-        assert!(
-            !plain.to_toml().expect("toml").contains("[task.pushes.late]"),
-            "a configuration without them keeps its text, so runs started before them still resume"
-        );
-        let late = args("randomized", &["task.pushes.late.from_env_steps=1000"])
-            .resolve_run()
-            .expect("late");
+        let late = written_only_when_set("mlp", &["task.pushes.late.from_env_steps=1000"], "[task.pushes.late]");
         let pushes = &late.sim.task.pushes;
         assert_eq!(
             (pushes.late_at(999), pushes.late_at(1000), pushes.late_at(1001)),
@@ -773,9 +782,26 @@ mod tests {
             ([0.5, 2.5], [2.5, 5.0]),
             "the late regime's defaults"
         );
-        let text = late.to_toml().expect("toml");
-        assert!(text.contains("[task.pushes.late]"), "{text}");
-        assert_eq!(RunConfig::from_toml(&text).expect("read back").sim.task.pushes, *pushes);
+    }
+
+    /// The LSTM's heads read h_t unless `model.heads` says `obs_pooled`, through the study's one
+    /// hidden layer unless `model.head_layers` names others.
+    #[test]
+    fn the_lstm_heads_read_the_observation_and_go_deeper_only_when_set() {
+        let plain = {
+            let mut layers = args("randomized", &[]);
+            layers.model = "lstm".into();
+            layers.resolve_run().expect("plain")
+        };
+        assert_eq!(plain.model.head_input(), policy::HeadInput::Pooled);
+        let obs = written_only_when_set("lstm", &["model.heads=obs_pooled"], "\nheads = ");
+        assert_eq!(obs.model.head_input(), policy::HeadInput::ObsPooled);
+        let deep = written_only_when_set("lstm", &["model.head_layers=[256, 256, 128]"], "head_layers");
+        assert_eq!(deep.model.head_hidden_sizes(), [256, 256, 128]);
+        let mut layers = args("randomized", &["model.heads=obs_latent"]);
+        layers.model = "lstm".into();
+        let err = layers.resolve_run().expect_err("the LSTM has no latent");
+        assert!(format!("{err:#}").contains("`model.heads`"), "{err:#}");
     }
 
     #[test]

@@ -77,7 +77,25 @@ fn every_variable_of_every_model_receives_a_nonzero_gradient() -> Result<()> {
             kind: ModelKind::Transformer,
             heads: Some(heads),
             ..Default::default()
-        })),
+        }))
+        .chain([
+            PolicyConfig {
+                kind: ModelKind::Lstm,
+                heads: Some(HeadInput::ObsPooled),
+                ..Default::default()
+            },
+            PolicyConfig {
+                kind: ModelKind::Lstm,
+                heads: Some(HeadInput::ObsPooled),
+                head_layers: Some(vec![64, 32]),
+                ..Default::default()
+            },
+            PolicyConfig {
+                kind: ModelKind::Dynamite,
+                head_layers: Some(vec![64, 32]),
+                ..Default::default()
+            },
+        ]),
     );
     let mut kinds_seen = std::collections::BTreeSet::new();
     for cfg in configs {
@@ -141,6 +159,69 @@ fn the_heads_input_width_follows_the_head_layout() -> Result<()> {
     assert_eq!(width(ModelKind::Dynamite, Some(HeadInput::Pooled))?, 128);
     assert_eq!(width(ModelKind::Dynamite, Some(HeadInput::ObsPooled))?, 48 + 128);
     assert_eq!(width(ModelKind::Transformer, None)?, 128);
+    // The LSTM: h_t, or [o_t ; h_t].
+    assert_eq!(width(ModelKind::Lstm, None)?, 128);
+    assert_eq!(width(ModelKind::Lstm, Some(HeadInput::ObsPooled))?, 48 + 128);
+    Ok(())
+}
+
+/// `model.head_layers` gives the heads the hidden sizes it names, for the LSTM as for the history
+/// models, and the action-mean layer is the last one (the one scaled by `output_gain`).
+#[test]
+fn the_head_layers_set_the_heads_depth_and_widths() -> Result<()> {
+    for kind in [ModelKind::Lstm, ModelKind::Dynamite] {
+        let cfg = PolicyConfig {
+            kind,
+            heads: Some(HeadInput::ObsPooled),
+            head_layers: Some(vec![256, 256, 128]),
+            ..Default::default()
+        };
+        let model = ActorCritic::new(&cfg, 0, &Device::Cpu)?;
+        let shapes: std::collections::BTreeMap<String, Vec<usize>> = model
+            .named_vars()
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("actor.") && n.ends_with(".weight"))
+            .map(|(n, v)| (n, v.dims().to_vec()))
+            .collect();
+        let expected: std::collections::BTreeMap<String, Vec<usize>> = [
+            ("actor.0.weight", vec![256, 48 + 128]),
+            ("actor.1.weight", vec![256, 256]),
+            ("actor.2.weight", vec![128, 256]),
+            ("actor.3.weight", vec![12, 128]),
+        ]
+        .into_iter()
+        .map(|(n, d)| (n.to_string(), d))
+        .collect();
+        assert_eq!(shapes, expected, "{kind:?}");
+        // The output layer starts small (output_gain 0.01): |w| <= 0.01 / sqrt(128).
+        let out = var_named(model.varmap(), "actor.3.weight")?;
+        let max = out.as_tensor().abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(max <= 0.01 / (128f32).sqrt() + 1e-7, "{kind:?}: {max}");
+    }
+    let empty = PolicyConfig {
+        kind: ModelKind::Lstm,
+        head_layers: Some(vec![]),
+        ..Default::default()
+    };
+    let err = empty.validate().expect_err("no layers");
+    assert!(err.contains("`model.head_layers`"), "{err}");
+    Ok(())
+}
+
+#[test]
+fn a_model_without_a_latent_refuses_heads_that_read_one() -> Result<()> {
+    for kind in [ModelKind::Transformer, ModelKind::Lstm] {
+        let cfg = PolicyConfig {
+            kind,
+            heads: Some(HeadInput::ObsLatent),
+            ..Default::default()
+        };
+        let err = cfg.validate().expect_err("no latent to read");
+        assert!(
+            err.contains("`model.heads` = \"obs_latent\"") && err.contains("\"obs_pooled\""),
+            "{err}"
+        );
+    }
     assert!(
         ActorCritic::new(
             &PolicyConfig {
@@ -350,5 +431,48 @@ fn a_latent_clamp_replaces_its_dimensions_and_changes_the_action() -> Result<()>
         diff > 1e-3,
         "clamping the friction subspace changed the action by {diff}"
     );
+    Ok(())
+}
+
+/// An LSTM with `[o_t ; h_t]` heads gives, over a multi-step sequence, the action means and
+/// values of stepping it one step at a time with the state carried: each step's o_t meets its
+/// own h_t in the time-major rows (a batch-major o_t would pair another sequence's h_t).
+#[test]
+fn an_lstm_with_obs_heads_pairs_each_step_with_its_own_observation() -> Result<()> {
+    let cfg = PolicyConfig {
+        kind: ModelKind::Lstm,
+        heads: Some(HeadInput::ObsPooled),
+        output_gain: 1.0,
+        ..Default::default()
+    };
+    let model = ActorCritic::new(&cfg, 4, &Device::Cpu)?;
+    let (b, t, h) = (3, 4, cfg.d_model);
+    let obs = batch(b * t, 48, 11).reshape((b, t, 48))?;
+    let prev_act = batch(b * t, 12, 12).reshape((b, t, 12))?;
+    let zeros = Tensor::zeros((b, h), DType::F32, &Device::Cpu)?;
+    let whole = model.forward_input(&PolicyInput::Sequence {
+        obs: obs.clone(),
+        prev_act: prev_act.clone(),
+        first: Tensor::zeros((b, t), DType::F32, &Device::Cpu)?,
+        h0: zeros.clone(),
+        c0: zeros.clone(),
+    })?;
+    let (mut hs, mut cs) = (zeros.clone(), zeros);
+    for step in 0..t {
+        let out = model.forward_input(&PolicyInput::Sequence {
+            obs: obs.narrow(1, step, 1)?,
+            prev_act: prev_act.narrow(1, step, 1)?,
+            first: Tensor::zeros((b, 1), DType::F32, &Device::Cpu)?,
+            h0: hs,
+            c0: cs,
+        })?;
+        // Rows t * B + b of the whole sequence's time-major outputs.
+        let mean = whole.mean.narrow(0, step * b, b)?;
+        let value = whole.value.narrow(0, step * b, b)?;
+        let d_mean = (&mean - &out.mean)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let d_value = (&value - &out.value)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d_mean < 1e-5 && d_value < 1e-5, "step {step}: {d_mean} {d_value}");
+        (hs, cs) = out.state.expect("an LSTM returns its state");
+    }
     Ok(())
 }
