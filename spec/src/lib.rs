@@ -520,7 +520,16 @@ fn set_path(table: &mut Table, path: &str, raw: &str) -> anyhow::Result<()> {
         let open_map = keys.get(i.wrapping_sub(1)) == Some(&"weights");
         let optional = last && OPTIONAL_KEYS.contains(&path);
         if !node.contains_key(*key) && !open_map && !optional {
-            let allowed: Vec<&String> = node.keys().collect();
+            let parent = keys[..i].join(".");
+            let mut allowed: Vec<&str> = node.keys().map(String::as_str).collect();
+            allowed.extend(
+                OPTIONAL_KEYS
+                    .iter()
+                    .filter_map(|k| k.rsplit_once('.'))
+                    .filter(|(p, name)| *p == parent && !node.contains_key(*name))
+                    .map(|(_, name)| name),
+            );
+            allowed.sort_unstable();
             bail!("unknown config key `{path}`: `{key}` is not one of {allowed:?}");
         }
         if last {
@@ -802,6 +811,11 @@ mod tests {
         layers.model = "lstm".into();
         let err = layers.resolve_run().expect_err("the LSTM has no latent");
         assert!(format!("{err:#}").contains("`model.heads`"), "{err:#}");
+        // A typo of an optional key is told the optional keys too.
+        let mut layers = args("randomized", &["model.head_layer=[64]"]);
+        layers.model = "lstm".into();
+        let err = format!("{:#}", layers.resolve_run().expect_err("typo"));
+        assert!(err.contains("\"head_layers\"") && err.contains("\"heads\""), "{err}");
     }
 
     #[test]
