@@ -461,7 +461,7 @@ impl ActorCritic {
                         actor,
                         critic,
                     },
-                    format!("actor.{}.weight", cfg.head_hidden_sizes().len()),
+                    format!("actor.{}.weight", sizes.len()),
                 )
             }
             ModelKind::Transformer | ModelKind::Dynamite => {
@@ -490,7 +490,7 @@ impl ActorCritic {
                         actor,
                         critic,
                     },
-                    format!("actor.{}.weight", cfg.head_hidden_sizes().len()),
+                    format!("actor.{}.weight", sizes.len()),
                 )
             }
         };
