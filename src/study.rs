@@ -4,7 +4,7 @@
 #[derive(Debug, clap::Args)]
 pub struct StudyArgs {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget after which the
-    /// MLP walked under randomization with pushes (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// MLP and the LSTM walked under randomization with pushes (43.0 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines; `smoke`: two
     /// MLP seeds on `flat` in minutes, a check that a machine or a swarm runs a study end to end.
     #[arg(long, value_parser = ["pilot", "paper", "smoke"])]
@@ -21,6 +21,10 @@ pub struct StudyArgs {
     /// Simulation threads for the evaluations.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Train and evaluate only these models of the grid, comma-separated (e.g. `mlp,lstm`: the
+    /// cheaper arms' seeds before DynaMITE's first); the report covers every evaluated run.
+    #[arg(long, value_delimiter = ',')]
+    models: Vec<String>,
     /// Train the cells side by side on the Docker Swarm this machine manages: each cell its own
     /// stack of `deploy/stack.yml` (router, learner, actors, its own credentials), writing into
     /// the study directory here; evaluation and the report run here as each cell finishes.
@@ -45,6 +49,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<()> {
         report_only: args.report_only,
         yes: args.yes,
         threads: args.threads,
+        models: args.models.clone(),
         build: env!("DYNAMITE_BUILD").into(),
         swarm: args.swarm.then(|| experiment::study::SwarmOptions {
             parallel: args.parallel,

@@ -244,10 +244,10 @@ fn short_episodes() -> sim::G1Env {
 
 /// An exported LSTM, stepped by tract with its own state over a 1,000-step run with resets
 /// (driven by the candle model's actions), gives the candle model's action means; the state is
-/// zeroed at each reset, as the spec says.
+/// zeroed at each reset, as the spec says. The study's heads: h_t through one layer of 128.
 #[test]
 fn an_exported_lstm_tracks_the_candle_model_over_a_thousand_steps_with_resets() {
-    lstm_tracks_the_candle_model("pooled", &[]);
+    lstm_tracks_the_candle_model("pooled", &["model.head_layers=[128]"]);
 }
 
 /// The same for an LSTM whose heads read `[o_t ; h_t]` through hidden layers of their own.

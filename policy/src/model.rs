@@ -192,6 +192,18 @@ impl PolicyConfig {
         self.head_layers.clone().unwrap_or_else(|| vec![self.head_hidden])
     }
 
+    /// Drops `heads` and `head_layers` where they spell out the study's LSTM heads (h_t through
+    /// one layer of `head_hidden`), so that a configuration asking for them explicitly is written
+    /// as the runs started before those keys wrote it, and resumes them.
+    pub fn forget_study_lstm_heads(&mut self) {
+        if self.heads == Some(HeadInput::Pooled) {
+            self.heads = None;
+        }
+        if self.head_layers.as_deref() == Some(&[self.head_hidden][..]) {
+            self.head_layers = None;
+        }
+    }
+
     /// What the heads read, the kind's default resolved.
     pub fn head_input(&self) -> HeadInput {
         self.heads.unwrap_or(match self.kind {

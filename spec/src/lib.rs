@@ -219,19 +219,24 @@ impl RunConfig {
     }
 
     /// Checks that a resumed run's resolved configuration equals the one it was started with,
-    /// `dir/config.toml` (budgets aside: a resumed run may be given more iterations or minutes).
+    /// `dir/config.toml` as this build reads it (so a key added since, absent there, is its
+    /// default, which is what the run had), budgets and the checkpoint cadence aside: a resumed
+    /// run may be given more iterations or minutes, and checkpoints at other iterations, since
+    /// saving one reads the training state and changes nothing in it.
     pub fn check_resume(&self, dir: &std::path::Path) -> anyhow::Result<()> {
-        let saved = std::fs::read_to_string(dir.join("config.toml")).context("reading the run's config.toml")?;
+        let path = dir.join("config.toml");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let saved = Self::from_toml(&text).with_context(|| format!("reading {}", path.display()))?;
         let mut budget_free = self.clone();
-        let saved_cfg: Table = saved.parse().context("parsing the run's config.toml")?;
-        if let Some(train) = saved_cfg.get("train").and_then(|t| t.as_table()) {
-            budget_free.train.iterations = train.get("iterations").and_then(|v| v.as_integer()).unwrap_or(0) as u64;
-            budget_free.train.minutes = train.get("minutes").and_then(|v| v.as_float()).unwrap_or(0.0);
-        }
-        if saved != budget_free.to_toml()? {
+        budget_free.train.iterations = saved.train.iterations;
+        budget_free.train.checkpoint_every = saved.train.checkpoint_every;
+        budget_free.train.minutes = saved.train.minutes;
+        let (saved, resolved) = (saved.to_toml()?, budget_free.to_toml()?);
+        if saved != resolved {
             bail!(
-                "the resolved configuration differs from {}/config.toml; pass the run's flags",
-                dir.display()
+                "the resolved configuration differs from {} ({}); pass the run's flags",
+                path.display(),
+                first_difference(&saved, &resolved)
             );
         }
         Ok(())
@@ -252,6 +257,9 @@ impl RunConfig {
         if model.uses_history() {
             // Recorded resolved, so that a run's config and checkpoints say what the heads read.
             model.heads = Some(model.head_input());
+        }
+        if model.is_recurrent() {
+            model.forget_study_lstm_heads();
         }
         let ppo: PpoConfig = take(&mut table, "ppo")
             .try_into()
@@ -499,6 +507,25 @@ fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Where two configuration documents first differ, by line: `line N: saved `a`, resolved `b``.
+fn first_difference(saved: &str, resolved: &str) -> String {
+    let (mut a, mut b) = (saved.lines(), resolved.lines());
+    for n in 1.. {
+        match (a.next(), b.next()) {
+            (Some(x), Some(y)) if x == y => continue,
+            (None, None) => break,
+            (x, y) => {
+                return format!(
+                    "line {n}: saved `{}`, resolved `{}`",
+                    x.unwrap_or("(end)"),
+                    y.unwrap_or("(end)")
+                );
+            }
+        }
+    }
+    "they differ in line endings".into()
 }
 
 /// Keys a resolved configuration may lack (their absence is the default), which `--set` accepts
@@ -793,28 +820,75 @@ mod tests {
         );
     }
 
-    /// The LSTM's heads read h_t unless `model.heads` says `obs_pooled`, through the study's one
-    /// hidden layer unless `model.head_layers` names others.
+    /// A resumed run may change its budget and checkpoint cadence, nothing else.
     #[test]
-    fn the_lstm_heads_read_the_observation_and_go_deeper_only_when_set() {
-        let plain = {
-            let mut layers = args("randomized", &[]);
+    fn a_resume_accepts_another_budget_and_cadence_but_not_another_run() {
+        let dir = std::env::temp_dir().join(format!("spec-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let started = args("randomized", &["train.iterations=100", "train.checkpoint_every=25"]);
+        let text = started.resolve_run().expect("valid").to_toml().expect("toml");
+        std::fs::write(dir.join("config.toml"), text).expect("write");
+        let later = args(
+            "randomized",
+            &["train.iterations=3250", "train.checkpoint_every=20", "train.minutes=30"],
+        );
+        later
+            .resolve_run()
+            .expect("valid")
+            .check_resume(&dir)
+            .expect("budget and cadence are free");
+        let other = args(
+            "randomized",
+            &["train.iterations=100", "train.checkpoint_every=25", "train.seed=2"],
+        );
+        let err = other
+            .resolve_run()
+            .expect("valid")
+            .check_resume(&dir)
+            .expect_err("another seed");
+        let err = format!("{err:#}");
+        assert!(
+            err.contains("differs") && err.contains("saved `seed = 0`, resolved `seed = 2`"),
+            "{err}"
+        );
+        // A config written before a key existed resumes: the key is its default, as the run had.
+        let text = std::fs::read_to_string(dir.join("config.toml")).expect("read");
+        assert!(text.contains("scale_pushes = false\n"), "{text}");
+        std::fs::write(dir.join("config.toml"), text.replace("scale_pushes = false\n", "")).expect("write");
+        later
+            .resolve_run()
+            .expect("valid")
+            .check_resume(&dir)
+            .expect("an older config");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// The LSTM preset's heads are the MLP's networks over `[o_t ; h_t]`; the study's heads (h_t
+    /// through one layer of `head_hidden`) are the option that writes neither key, so the runs
+    /// started before the keys existed resume with it.
+    #[test]
+    fn the_lstm_heads_are_the_mlps_networks_over_the_observation_and_the_studys_write_no_keys() {
+        let lstm = |sets: &[&str]| {
+            let mut layers = args("randomized", sets);
             layers.model = "lstm".into();
-            layers.resolve_run().expect("plain")
+            layers.resolve_run()
         };
-        assert_eq!(plain.model.head_input(), policy::HeadInput::Pooled);
-        let obs = written_only_when_set("lstm", &["model.heads=obs_pooled"], "\nheads = ");
-        assert_eq!(obs.model.head_input(), policy::HeadInput::ObsPooled);
-        let deep = written_only_when_set("lstm", &["model.head_layers=[256, 256, 128]"], "head_layers");
-        assert_eq!(deep.model.head_hidden_sizes(), [256, 256, 128]);
-        let mut layers = args("randomized", &["model.heads=obs_latent"]);
-        layers.model = "lstm".into();
-        let err = layers.resolve_run().expect_err("the LSTM has no latent");
+        let preset = lstm(&[]).expect("preset");
+        assert_eq!(preset.model.head_input(), policy::HeadInput::ObsPooled);
+        assert_eq!(preset.model.head_hidden_sizes(), [256, 256, 128]);
+        let study = lstm(&["model.heads=pooled", "model.head_layers=[128]"]).expect("the study's heads");
+        assert_eq!(study.model.head_input(), policy::HeadInput::Pooled);
+        assert_eq!(study.model.head_hidden_sizes(), [128]);
+        let text = study.to_toml().expect("toml");
+        assert!(!text.contains("\nheads = ") && !text.contains("head_layers"), "{text}");
+        assert_eq!(RunConfig::from_toml(&text).expect("read back"), study);
+        let wider = lstm(&["model.heads=pooled", "model.head_layers=[256]"]).expect("valid");
+        assert!(wider.to_toml().expect("toml").contains("head_layers = [256]"));
+        let err = lstm(&["model.heads=obs_latent"]).expect_err("the LSTM has no latent");
         assert!(format!("{err:#}").contains("`model.heads`"), "{err:#}");
-        // A typo of an optional key is told the optional keys too.
-        let mut layers = args("randomized", &["model.head_layer=[64]"]);
-        layers.model = "lstm".into();
-        let err = format!("{:#}", layers.resolve_run().expect_err("typo"));
+        // A typo of an optional key is told the optional keys too (the MLP's config has neither).
+        let typo = args("randomized", &["model.head_layer=[64]"]).resolve_run();
+        let err = format!("{:#}", typo.expect_err("typo"));
         assert!(err.contains("\"head_layers\"") && err.contains("\"heads\""), "{err}");
     }
 

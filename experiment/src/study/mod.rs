@@ -26,7 +26,7 @@ const CHECKPOINT_EVERY: u64 = 20;
 #[derive(Debug, Clone)]
 pub struct StudyRun {
     /// `pilot`: MLP, LSTM and DynaMITE x 3 seeds on `randomized` at the budget after which the
-    /// MLP walked under randomization with pushes (39.9 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
+    /// MLP and the LSTM walked under randomization with pushes (43.0 M env steps each, with the gate's protocol); `paper`: the study's protocol (4 encoders x 10 seeds, 8
     /// ablations x 5 seeds, 50 M env steps each), meant for many actor machines.
     pub preset: String,
     /// Print the grid and its estimated cost; run nothing.
@@ -37,6 +37,10 @@ pub struct StudyRun {
     pub yes: bool,
     /// Simulation threads for the evaluations.
     pub threads: usize,
+    /// Train and evaluate only these models of the grid (empty: all of them); the report covers
+    /// every run of the preset that has been evaluated. So the cheaper arms' seeds can be trained
+    /// before an expensive arm's first.
+    pub models: Vec<String>,
     /// The build recorded in the training runs' metrics.
     pub build: String,
     /// Train the cells side by side on the Docker Swarm this machine manages, each as its own
@@ -79,7 +83,8 @@ pub struct Preset {
 /// of the evaluation's push range, and 6 M more env steps at the task's own pushes did not
 /// change that (the LSTM's push survival fell from 65 % to 53 %); 3 M env steps under the late
 /// regime took the MLP from 76.5 % to 88.5 % (docs/runs/LEDGER.md, `gate-mlp-latepush`); they
-/// did not move the LSTM (57-61 %, `gate-lstm-latepush`). The threshold is in env steps, so the
+/// did not move the study's LSTM (57-61 %, `gate-lstm-latepush`), and took ours, with the MLP's
+/// networks as heads, from 68 % to 79-80.5 % (`gate-lstm-mlpheads`). The threshold is in env steps, so the
 /// `paper` preset (4,096 envs) reaches it at iteration 375 of its 509, after 8x fewer updates
 /// than the gate's 512-env runs had.
 ///
@@ -142,14 +147,16 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
                 .map(|&m| (m, vec![1, 2, 3]))
                 .collect(),
             tasks: vec!["randomized"],
-            // The budget the MLP needed to walk under randomization in the gate (3,000 iterations
-            // of 512 envs, 36.9 M env steps), then 250 iterations (3.1 M) under the protocol's
-            // late pushes, after which its gate run met the pushed criterion (88.5 % of 200
-            // episodes; docs/runs/LEDGER.md, `gate-mlp-latepush`).
+            // The budget after which both the MLP and the LSTM gate runs met both criteria: 3,000
+            // iterations of 512 envs (36.9 M env steps) to walk, then 500 (6.1 M) under the
+            // protocol's late pushes. The MLP met the pushed criterion 250 iterations in (88.5 %
+            // of 200 episodes) and kept it at 500 (87.5 %); the LSTM reached it at 500 (80.0 %;
+            // 79 % at 250). docs/runs/LEDGER.md, `gate-mlp-latepush`, `gate-lstm-mlpheads`.
             n_envs: 512,
-            iterations: 3250,
+            iterations: 3500,
             episodes_per_level: 6,
-            id_episodes: 24,
+            // The walking criteria's own 100 episodes (the gate's evaluation).
+            id_episodes: 100,
             eval_seed: 42,
             protocol: GATE_PROTOCOL,
         }),
@@ -203,6 +210,24 @@ impl Preset {
             }
         }
         cells
+    }
+
+    /// The grid restricted to `models` (empty: the whole grid); a model the preset lacks is an
+    /// error naming the ones it has.
+    pub fn only(&self, models: &[String]) -> anyhow::Result<Preset> {
+        let names: Vec<&str> = self.groups.iter().map(|(m, _)| *m).collect();
+        if let Some(unknown) = models.iter().find(|m| !names.contains(&m.as_str())) {
+            anyhow::bail!(
+                "no model `{unknown}` in study preset `{}`: allowed {}",
+                self.name,
+                names.join(", ")
+            );
+        }
+        let mut grid = self.clone();
+        if !models.is_empty() {
+            grid.groups.retain(|(m, _)| models.iter().any(|n| n == m));
+        }
+        Ok(grid)
     }
 
     /// Env steps of one run.
@@ -424,7 +449,8 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
 /// Runs `dynamite study`.
 pub fn run(args: &StudyRun) -> anyhow::Result<()> {
     let p = preset(&args.preset)?;
-    print_plan(&p);
+    let grid = p.only(&args.models)?;
+    print_plan(&grid);
     if args.dry_run {
         return Ok(());
     }
@@ -432,14 +458,14 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         println!("wrote {}", write_report(&p)?.display());
         return Ok(());
     }
-    if estimated_hours(&p, 1.0) > 24.0 && !args.yes {
+    if estimated_hours(&grid, 1.0) > 24.0 && !args.yes {
         anyhow::bail!("this preset costs more than a day of this machine: pass --yes to start it");
     }
     let t0 = Instant::now();
     let protocol = write_protocol(&p)?;
     match &args.swarm {
         None => {
-            for cell in p.cells() {
+            for cell in grid.cells() {
                 let stem = train_cell(&p, &cell, protocol.as_deref(), &args.build)?;
                 evaluate_cell(&p, &cell, &stem, args.threads)?;
                 // The report is rewritten after every run, so a partial study always has one.
@@ -448,7 +474,7 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         }
         Some(opts) => {
             let mut to_train = Vec::new();
-            for cell in p.cells() {
+            for cell in grid.cells() {
                 let dir = PathBuf::from("runs").join(cell.run_name(p.name));
                 match finished(&p, &dir)? {
                     Some((it, stem)) => {
@@ -466,8 +492,13 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
         }
     }
     let root = write_report(&p)?;
+    let which = if args.models.is_empty() {
+        String::new()
+    } else {
+        format!("{} of ", args.models.join(", "))
+    };
     println!(
-        "study `{}` done in {:.1} h: {}",
+        "{which}study `{}` done in {:.1} h: {}",
         p.name,
         t0.elapsed().as_secs_f64() / 3600.0,
         root.display()
@@ -484,6 +515,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_grid_restricted_to_some_models_keeps_their_seeds_and_refuses_unknown_ones() {
+        let p = preset("pilot").expect("pilot");
+        let grid = p.only(&["lstm".into(), "mlp".into()]).expect("known models");
+        let cells: Vec<_> = grid.cells().iter().map(|c| (c.model, c.seed)).collect();
+        assert_eq!(
+            cells,
+            [
+                ("mlp", 1),
+                ("lstm", 1),
+                ("mlp", 2),
+                ("lstm", 2),
+                ("mlp", 3),
+                ("lstm", 3)
+            ]
+        );
+        assert_eq!(p.only(&[]).expect("all").cells(), p.cells());
+        let err = p.only(&["transformer".into()]).expect_err("not in the pilot");
+        assert!(err.to_string().contains("allowed mlp, lstm, dynamite"), "{err}");
+    }
+
+    #[test]
     fn the_pilot_grid_is_three_models_by_three_seeds_seed_major() {
         let p = preset("pilot").expect("pilot");
         let cells = p.cells();
@@ -495,8 +547,8 @@ mod tests {
         assert_eq!(cells[0].run_name("pilot"), "study-pilot/randomized-mlp-s1");
         assert_eq!(
             p.env_steps_per_run(),
-            39_936_000,
-            "the MLP gate's budget, late pushes included"
+            43_008_000,
+            "the gate's budget, late pushes included"
         );
         assert_eq!(p.protocol, GATE_PROTOCOL);
     }
