@@ -317,3 +317,27 @@ fn eval_takes_the_checkpoints_presets_and_refuses_a_contradicting_model() {
         "{err}"
     );
 }
+
+/// `study --models` plans only those arms of the grid, and an arm the preset lacks is refused
+/// naming the ones it has.
+#[test]
+fn a_study_restricted_to_some_models_plans_only_them() {
+    let dir = scratch("study-models");
+    let out = dynamite(
+        &dir,
+        &["study", "--preset", "pilot", "--models", "mlp,lstm", "--dry-run"],
+    );
+    let plan = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{plan}");
+    assert!(plan.contains("6 runs") && !plan.contains("dynamite: seeds"), "{plan}");
+    let out = dynamite(
+        &dir,
+        &["study", "--preset", "pilot", "--models", "transformer", "--dry-run"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("allowed mlp, lstm, dynamite"),
+        "{err}"
+    );
+    assert!(!dir.join("runs").exists(), "a dry run writes nothing");
+}

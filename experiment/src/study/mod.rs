@@ -242,6 +242,10 @@ impl Preset {
 /// iterations 3-7 of a 7-iteration `dynamite train` per model, idle AMD EPYC 2-core machine,
 /// build `4244410`; BENCHMARKS.md, "Study cost"): MLP 1.95 s + 0.64 s per 12,288 steps, LSTM
 /// 1.93 s + 0.54 s, DynaMITE 2.88 s + 10.3 s. The other attention models are costed as DynaMITE.
+/// The LSTM's heads are the MLP's networks since: its figures are the MLP's times the ratios
+/// measured on one AMD EPYC machine in the same hour (medians of 300 iterations of
+/// `gate-lstm-mlpheads` and of the pilot's MLP: collection 1.47 s vs 1.29 s, update 1.12 s vs
+/// 0.53 s per 12,288 env steps).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct StepCost {
     collect_s: f64,
@@ -255,8 +259,8 @@ fn step_cost(model: &str) -> StepCost {
             update_s: 0.052,
         },
         "lstm" => StepCost {
-            collect_s: 0.157,
-            update_s: 0.044,
+            collect_s: 0.180,
+            update_s: 0.111,
         },
         _ => StepCost {
             collect_s: 0.234,
