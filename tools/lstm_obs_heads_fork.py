@@ -13,7 +13,8 @@ as it is: it holds the LSTM's (h, c), which the fork does not change. Both CRC-3
 recomputed. Pure Python (no numpy): the safetensors files are rewritten tensor by tensor.
 
 The run's `config.toml` must then say `heads = "obs_pooled"` under `[model]`, as the build
-writes it, for `dynamite train --resume` to accept it.
+writes it, for `dynamite train --resume` to accept it; since the `lstm` preset's heads are
+256-256-128, the resume command also needs `--set 'model.head_layers=[128]'`.
 """
 
 import json

@@ -4,7 +4,9 @@
 The reference script `torch_dynamite_bench.py` (passed as the first argument) times an LSTM
 without an input embedding whose heads see (obs, h). dynamite's LSTM is the study's: an input
 embedding (obs + previous action -> 128, ELU), an LSTM 128 -> 128, and heads on h alone
-(174,617 parameters at obs 48 / act 12, the same count `dynamite bench-policy` prints).
+(174,617 parameters at obs 48 / act 12). That is the study's LSTM, `--set model.heads=pooled
+--set 'model.head_layers=[128]'`; the `lstm` preset's heads are now the MLP's networks over
+[o_t ; h_t], which these timings do not cover.
 
 The reference DynaMITE differs from dynamite's too: one linear layer for the whole latent, ReLU
 feed-forward, single-layer embeddings and four auxiliary targets fewer. dynamite's (350,652

@@ -51,6 +51,8 @@ const BASE: &[&str] = &[
     "model.n_heads=2",
     "model.ff_dim=16",
     "model.head_hidden=16",
+    // The `lstm` preset's heads are 256-256-128; small ones unless the draw sets others.
+    "model.head_layers=[16]",
     "model.history_len=2",
     "model.hidden=[16]",
     "train.iterations=1",

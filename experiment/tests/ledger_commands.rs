@@ -25,8 +25,13 @@ fn words(command: &str) -> Vec<String> {
     out
 }
 
-/// The run name and the configuration layers of a `dynamite train` command (the CLI's defaults
-/// for the flags it leaves out).
+/// The repository root (the ledger's paths are relative to it).
+fn repository() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The run name and the configuration layers of a `dynamite train` command (for the flags it
+/// leaves out, the CLI's defaults: `src/config.rs`, `ConfigArgs`).
 fn layers(command: &str) -> (String, spec::Layers) {
     let words = words(command);
     assert_eq!(words[..2], ["dynamite", "train"], "{command}");
@@ -52,7 +57,7 @@ fn layers(command: &str) -> (String, spec::Layers) {
             "--model" => layers.model = value(),
             "--gains" => layers.gains = value(),
             "--rewards" => layers.rewards = value(),
-            "--config" => layers.config = Some(PathBuf::from(value())),
+            "--config" => layers.config = Some(repository().join(value())),
             "--set" => layers.overrides.push(value()),
             "--resume" => {}
             other => panic!("unknown flag {other} in {command}"),
@@ -81,22 +86,32 @@ fn in_flight_commands(ledger: &str) -> Vec<String> {
 
 #[test]
 fn the_ledgers_commands_resume_the_runs_in_flight() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = repository();
     let ledger = std::fs::read_to_string(root.join("docs/runs/LEDGER.md")).expect("the ledger");
-    let (mut checked, mut broken) = (0, Vec::new());
-    for command in in_flight_commands(&ledger) {
-        let (run, layers) = layers(&command);
+    let commands = in_flight_commands(&ledger);
+    let mut broken = Vec::new();
+    for command in &commands {
+        let (run, layers) = layers(command);
         let dir = root.join("docs/checkpoints").join(&run);
-        if !dir.join("config.toml").exists() {
-            continue;
-        }
-        let outcome = layers.resolve_run().and_then(|cfg| cfg.check_resume(&dir));
+        let outcome = layers.resolve_run().and_then(|cfg| {
+            cfg.check_resume(&dir)?;
+            // The newest committed checkpoint's model is the one the command builds.
+            let stem = learner::latest_checkpoint(&dir.join("ckpt"))?
+                .ok_or_else(|| anyhow::anyhow!("no checkpoint with train state committed"))?;
+            let sidecar = std::fs::read(stem.with_extension("json"))?;
+            let meta = policy::checkpoint::ModelMeta::from_json(&sidecar).map_err(anyhow::Error::msg)?;
+            anyhow::ensure!(
+                meta.policy == cfg.model,
+                "{}: its model configuration differs from the command's",
+                stem.display()
+            );
+            Ok(())
+        });
         if let Err(e) = outcome {
             broken.push(format!("{run}: {e:#}"));
         }
-        checked += 1;
     }
-    assert!(checked >= 5, "{checked} runs in flight with a committed config");
+    assert!(commands.len() >= 5, "{} runs in flight", commands.len());
     assert!(
         broken.is_empty(),
         "ledger commands that do not resume their run:\n{}",

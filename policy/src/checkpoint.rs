@@ -98,7 +98,12 @@ impl ModelMeta {
                 "format {MODEL_FORMAT_VERSION} metadata without `weights_crc32`"
             ));
         }
-        serde_json::from_value(value).map_err(|e| e.to_string())
+        let mut meta: Self = serde_json::from_value(value).map_err(|e| e.to_string())?;
+        if meta.policy.is_recurrent() {
+            // As a config reads them: the study's LSTM heads spelled out are the keys' absence.
+            meta.policy.forget_study_lstm_heads();
+        }
+        Ok(meta)
     }
 }
 

@@ -39,8 +39,9 @@ pub enum LatentKind {
 /// (`pooled_latent`), which makes z no bottleneck. The factorial's "no bottleneck" cells read the
 /// pooled features (`pooled`); `obs_pooled` adds o_t to them, so that the bottleneck factor can
 /// be read apart from "the heads see o_t directly". The LSTM's "pooled" features are its hidden
-/// state h_t: it reads `pooled` by default and `[o_t ; h_t]` with `obs_pooled`, which gives its
-/// heads the current observation as directly as the MLP's (a lever for reacting to pushes).
+/// state h_t: without `heads` it reads `pooled` (the study's LSTM), and `[o_t ; h_t]` with
+/// `obs_pooled`, which gives its heads the current observation as directly as the MLP's; the
+/// `lstm` preset sets `obs_pooled` (ARCHITECTURE.md, "The LSTM: where it leaves the study").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HeadInput {
@@ -124,7 +125,7 @@ pub struct PolicyConfig {
     /// Encoder layers.
     pub n_layers: usize,
     /// Hidden width of the policy/value heads of the history models and the LSTM (one layer,
-    /// as in the study).
+    /// as in the study), unless `head_layers` is set (the `lstm` preset sets it).
     pub head_hidden: usize,
     /// The heads' hidden sizes where they are not the study's one layer of `head_hidden`: e.g.
     /// the MLP's `[256, 256, 128]`, so that the LSTM's heads over `[o_t ; h_t]` are the MLP's
@@ -192,9 +193,10 @@ impl PolicyConfig {
         self.head_layers.clone().unwrap_or_else(|| vec![self.head_hidden])
     }
 
-    /// Drops `heads` and `head_layers` where they spell out the study's LSTM heads (h_t through
-    /// one layer of `head_hidden`), so that a configuration asking for them explicitly is written
-    /// as the runs started before those keys wrote it, and resumes them.
+    /// Drops `heads` where it says `pooled` (h_t) and `head_layers` where it is the one layer of
+    /// `head_hidden`, each on its own: the study's LSTM heads spelled out are then written, and
+    /// compared, as the runs started before those keys wrote them (their absence), so that a
+    /// configuration or checkpoint asking for them explicitly resumes those runs.
     pub fn forget_study_lstm_heads(&mut self) {
         if self.heads == Some(HeadInput::Pooled) {
             self.heads = None;

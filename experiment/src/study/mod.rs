@@ -155,7 +155,8 @@ pub fn preset(name: &str) -> anyhow::Result<Preset> {
             n_envs: 512,
             iterations: 3500,
             episodes_per_level: 6,
-            // The walking criteria's own 100 episodes (the gate's evaluation).
+            // The walking criteria's own 100 episodes (the gate's `dynamite eval` drew other
+            // seeds on 50 envs: the same criteria, other episodes).
             id_episodes: 100,
             eval_seed: 42,
             protocol: GATE_PROTOCOL,
@@ -410,7 +411,7 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
         .join("eval");
     std::fs::create_dir_all(&eval_dir)?;
     let id_path = eval_dir.join("id.json");
-    if !id_path.exists() {
+    if !evaluated(&id_path, stem, p.id_episodes) {
         let mut driver = actor::CheckpointDriver::load(stem, &sim_id, 1)?;
         let mut id =
             evaluator::walking::evaluate(&mut driver, cfg.resolve()?, p.id_episodes, 24, p.eval_seed, threads)?;
@@ -448,6 +449,22 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
         );
     }
     Ok(())
+}
+
+/// Whether `id_path` holds the in-distribution evaluation of checkpoint `stem` over `episodes`
+/// episodes (one of another checkpoint or size, e.g. from before a budget changed, is redone).
+fn evaluated(id_path: &Path, stem: &Path, episodes: usize) -> bool {
+    let version = stem
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.trim_start_matches('v').parse::<u64>().ok());
+    let Some(saved) = std::fs::read(id_path)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+    else {
+        return false;
+    };
+    saved["episodes"].as_u64() == Some(episodes as u64) && saved["policy_version"].as_u64() == version
 }
 
 /// Runs `dynamite study`.
@@ -499,10 +516,10 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
     let which = if args.models.is_empty() {
         String::new()
     } else {
-        format!("{} of ", args.models.join(", "))
+        format!(" ({})", args.models.join(", "))
     };
     println!(
-        "{which}study `{}` done in {:.1} h: {}",
+        "study `{}`{which} done in {:.1} h: {}",
         p.name,
         t0.elapsed().as_secs_f64() / 3600.0,
         root.display()
@@ -517,6 +534,25 @@ pub fn run(args: &StudyRun) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_evaluation_of_another_checkpoint_or_size_is_redone() {
+        let dir = std::env::temp_dir().join(format!("study-evaluated-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let id = dir.join("id.json");
+        let stem = dir.join("ckpt").join("v003500");
+        assert!(!evaluated(&id, &stem, 100), "none yet");
+        std::fs::write(&id, r#"{"episodes": 100, "policy_version": 3500}"#).expect("write");
+        assert!(evaluated(&id, &stem, 100));
+        assert!(!evaluated(&id, &stem, 24), "another size");
+        assert!(
+            !evaluated(&id, &dir.join("ckpt").join("v003250"), 100),
+            "another checkpoint"
+        );
+        std::fs::write(&id, "{").expect("write");
+        assert!(!evaluated(&id, &stem, 100), "unreadable");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn a_grid_restricted_to_some_models_keeps_their_seeds_and_refuses_unknown_ones() {
