@@ -509,23 +509,32 @@ fn add_optional_section(table: &mut Table, path: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Where two configuration documents first differ, by line: `line N: saved `a`, resolved `b``.
+/// Where two configuration documents (as `to_toml` writes them) first differ: the table and, for
+/// an element of an array written one per line, the key it belongs to, then both lines.
 fn first_difference(saved: &str, resolved: &str) -> String {
+    let (mut table, mut key) = ("(top)", "");
     let (mut a, mut b) = (saved.lines(), resolved.lines());
-    for n in 1.. {
+    loop {
         match (a.next(), b.next()) {
-            (Some(x), Some(y)) if x == y => continue,
-            (None, None) => break,
+            (Some(x), Some(y)) if x == y => {
+                if x.starts_with('[') {
+                    (table, key) = (x, "");
+                } else if let Some((k, _)) = x.split_once(" = ") {
+                    key = k;
+                }
+            }
+            (None, None) => return "they differ in line endings".into(),
             (x, y) => {
-                return format!(
-                    "line {n}: saved `{}`, resolved `{}`",
-                    x.unwrap_or("(end)"),
-                    y.unwrap_or("(end)")
-                );
+                let (x, y) = (x.unwrap_or("(end)"), y.unwrap_or("(end)"));
+                let within = if x.contains(" = ") || key.is_empty() {
+                    String::new()
+                } else {
+                    format!(", in `{key}`")
+                };
+                return format!("under `{table}`{within}: saved `{}`, resolved `{}`", x.trim(), y.trim());
             }
         }
     }
-    "they differ in line endings".into()
 }
 
 /// Keys a resolved configuration may lack (their absence is the default), which `--set` accepts
@@ -848,7 +857,20 @@ mod tests {
             .expect_err("another seed");
         let err = format!("{err:#}");
         assert!(
-            err.contains("differs") && err.contains("saved `seed = 0`, resolved `seed = 2`"),
+            err.contains("under `[train]`: saved `seed = 0`, resolved `seed = 2`"),
+            "{err}"
+        );
+        let bounds = args("randomized", &["train.iterations=100", "ppo.lr_bounds=[1e-5, 2e-3]"]);
+        let err = format!(
+            "{:#}",
+            bounds
+                .resolve_run()
+                .expect("valid")
+                .check_resume(&dir)
+                .expect_err("bounds")
+        );
+        assert!(
+            err.contains("under `[ppo]`, in `lr_bounds`: saved `0.01,`, resolved `0.002,`"),
             "{err}"
         );
         // A config written before a key existed resumes: the key is its default, as the run had.
