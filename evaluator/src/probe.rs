@@ -4,7 +4,7 @@
 //! contributes to both the training and the test side of a fold), scored as pooled
 //! out-of-fold R², with predictions clipped to the training side's factor range.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 
@@ -32,31 +32,7 @@ pub struct Ridge {
 impl Ridge {
     /// Fits `y ≈ x w + b` on the rows of `x` (`n × d`) with penalty `alpha`.
     pub fn fit(x: &[f64], d: usize, y: &[f64], alpha: f64) -> Ridge {
-        let n = y.len();
-        let mean: Vec<f64> = (0..d)
-            .map(|j| (0..n).map(|i| x[i * d + j]).sum::<f64>() / n as f64)
-            .collect();
-        let scale: Vec<f64> = (0..d)
-            .map(|j| {
-                let v = (0..n).map(|i| (x[i * d + j] - mean[j]).powi(2)).sum::<f64>() / n as f64;
-                if v > 1e-24 { v.sqrt() } else { 1.0 }
-            })
-            .collect();
-        let xs = DMatrix::from_fn(n, d, |i, j| (x[i * d + j] - mean[j]) / scale[j]);
-        let y_mean = y.iter().sum::<f64>() / n as f64;
-        let yc = DVector::from_iterator(n, y.iter().map(|v| v - y_mean));
-        let gram = xs.transpose() * &xs + DMatrix::identity(d, d) * alpha;
-        let rhs = xs.transpose() * yc;
-        let weights = gram
-            .cholesky()
-            .map(|c| c.solve(&rhs))
-            .unwrap_or_else(|| DVector::zeros(d));
-        Ridge {
-            mean,
-            scale,
-            weights,
-            intercept: y_mean,
-        }
+        RidgeDesign::new(x, d, (0..y.len()).collect(), &[alpha]).fit(x, y, 0)
     }
 
     /// Predictions for the rows of `x`.
@@ -77,6 +53,73 @@ impl Ridge {
     /// Absolute standardized weights (feature importances for DCI-style analyses).
     pub fn importances(&self) -> Vec<f64> {
         self.weights.iter().map(|w| w.abs()).collect()
+    }
+}
+
+/// One set of training rows of a code `x` (`n × d`), standardized, with its Gram matrix factorized
+/// for each of a list of penalties. It depends on the code and the rows, never on the factor, so
+/// a probe builds it once per fold and fits every target and permutation null with it: the
+/// Gram matrix (`rows × d²`) is the fit's whole cost, the rest is `rows × d`.
+struct RidgeDesign {
+    rows: Vec<usize>,
+    mean: Vec<f64>,
+    scale: Vec<f64>,
+    /// The Cholesky factor of `XᵀX + αI` per penalty; `None` where it is not positive definite
+    /// (the fit is then all-zero weights: the training mean).
+    factors: Vec<Option<Cholesky<f64, Dyn>>>,
+}
+
+impl RidgeDesign {
+    fn new(x: &[f64], d: usize, rows: Vec<usize>, alphas: &[f64]) -> RidgeDesign {
+        let n = rows.len() as f64;
+        let mean: Vec<f64> = (0..d)
+            .map(|j| rows.iter().map(|&i| x[i * d + j]).sum::<f64>() / n)
+            .collect();
+        let scale: Vec<f64> = (0..d)
+            .map(|j| {
+                let v = rows.iter().map(|&i| (x[i * d + j] - mean[j]).powi(2)).sum::<f64>() / n;
+                if v > 1e-24 { v.sqrt() } else { 1.0 }
+            })
+            .collect();
+        let xs = DMatrix::from_fn(rows.len(), d, |r, j| (x[rows[r] * d + j] - mean[j]) / scale[j]);
+        let gram = xs.tr_mul(&xs);
+        let factors = alphas
+            .iter()
+            .map(|&alpha| (&gram + DMatrix::identity(d, d) * alpha).cholesky())
+            .collect();
+        RidgeDesign {
+            rows,
+            mean,
+            scale,
+            factors,
+        }
+    }
+
+    /// The fit to `y` (indexed like the rows of `x`) with the `alpha`-th penalty.
+    fn fit(&self, x: &[f64], y: &[f64], alpha: usize) -> Ridge {
+        let d = self.mean.len();
+        let y_mean = self.rows.iter().map(|&i| y[i]).sum::<f64>() / self.rows.len() as f64;
+        let mut rhs = DVector::zeros(d);
+        for &i in &self.rows {
+            let yc = y[i] - y_mean;
+            for j in 0..d {
+                rhs[j] += (x[i * d + j] - self.mean[j]) / self.scale[j] * yc;
+            }
+        }
+        let weights = self.factors[alpha]
+            .as_ref()
+            .map_or_else(|| DVector::zeros(d), |c| c.solve(&rhs));
+        Ridge {
+            mean: self.mean.clone(),
+            scale: self.scale.clone(),
+            weights,
+            intercept: y_mean,
+        }
+    }
+
+    /// `y` on the training rows.
+    fn targets(&self, y: &[f64]) -> Vec<f64> {
+        self.rows.iter().map(|&i| y[i]).collect()
     }
 }
 
@@ -119,65 +162,117 @@ pub const ALPHAS: [f64; 10] = [1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5
 /// Pooled out-of-fold R² of a ridge probe from `x` (`n × d`) to `y`, with `k` outer folds
 /// grouped by `groups` (episode ids) and the penalty chosen per outer fold by a grouped inner
 /// cross-validation on its training side; predictions are clipped to the training side's range
-/// of `y`. Returns (R², the chosen alphas).
+/// of `y`. Returns (R², the chosen alphas). [`RidgeProbe`] gives the same for many targets on
+/// one code.
 pub fn ridge_probe(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, seed: u64) -> (f64, Vec<f64>) {
-    let n = y.len();
-    let folds = grouped_folds(groups, k, seed);
-    let mut pred = vec![0.0; n];
-    let mut chosen = Vec::new();
-    for f in 0..k {
-        let train: Vec<usize> = (0..n).filter(|&i| folds[i] != f).collect();
-        let test: Vec<usize> = (0..n).filter(|&i| folds[i] == f).collect();
-        if test.is_empty() || train.is_empty() {
-            continue;
-        }
-        let (xt, yt, gt) = (
-            rows(x, d, &train),
-            train.iter().map(|&i| y[i]).collect::<Vec<_>>(),
-            train.iter().map(|&i| groups[i]).collect::<Vec<_>>(),
-        );
-        let alpha = best_alpha(&xt, d, &yt, &gt, k.clamp(2, 3), seed ^ (f as u64 + 1));
-        chosen.push(alpha);
-        let model = Ridge::fit(&xt, d, &yt, alpha);
-        for (&i, p) in test.iter().zip(predict_within_range(&model, x, d, &test, &yt)) {
-            pred[i] = p;
-        }
-    }
-    (r2(y, &pred), chosen)
+    RidgeProbe::new(x, d, groups, k, seed).score(y)
 }
 
-/// The penalty chosen by grouped inner cross-validation on (x, y), by the one-standard-error
-/// rule (Hastie, Tibshirani & Friedman, *The Elements of Statistical Learning*, §7.10): the
-/// largest penalty whose mean fold MSE is within one standard error of the best one. Picking
-/// the bare minimum is unstable when the scores are near-tied, as they are when the code holds
-/// little about the factor; on a collinear code (a collapsed latent) a near-zero penalty then
-/// fits the near-null directions and extrapolates wildly on the held-out episodes.
-fn best_alpha(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, seed: u64) -> f64 {
-    let n = y.len();
-    let folds = grouped_folds(groups, k, seed);
-    let fold_mse: Vec<Vec<f64>> = ALPHAS
-        .iter()
-        .map(|&alpha| {
-            (0..k)
-                .filter_map(|f| {
-                    let train: Vec<usize> = (0..n).filter(|&i| folds[i] != f).collect();
-                    let test: Vec<usize> = (0..n).filter(|&i| folds[i] == f).collect();
-                    if test.is_empty() || train.is_empty() {
-                        return None;
-                    }
-                    let yt: Vec<f64> = train.iter().map(|&i| y[i]).collect();
-                    let m = Ridge::fit(&rows(x, d, &train), d, &yt, alpha);
-                    let sse: f64 = test
-                        .iter()
-                        .zip(predict_within_range(&m, x, d, &test, &yt))
-                        .map(|(&i, p)| (y[i] - p).powi(2))
-                        .sum();
-                    Some(sse / test.len() as f64)
+/// [`ridge_probe`]'s folds on one code, with the designs of every outer and inner fold computed
+/// once: scoring a target then costs `n × d` per fit instead of `n × d²` (the representation
+/// suite probes each code for every factor and 19 permutation nulls of it).
+pub struct RidgeProbe<'a> {
+    x: &'a [f64],
+    d: usize,
+    n: usize,
+    folds: Vec<OuterFold>,
+}
+
+/// An outer fold: its held-out rows, the design of its training side, and the inner folds that
+/// choose its penalty (each a design and its held-out rows).
+struct OuterFold {
+    test: Vec<usize>,
+    design: RidgeDesign,
+    inner: Vec<(RidgeDesign, Vec<usize>)>,
+}
+
+/// Row indices of `folds` in fold `f` (or out of it), mapped through `index`.
+fn split(folds: &[usize], f: usize, index: &[usize]) -> (Vec<usize>, Vec<usize>) {
+    let (mut train, mut test) = (Vec::new(), Vec::new());
+    for (local, &fold) in folds.iter().enumerate() {
+        if fold == f { &mut test } else { &mut train }.push(index[local]);
+    }
+    (train, test)
+}
+
+impl<'a> RidgeProbe<'a> {
+    /// The folds of a probe on code `x` (`n × d`) grouped by `groups`, as [`ridge_probe`] draws them.
+    pub fn new(x: &'a [f64], d: usize, groups: &[u64], k: usize, seed: u64) -> RidgeProbe<'a> {
+        let n = groups.len();
+        let all: Vec<usize> = (0..n).collect();
+        let outer = grouped_folds(groups, k, seed);
+        let folds = (0..k)
+            .filter_map(|f| {
+                let (train, test) = split(&outer, f, &all);
+                if test.is_empty() || train.is_empty() {
+                    return None;
+                }
+                let inner_groups: Vec<u64> = train.iter().map(|&i| groups[i]).collect();
+                let inner_k = k.clamp(2, 3);
+                let inner_folds = grouped_folds(&inner_groups, inner_k, seed ^ (f as u64 + 1));
+                let inner = (0..inner_k)
+                    .map(|fi| split(&inner_folds, fi, &train))
+                    .filter(|(tr, te)| !tr.is_empty() && !te.is_empty())
+                    .map(|(tr, te)| (RidgeDesign::new(x, d, tr, &ALPHAS), te))
+                    .collect();
+                Some(OuterFold {
+                    test,
+                    design: RidgeDesign::new(x, d, train, &ALPHAS),
+                    inner,
                 })
-                .collect()
-        })
-        .collect();
-    one_standard_error_choice(&ALPHAS, &fold_mse)
+            })
+            .collect();
+        RidgeProbe { x, d, n, folds }
+    }
+
+    /// (Pooled out-of-fold R² of `y`, the penalty chosen in each outer fold.)
+    pub fn score(&self, y: &[f64]) -> (f64, Vec<f64>) {
+        let mut pred = vec![0.0; self.n];
+        let mut chosen = Vec::new();
+        for fold in &self.folds {
+            let alpha = self.best_alpha(fold, y);
+            chosen.push(ALPHAS[alpha]);
+            let model = fold.design.fit(self.x, y, alpha);
+            let y_train = fold.design.targets(y);
+            for (&i, p) in fold
+                .test
+                .iter()
+                .zip(predict_within_range(&model, self.x, self.d, &fold.test, &y_train))
+            {
+                pred[i] = p;
+            }
+        }
+        (r2(y, &pred), chosen)
+    }
+
+    /// The index in [`ALPHAS`] of the penalty chosen by `fold`'s inner cross-validation, by the
+    /// one-standard-error rule (Hastie, Tibshirani & Friedman, *The Elements of Statistical
+    /// Learning*, §7.10): the largest penalty whose mean fold MSE is within one standard error of
+    /// the best one. Picking the bare minimum is unstable when the scores are near-tied, as they
+    /// are when the code holds little about the factor; on a collinear code (a collapsed latent)
+    /// a near-zero penalty then fits the near-null directions and extrapolates wildly on the
+    /// held-out episodes.
+    fn best_alpha(&self, fold: &OuterFold, y: &[f64]) -> usize {
+        let fold_mse: Vec<Vec<f64>> = (0..ALPHAS.len())
+            .map(|alpha| {
+                fold.inner
+                    .iter()
+                    .map(|(design, test)| {
+                        let y_train = design.targets(y);
+                        let model = design.fit(self.x, y, alpha);
+                        let sse: f64 = test
+                            .iter()
+                            .zip(predict_within_range(&model, self.x, self.d, test, &y_train))
+                            .map(|(&i, p)| (y[i] - p).powi(2))
+                            .sum();
+                        sse / test.len() as f64
+                    })
+                    .collect()
+            })
+            .collect();
+        let alpha = one_standard_error_choice(&ALPHAS, &fold_mse);
+        ALPHAS.iter().position(|&a| a == alpha).unwrap_or(0)
+    }
 }
 
 /// The largest of `alphas` (ascending) whose mean of `fold_mse` is within one standard error
@@ -249,6 +344,104 @@ mod tests {
         let z: Vec<f64> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
         let (score, _) = ridge_probe(&z, d, &y, &groups, 5, 1);
         assert!(score.abs() < 0.03, "R² {score}");
+    }
+
+    /// A ridge fit by its textbook form on the standardized rows: `(XᵀX + αI) w = Xᵀ(y - ȳ)`.
+    fn fit_from_scratch(x: &[f64], d: usize, y: &[f64], alpha: f64) -> Ridge {
+        let n = y.len();
+        let mean: Vec<f64> = (0..d)
+            .map(|j| (0..n).map(|i| x[i * d + j]).sum::<f64>() / n as f64)
+            .collect();
+        let scale: Vec<f64> = (0..d)
+            .map(|j| {
+                let v = (0..n).map(|i| (x[i * d + j] - mean[j]).powi(2)).sum::<f64>() / n as f64;
+                if v > 1e-24 { v.sqrt() } else { 1.0 }
+            })
+            .collect();
+        let xs = DMatrix::from_fn(n, d, |i, j| (x[i * d + j] - mean[j]) / scale[j]);
+        let y_mean = y.iter().sum::<f64>() / n as f64;
+        let yc = DVector::from_iterator(n, y.iter().map(|v| v - y_mean));
+        let gram = xs.transpose() * &xs + DMatrix::identity(d, d) * alpha;
+        let weights = gram
+            .cholesky()
+            .expect("positive definite")
+            .solve(&(xs.transpose() * yc));
+        Ridge {
+            mean,
+            scale,
+            weights,
+            intercept: y_mean,
+        }
+    }
+
+    /// The probe by its definition: every fold's and penalty's ridge fitted from scratch on a
+    /// copy of its rows (the probe before its designs were shared).
+    fn probe_from_scratch(x: &[f64], d: usize, y: &[f64], groups: &[u64], k: usize, seed: u64) -> (f64, Vec<f64>) {
+        let fit_score = |train: &[usize], test: &[usize], alpha: f64| -> Vec<f64> {
+            let yt: Vec<f64> = train.iter().map(|&i| y[i]).collect();
+            let m = fit_from_scratch(&rows(x, d, train), d, &yt, alpha);
+            predict_within_range(&m, x, d, test, &yt)
+        };
+        let folds = grouped_folds(groups, k, seed);
+        let (mut pred, mut chosen) = (vec![0.0; y.len()], Vec::new());
+        for f in 0..k {
+            let train: Vec<usize> = (0..y.len()).filter(|&i| folds[i] != f).collect();
+            let test: Vec<usize> = (0..y.len()).filter(|&i| folds[i] == f).collect();
+            let gt: Vec<u64> = train.iter().map(|&i| groups[i]).collect();
+            let inner = grouped_folds(&gt, 3, seed ^ (f as u64 + 1));
+            let fold_mse: Vec<Vec<f64>> = ALPHAS
+                .iter()
+                .map(|&alpha| {
+                    (0..3)
+                        .map(|fi| {
+                            let tr: Vec<usize> =
+                                (0..train.len()).filter(|&j| inner[j] != fi).map(|j| train[j]).collect();
+                            let te: Vec<usize> =
+                                (0..train.len()).filter(|&j| inner[j] == fi).map(|j| train[j]).collect();
+                            let p = fit_score(&tr, &te, alpha);
+                            te.iter().zip(p).map(|(&i, p)| (y[i] - p).powi(2)).sum::<f64>() / te.len() as f64
+                        })
+                        .collect()
+                })
+                .collect();
+            let alpha = one_standard_error_choice(&ALPHAS, &fold_mse);
+            chosen.push(alpha);
+            for (&i, p) in test.iter().zip(fit_score(&train, &test, alpha)) {
+                pred[i] = p;
+            }
+        }
+        (r2(y, &pred), chosen)
+    }
+
+    #[test]
+    fn a_probe_with_shared_designs_scores_as_one_fitted_from_scratch() {
+        // A code that holds one factor partly and another not at all, probed for both and for
+        // a shuffled copy: the same penalties and the same R² as fitting every fold anew.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let (episodes, per, d) = (60, 10, 5);
+        let (mut x, mut groups, mut held, mut unrelated) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for e in 0..episodes {
+            let (f, u): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            for _ in 0..per {
+                for j in 0..d {
+                    let noise: f64 = StandardNormal.sample(&mut rng);
+                    x.push(if j == 0 { f + 0.7 * noise } else { noise });
+                }
+                groups.push(e as u64);
+                held.push(f);
+                unrelated.push(u);
+            }
+        }
+        let mut shuffled = held.clone();
+        shuffled.reverse();
+        let probe = RidgeProbe::new(&x, d, &groups, 5, 3);
+        for y in [&held, &unrelated, &shuffled] {
+            let (shared, shared_alphas) = probe.score(y);
+            let (scratch, scratch_alphas) = probe_from_scratch(&x, d, y, &groups, 5, 3);
+            assert_eq!(shared_alphas, scratch_alphas);
+            assert!((shared - scratch).abs() < 1e-9, "R² {shared} vs {scratch}");
+        }
+        assert!(probe.score(&held).0 > 0.3, "the held factor is found");
     }
 
     #[test]

@@ -447,10 +447,11 @@ pub fn run_representation(
             .copied()
             .fold(f64::NEG_INFINITY, f64::max)
     };
+    let ridge = probe::RidgeProbe::new(&z, dim, &groups, 5, seed);
     let mut per_target = Vec::new();
     for (vi, &k) in varying.iter().enumerate() {
         let y = column(k);
-        let (r2, alphas) = probe::ridge_probe(&z, dim, &y, &groups, 5, seed);
+        let (r2, alphas) = ridge.score(&y);
         let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
         let y_ep: Vec<f64> = first_row
             .iter()
@@ -462,7 +463,7 @@ pub fn run_representation(
         for perm in &perms {
             let y_perm_ep: Vec<f64> = perm.iter().map(|&j| y_ep[j]).collect();
             let y_perm: Vec<f64> = row_episode.iter().map(|&e| y[first_row[perm[e]]]).collect();
-            null_r2.push(probe::ridge_probe(&z, dim, &y_perm, &groups, 5, seed).0);
+            null_r2.push(ridge.score(&y_perm).0);
             null_best.push(best_dim(&y_perm_ep));
             null_joint.extend(mi::ksg(&z_ep, dim, &y_perm_ep, 1, 5));
         }
