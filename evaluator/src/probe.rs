@@ -37,17 +37,23 @@ impl Ridge {
 
     /// Predictions for the rows of `x`.
     pub fn predict(&self, x: &[f64]) -> Vec<f64> {
-        let d = self.mean.len();
-        x.chunks_exact(d)
-            .map(|row| {
-                self.intercept
-                    + row
-                        .iter()
-                        .enumerate()
-                        .map(|(j, v)| (v - self.mean[j]) / self.scale[j] * self.weights[j])
-                        .sum::<f64>()
-            })
-            .collect()
+        let w = self.raw_weights();
+        x.chunks_exact(w.len()).map(|row| self.predict_row(&w, row)).collect()
+    }
+
+    /// The weights on the centred, unscaled features (`w_j / scale_j`).
+    fn raw_weights(&self) -> Vec<f64> {
+        self.weights.iter().zip(&self.scale).map(|(w, s)| w / s).collect()
+    }
+
+    fn predict_row(&self, raw_weights: &[f64], row: &[f64]) -> f64 {
+        self.intercept
+            + row
+                .iter()
+                .zip(&self.mean)
+                .zip(raw_weights)
+                .map(|((v, m), w)| (v - m) * w)
+                .sum::<f64>()
     }
 
     /// Absolute standardized weights (feature importances for DCI-style analyses).
@@ -99,13 +105,15 @@ impl RidgeDesign {
     fn fit(&self, x: &[f64], y: &[f64], alpha: usize) -> Ridge {
         let d = self.mean.len();
         let y_mean = self.rows.iter().map(|&i| y[i]).sum::<f64>() / self.rows.len() as f64;
-        let mut rhs = DVector::zeros(d);
+        // Xᵀ(y - ȳ) on the standardized features: the centred sums, scaled once at the end.
+        let mut sums = vec![0.0; d];
         for &i in &self.rows {
             let yc = y[i] - y_mean;
-            for j in 0..d {
-                rhs[j] += (x[i * d + j] - self.mean[j]) / self.scale[j] * yc;
+            for ((acc, v), m) in sums.iter_mut().zip(&x[i * d..(i + 1) * d]).zip(&self.mean) {
+                *acc += (v - m) * yc;
             }
         }
+        let rhs = DVector::from_iterator(d, sums.iter().zip(&self.scale).map(|(acc, s)| acc / s));
         let weights = self.factors[alpha]
             .as_ref()
             .map_or_else(|| DVector::zeros(d), |c| c.solve(&rhs));
@@ -131,12 +139,6 @@ pub fn r2(y: &[f64], pred: &[f64]) -> f64 {
     if ss_tot > 0.0 { 1.0 - ss_res / ss_tot } else { f64::NAN }
 }
 
-fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
-    idx.iter()
-        .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
-        .collect()
-}
-
 /// The model's predictions for the rows `idx` of `x`, clipped to the range of `y_train`. The
 /// factors are bounded (the sim's factor contract), so a prediction beyond every training value
 /// is an extrapolation the probe has no evidence for. Without the clip, one held-out episode
@@ -145,10 +147,9 @@ fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
 fn predict_within_range(model: &Ridge, x: &[f64], d: usize, idx: &[usize], y_train: &[f64]) -> Vec<f64> {
     let lo = y_train.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = y_train.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    model
-        .predict(&rows(x, d, idx))
-        .into_iter()
-        .map(|p| p.clamp(lo, hi))
+    let w = model.raw_weights();
+    idx.iter()
+        .map(|&i| model.predict_row(&w, &x[i * d..(i + 1) * d]).clamp(lo, hi))
         .collect()
 }
 
@@ -302,6 +303,12 @@ pub fn one_standard_error_choice(alphas: &[f64], fold_mse: &[Vec<f64>]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
+        idx.iter()
+            .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
+            .collect()
+    }
     use rand::Rng;
     use rand_distr::{Distribution, StandardNormal};
 
