@@ -318,6 +318,22 @@ fn against_null(observed: f64, null: &[f64]) -> NullTest {
     }
 }
 
+/// `f` over `items` on up to `threads` scoped threads, each taking a contiguous share; the
+/// results in `items`' order.
+fn map_on_threads<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let chunk = items.len().div_ceil(threads.max(1)).max(1);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = items
+            .chunks(chunk)
+            .map(|share| scope.spawn(|| share.iter().map(&f).collect::<Vec<R>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("a representation worker panicked"))
+            .collect()
+    })
+}
+
 /// A permutation of `0..n` from `rng` (Fisher-Yates).
 fn permutation(n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
     let mut p: Vec<usize> = (0..n).collect();
@@ -448,17 +464,25 @@ pub fn run_representation(
             .fold(f64::NEG_INFINITY, f64::max)
     };
     let ridge = probe::RidgeProbe::new(&z, dim, &groups, 5, seed);
-    let mut per_target = Vec::new();
-    for (vi, &k) in varying.iter().enumerate() {
-        let y = column(k);
-        let (r2, alphas) = ridge.score(&y);
-        let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
-        let y_ep: Vec<f64> = first_row
-            .iter()
-            .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
-            .collect();
-        let best = best_dim(&y_ep);
-        let joint = mi::ksg(&z_ep, dim, &y_ep, 1, 5);
+    // Each factor's episode-level values, jittered in the factors' order (one RNG stream), so
+    // that the per-factor work below can run on any number of threads with the same result.
+    let inputs: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = varying
+        .iter()
+        .enumerate()
+        .map(|(vi, &k)| {
+            let y = column(k);
+            let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
+            let y_ep: Vec<f64> = first_row
+                .iter()
+                .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
+                .collect();
+            (vi, k, y, y_ep)
+        })
+        .collect();
+    let analyse = |(vi, k, y, y_ep): &(usize, usize, Vec<f64>, Vec<f64>)| {
+        let (r2, alphas) = ridge.score(y);
+        let best = best_dim(y_ep);
+        let joint = mi::ksg(&z_ep, dim, y_ep, 1, 5);
         let (mut null_r2, mut null_best, mut null_joint) = (Vec::new(), Vec::new(), Vec::new());
         for perm in &perms {
             let y_perm_ep: Vec<f64> = perm.iter().map(|&j| y_ep[j]).collect();
@@ -467,11 +491,11 @@ pub fn run_representation(
             null_best.push(best_dim(&y_perm_ep));
             null_joint.extend(mi::ksg(&z_ep, dim, &y_perm_ep, 1, 5));
         }
-        per_target.push(TargetResult {
-            target: sim::dynamics::TARGET_NAMES[k].into(),
+        TargetResult {
+            target: sim::dynamics::TARGET_NAMES[*k].into(),
             ridge_r2: r2,
             ridge_alphas: alphas,
-            mlp_r2: mlp_r2[vi],
+            mlp_r2: mlp_r2[*vi],
             ksg_mi_best_dim_nats: best,
             ksg_mi_joint_nats: joint,
             null: TargetNulls {
@@ -479,8 +503,9 @@ pub fn run_representation(
                 ksg_mi_best_dim_nats: against_null(best, &null_best),
                 ksg_mi_joint_nats: joint.map(|j| against_null(j, &null_joint)),
             },
-        });
-    }
+        }
+    };
+    let per_target = map_on_threads(&inputs, threads, analyse);
     let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
     let test: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 1).collect();
     let m = varying.len();
@@ -733,6 +758,20 @@ pub fn run_interventions(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn work_mapped_on_threads_comes_back_in_order_for_any_thread_count() {
+        let items: Vec<u64> = (0..11).collect();
+        let serial: Vec<u64> = items.iter().map(|x| x * x + 1).collect();
+        for threads in [0, 1, 2, 3, 11, 16] {
+            assert_eq!(
+                map_on_threads(&items, threads, |x| x * x + 1),
+                serial,
+                "{threads} threads"
+            );
+        }
+        assert!(map_on_threads(&[] as &[u64], 2, |x| *x).is_empty());
+    }
 
     #[test]
     fn a_figure_is_read_against_its_permutation_null() {
