@@ -32,7 +32,8 @@ pub struct Ridge {
 impl Ridge {
     /// Fits `y ≈ x w + b` on the rows of `x` (`n × d`) with penalty `alpha`.
     pub fn fit(x: &[f64], d: usize, y: &[f64], alpha: f64) -> Ridge {
-        RidgeDesign::new(x, d, (0..y.len()).collect(), &[alpha]).fit(x, y, 0)
+        let design = RidgeDesign::new(x, d, (0..y.len()).collect(), &[alpha]);
+        design.solve(&design.moments(x, y), 0)
     }
 
     /// Predictions for the rows of `x`.
@@ -101,11 +102,13 @@ impl RidgeDesign {
         }
     }
 
-    /// The fit to `y` (indexed like the rows of `x`) with the `alpha`-th penalty.
-    fn fit(&self, x: &[f64], y: &[f64], alpha: usize) -> Ridge {
+    /// What a fit to `y` (indexed like the rows of `x`) needs beside the penalty: `y`'s mean on
+    /// the rows and `Xᵀ(y - ȳ)` on the standardized features (the `rows × d` part of a fit,
+    /// the same for every penalty).
+    fn moments(&self, x: &[f64], y: &[f64]) -> (f64, DVector<f64>) {
         let d = self.mean.len();
         let y_mean = self.rows.iter().map(|&i| y[i]).sum::<f64>() / self.rows.len() as f64;
-        // Xᵀ(y - ȳ) on the standardized features: the centred sums, scaled once at the end.
+        // The centred sums, scaled once at the end.
         let mut sums = vec![0.0; d];
         for &i in &self.rows {
             let yc = y[i] - y_mean;
@@ -114,14 +117,19 @@ impl RidgeDesign {
             }
         }
         let rhs = DVector::from_iterator(d, sums.iter().zip(&self.scale).map(|(acc, s)| acc / s));
+        (y_mean, rhs)
+    }
+
+    /// The fit with the `alpha`-th penalty, from [`RidgeDesign::moments`] of its target.
+    fn solve(&self, (y_mean, rhs): &(f64, DVector<f64>), alpha: usize) -> Ridge {
         let weights = self.factors[alpha]
             .as_ref()
-            .map_or_else(|| DVector::zeros(d), |c| c.solve(&rhs));
+            .map_or_else(|| DVector::zeros(self.mean.len()), |c| c.solve(rhs));
         Ridge {
             mean: self.mean.clone(),
             scale: self.scale.clone(),
             weights,
-            intercept: y_mean,
+            intercept: *y_mean,
         }
     }
 
@@ -233,7 +241,7 @@ impl<'a> RidgeProbe<'a> {
         for fold in &self.folds {
             let alpha = self.best_alpha(fold, y);
             chosen.push(ALPHAS[alpha]);
-            let model = fold.design.fit(self.x, y, alpha);
+            let model = fold.design.solve(&fold.design.moments(self.x, y), alpha);
             let y_train = fold.design.targets(y);
             for (&i, p) in fold
                 .test
@@ -254,13 +262,16 @@ impl<'a> RidgeProbe<'a> {
     /// a near-zero penalty then fits the near-null directions and extrapolates wildly on the
     /// held-out episodes.
     fn best_alpha(&self, fold: &OuterFold, y: &[f64]) -> usize {
-        let fold_mse: Vec<Vec<f64>> = (0..ALPHAS.len())
-            .map(|alpha| {
-                fold.inner
-                    .iter()
-                    .map(|(design, test)| {
-                        let y_train = design.targets(y);
-                        let model = design.fit(self.x, y, alpha);
+        // Per inner fold, its target's moments once, then the held-out MSE of every penalty.
+        let mse_by_fold: Vec<Vec<f64>> = fold
+            .inner
+            .iter()
+            .map(|(design, test)| {
+                let y_train = design.targets(y);
+                let moments = design.moments(self.x, y);
+                (0..ALPHAS.len())
+                    .map(|alpha| {
+                        let model = design.solve(&moments, alpha);
                         let sse: f64 = test
                             .iter()
                             .zip(predict_within_range(&model, self.x, self.d, test, &y_train))
@@ -270,6 +281,9 @@ impl<'a> RidgeProbe<'a> {
                     })
                     .collect()
             })
+            .collect();
+        let fold_mse: Vec<Vec<f64>> = (0..ALPHAS.len())
+            .map(|alpha| mse_by_fold.iter().map(|m| m[alpha]).collect())
             .collect();
         let alpha = one_standard_error_choice(&ALPHAS, &fold_mse);
         ALPHAS.iter().position(|&a| a == alpha).unwrap_or(0)
@@ -303,14 +317,14 @@ pub fn one_standard_error_choice(alphas: &[f64], fold_mse: &[Vec<f64>]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::Rng;
+    use rand_distr::{Distribution, StandardNormal};
 
     fn rows(x: &[f64], d: usize, idx: &[usize]) -> Vec<f64> {
         idx.iter()
             .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
             .collect()
     }
-    use rand::Rng;
-    use rand_distr::{Distribution, StandardNormal};
 
     #[test]
     fn grouped_folds_never_split_an_episode() {
