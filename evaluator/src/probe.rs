@@ -285,20 +285,20 @@ impl<'a> RidgeProbe<'a> {
         let fold_mse: Vec<Vec<f64>> = (0..ALPHAS.len())
             .map(|alpha| mse_by_fold.iter().map(|m| m[alpha]).collect())
             .collect();
-        let alpha = one_standard_error_choice(&ALPHAS, &fold_mse);
-        ALPHAS.iter().position(|&a| a == alpha).unwrap_or(0)
+        one_standard_error_index(&fold_mse)
     }
 }
 
-/// The largest of `alphas` (ascending) whose mean of `fold_mse` is within one standard error
-/// (of the best alpha's fold MSEs) of the best mean.
-pub fn one_standard_error_choice(alphas: &[f64], fold_mse: &[Vec<f64>]) -> f64 {
+/// The index of the largest penalty whose mean of `fold_mse` is within one standard error (of
+/// the best penalty's fold MSEs) of the best mean; `fold_mse[i]` holds the held-out MSEs of the
+/// `i`-th penalty, penalties ascending. 0 when no penalty was scored.
+pub fn one_standard_error_index(fold_mse: &[Vec<f64>]) -> usize {
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let Some(best) = (0..alphas.len())
+    let Some(best) = (0..fold_mse.len())
         .filter(|&i| !fold_mse[i].is_empty())
         .min_by(|&a, &b| mean(&fold_mse[a]).total_cmp(&mean(&fold_mse[b])))
     else {
-        return alphas[0];
+        return 0;
     };
     let folds = &fold_mse[best];
     let m = mean(folds);
@@ -308,10 +308,10 @@ pub fn one_standard_error_choice(alphas: &[f64], fold_mse: &[Vec<f64>]) -> f64 {
     } else {
         0.0
     };
-    (0..alphas.len())
+    (0..fold_mse.len())
         .rev()
         .find(|&i| !fold_mse[i].is_empty() && mean(&fold_mse[i]) <= m + se)
-        .map_or(alphas[best], |i| alphas[i])
+        .unwrap_or(best)
 }
 
 #[cfg(test)]
@@ -425,7 +425,7 @@ mod tests {
                         .collect()
                 })
                 .collect();
-            let alpha = one_standard_error_choice(&ALPHAS, &fold_mse);
+            let alpha = ALPHAS[one_standard_error_index(&fold_mse)];
             chosen.push(alpha);
             for (&i, p) in test.iter().zip(fit_score(&train, &test, alpha)) {
                 pred[i] = p;
@@ -467,18 +467,18 @@ mod tests {
 
     #[test]
     fn the_largest_penalty_within_one_standard_error_of_the_best_is_chosen() {
-        let alphas = [0.1, 1.0, 10.0, 100.0];
-        // Best mean 1.0 at alpha 1 (folds 0.8, 1.0, 1.2: sd 0.2, SE 0.2/sqrt 3 = 0.1155).
+        // Penalties 0.1, 1, 10, 100. Best mean 1.0 at alpha 1 (folds 0.8, 1.0, 1.2: sd 0.2, SE 0.2/sqrt 3 = 0.1155).
         let fold_mse = vec![
             vec![1.0, 1.1, 1.2],   // mean 1.10: within 1 SE
             vec![0.8, 1.0, 1.2],   // mean 1.00: the best
             vec![1.05, 1.1, 1.15], // mean 1.10: within, and larger
             vec![1.1, 1.2, 1.3],   // mean 1.20: beyond 1.1155
         ];
-        assert_eq!(one_standard_error_choice(&alphas, &fold_mse), 10.0);
+        assert_eq!(one_standard_error_index(&fold_mse), 2, "alpha 10");
         // Zero spread: only the best itself qualifies.
         let exact = vec![vec![2.0, 2.0], vec![1.0, 1.0], vec![1.5, 1.5], vec![3.0, 3.0]];
-        assert_eq!(one_standard_error_choice(&alphas, &exact), 1.0);
+        assert_eq!(one_standard_error_index(&exact), 1, "alpha 1");
+        assert_eq!(one_standard_error_index(&[vec![], vec![]]), 0, "nothing scored");
     }
 
     #[test]

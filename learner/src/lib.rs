@@ -25,4 +25,4 @@ pub use ppo::{
     GradientFlow, PpoBatch, PpoConfig, UpdateStats, adapt_lr, gradient_flow, ppo_loss, ppo_update, shard_minibatch,
     sharded_gradients,
 };
-pub use trainer::{Trainer, TrainerSetup, UpdateReport, latest_checkpoint};
+pub use trainer::{Trainer, TrainerSetup, UpdateReport, checkpoint_iteration, checkpoint_stem_of, latest_checkpoint};

@@ -370,7 +370,7 @@ fn saved_counters(extra: &serde_json::Value) -> Counters {
 
 /// A checkpoint's files as a `CheckpointBytes` message.
 fn checkpoint_bytes(ckpt_dir: &std::path::Path, version: u64, header: &Header) -> Option<Vec<u8>> {
-    let (weights, sidecar) = policy::checkpoint::model_paths(&ckpt_dir.join(format!("v{version:06}")));
+    let (weights, sidecar) = policy::checkpoint::model_paths(&crate::checkpoint_stem_of(ckpt_dir, version));
     let safetensors = std::fs::read(weights).ok()?;
     let meta_json = std::fs::read_to_string(sidecar).ok()?;
     Some(

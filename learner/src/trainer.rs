@@ -146,6 +146,18 @@ pub fn saved_randomization_scale(extra: &serde_json::Value) -> Option<f32> {
         .map(|s| s as f32)
 }
 
+/// The stem of version `iteration`'s checkpoint in `ckpt_dir` (`ckpt/v001500`): zero-padded, so
+/// that the stems sort as their iterations do.
+pub fn checkpoint_stem_of(ckpt_dir: &Path, iteration: u64) -> PathBuf {
+    ckpt_dir.join(format!("v{iteration:06}"))
+}
+
+/// The iteration a checkpoint stem names (`ckpt/v001500` -> 1500); `None` for a name
+/// [`checkpoint_stem_of`] does not write.
+pub fn checkpoint_iteration(stem: &Path) -> Option<u64> {
+    stem.file_name()?.to_str()?.strip_prefix('v')?.parse().ok()
+}
+
 /// The newest checkpoint stem in `ckpt_dir` whose model and training state are both complete.
 pub fn latest_checkpoint(ckpt_dir: &Path) -> anyhow::Result<Option<PathBuf>> {
     if !ckpt_dir.exists() {
@@ -328,7 +340,7 @@ impl Trainer {
 
     /// The stem `save` writes the current version to.
     pub fn checkpoint_stem(&self, ckpt_dir: &Path) -> PathBuf {
-        ckpt_dir.join(format!("v{:06}", self.iteration))
+        checkpoint_stem_of(ckpt_dir, self.iteration)
     }
 
     /// Writes the model file and the training state of the current version to
@@ -353,5 +365,26 @@ impl Trainer {
         write_atomic(&json, &serde_json::to_vec(&state)?)?;
         save_model(&stem, &self.model, &self.meta())?;
         Ok(stem)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoint_stems_name_their_iteration_and_sort_as_it() {
+        let dir = Path::new("runs/x/ckpt");
+        for it in [0, 25, 1500, 999_999, 1_000_000] {
+            assert_eq!(checkpoint_iteration(&checkpoint_stem_of(dir, it)), Some(it));
+        }
+        assert_eq!(checkpoint_stem_of(dir, 1500), dir.join("v001500"));
+        // Zero padding keeps the lexical order `latest_checkpoint` sorts by equal to the numeric.
+        let mut stems: Vec<PathBuf> = [1500, 25, 300].map(|it| checkpoint_stem_of(dir, it)).into();
+        stems.sort();
+        assert_eq!(stems.last(), Some(&checkpoint_stem_of(dir, 1500)));
+        for foreign in ["best", "v", "vx12", "001500", "v-3"] {
+            assert_eq!(checkpoint_iteration(&dir.join(foreign)), None, "{foreign}");
+        }
     }
 }

@@ -320,13 +320,8 @@ fn trained_iterations(dir: &Path) -> anyhow::Result<Option<(u64, PathBuf)>> {
     let Some(stem) = learner::latest_checkpoint(&dir.join("ckpt"))? else {
         return Ok(None);
     };
-    let it = checkpoint_iteration(&stem).with_context(|| format!("checkpoint name {}", stem.display()))?;
+    let it = learner::checkpoint_iteration(&stem).with_context(|| format!("checkpoint name {}", stem.display()))?;
     Ok(Some((it, stem)))
-}
-
-/// The iteration a checkpoint stem names (`ckpt/v001500` -> 1500).
-fn checkpoint_iteration(stem: &Path) -> Option<u64> {
-    stem.file_name()?.to_str()?.strip_prefix('v')?.parse().ok()
 }
 
 /// The newest checkpoint of run directory `dir` if it has reached the budget of `p`, with its
@@ -455,7 +450,7 @@ fn evaluate_cell(p: &Preset, cell: &Cell, stem: &Path, threads: usize) -> anyhow
 /// Whether `id_path` holds the in-distribution evaluation of checkpoint `stem` over `episodes`
 /// episodes (one of another checkpoint or size, e.g. from before a budget changed, is redone).
 fn evaluated(id_path: &Path, stem: &Path, episodes: usize) -> bool {
-    let version = checkpoint_iteration(stem);
+    let version = learner::checkpoint_iteration(stem);
     let Some(saved) = std::fs::read(id_path)
         .ok()
         .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
