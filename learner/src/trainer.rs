@@ -146,8 +146,9 @@ pub fn saved_randomization_scale(extra: &serde_json::Value) -> Option<f32> {
         .map(|s| s as f32)
 }
 
-/// The stem of version `iteration`'s checkpoint in `ckpt_dir` (`ckpt/v001500`): zero-padded, so
-/// that the stems sort as their iterations do.
+/// The stem of version `iteration`'s checkpoint in `ckpt_dir` (`ckpt/v001500`), zero-padded to
+/// six digits so that a directory listing reads in order (`latest_checkpoint` orders by the
+/// number itself).
 pub fn checkpoint_stem_of(ckpt_dir: &Path, iteration: u64) -> PathBuf {
     ckpt_dir.join(format!("v{iteration:06}"))
 }
@@ -173,7 +174,8 @@ pub fn latest_checkpoint(ckpt_dir: &Path) -> anyhow::Result<Option<PathBuf>> {
         })
         .filter(|stem| policy::checkpoint::model_paths(stem).1.exists())
         .collect();
-    stems.sort();
+    // By the iteration the name holds, not its spelling: past 999,999 the padding runs out.
+    stems.sort_by_key(|stem| (checkpoint_iteration(stem), stem.clone()));
     Ok(stems.pop())
 }
 
@@ -373,18 +375,40 @@ mod tests {
     use super::*;
 
     #[test]
-    fn checkpoint_stems_name_their_iteration_and_sort_as_it() {
+    fn checkpoint_stems_name_their_iteration() {
         let dir = Path::new("runs/x/ckpt");
         for it in [0, 25, 1500, 999_999, 1_000_000] {
             assert_eq!(checkpoint_iteration(&checkpoint_stem_of(dir, it)), Some(it));
         }
         assert_eq!(checkpoint_stem_of(dir, 1500), dir.join("v001500"));
-        // Zero padding keeps the lexical order `latest_checkpoint` sorts by equal to the numeric.
-        let mut stems: Vec<PathBuf> = [1500, 25, 300].map(|it| checkpoint_stem_of(dir, it)).into();
-        stems.sort();
-        assert_eq!(stems.last(), Some(&checkpoint_stem_of(dir, 1500)));
         for foreign in ["best", "v", "vx12", "001500", "v-3"] {
             assert_eq!(checkpoint_iteration(&dir.join(foreign)), None, "{foreign}");
         }
+    }
+
+    #[test]
+    fn the_latest_checkpoint_is_the_highest_iteration_with_its_state_complete() {
+        let dir = std::env::temp_dir().join(format!("dynamite-latest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let write = |it: u64, complete: bool| {
+            let stem = checkpoint_stem_of(&dir, it);
+            std::fs::write(train_state_paths(&stem).1, "{}").expect("train state");
+            if complete {
+                std::fs::write(policy::checkpoint::model_paths(&stem).1, "{}").expect("model sidecar");
+            }
+        };
+        assert_eq!(latest_checkpoint(&dir).expect("listing"), None);
+        for it in [25, 300, 999_999, 1_000_000] {
+            write(it, true);
+        }
+        write(1_000_025, false);
+        // 1,000,000 outgrows the padding ("v1000000" < "v999999" as text) and still wins; the
+        // newer checkpoint whose model file is missing does not count.
+        assert_eq!(
+            latest_checkpoint(&dir).expect("listing"),
+            Some(checkpoint_stem_of(&dir, 1_000_000))
+        );
+        std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 }
