@@ -9,7 +9,7 @@
 //! informativeness and the SAP scores are measured on a held-out split, never on the samples the
 //! regressors were fitted on.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 use crate::probe::{Ridge, r2};
 
@@ -29,8 +29,10 @@ pub fn discretize(x: &[f64], bins: usize) -> Vec<usize> {
         .collect()
 }
 
-fn counts<K: std::hash::Hash + Eq>(keys: impl Iterator<Item = K>) -> HashMap<K, usize> {
-    let mut c = HashMap::new();
+/// How often each key occurs, in key order: the sums over these counts then run in one order on
+/// every run (a hash map's order changes from run to run, and with it the last bits of a sum).
+fn counts<K: Ord>(keys: impl Iterator<Item = K>) -> BTreeMap<K, usize> {
+    let mut c = BTreeMap::new();
     for k in keys {
         *c.entry(k).or_insert(0) += 1;
     }
@@ -379,6 +381,20 @@ mod tests {
         0.5, 0.5, -0.5, -0.5, //
         0.5, -0.5, -0.5, 0.5,
     ];
+
+    /// The entropy and MI sums run in one order, so a figure is the same to the last bit on every
+    /// call and every run (the suite's outputs are reproducible byte for byte).
+    #[test]
+    fn discrete_figures_are_bit_identical_across_calls() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let a: Vec<usize> = (0..2000).map(|_| rng.random_range(0..20)).collect();
+        let b: Vec<usize> = a.iter().map(|&x| (x + rng.random_range(0..6)) % 20).collect();
+        let (mi, h) = (discrete_mi(&a, &b), discrete_entropy(&a));
+        for _ in 0..50 {
+            assert_eq!(discrete_mi(&a, &b).to_bits(), mi.to_bits());
+            assert_eq!(discrete_entropy(&a).to_bits(), h.to_bits());
+        }
+    }
 
     #[test]
     fn discrete_helpers_on_hand_worked_cases() {

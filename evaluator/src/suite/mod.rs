@@ -19,6 +19,7 @@
 //! Results go to `<out>/suite.json`, `<out>/suite.md` and figures as `<out>/*.png` and `*.svg`.
 
 pub mod figures;
+mod interventions;
 mod plot;
 mod push;
 mod representation;
@@ -32,12 +33,14 @@ use actor::CheckpointDriver;
 use serde::{Deserialize, Serialize};
 use sim::SimConfig;
 
+pub use interventions::{
+    ClampedRun, FactorIntervention, Interventions, InterventionsResult, LevelClamp, run_interventions,
+};
 pub use plot::{plot_push, plot_sweeps};
 pub use push::{MagnitudeRow, ProtocolReport, PushProtocol, PushRecovery, run_push_recovery};
 pub use representation::{
-    ClampedRun, Correlation, Disentanglement, FactorIntervention, GeometryReport, Interventions, InterventionsResult,
-    LevelClamp, NullTest, Representation, RepresentationResult, Skipped, TargetNulls, TargetResult, run_interventions,
-    run_representation,
+    Correlation, Disentanglement, GeometryReport, NullTest, Representation, RepresentationResult, Skipped, TargetNulls,
+    TargetResult, run_representation,
 };
 pub use sweeps::{Derived, LevelResult, SweepResult, run_sweeps, study_sweeps};
 
@@ -503,7 +506,7 @@ mod tests {
         let mut cfg = SimConfig::default();
         cfg.task.randomization.friction = [0.3, 2.0];
         cfg.task.randomization.delay_steps = [0, 3];
-        let levels = super::representation::factor_level_pins(&cfg);
+        let levels = super::interventions::factor_level_pins(&cfg);
         let names: Vec<&str> = levels.iter().map(|(n, _)| *n).collect();
         assert_eq!(
             names,

@@ -1,5 +1,6 @@
-//! Representation analyses (probes, MI, disentanglement, geometry) and interventions on
-//! DynaMITE's factor subspaces.
+//! Representation analyses: what a policy's code (DynaMITE's z, pooled features, LSTM states)
+//! holds about the dynamics: probes, mutual information, disentanglement and geometry, each
+//! figure against its permutation null. Interventions on the code are in `interventions`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -7,7 +8,6 @@ use std::path::Path;
 use actor::CheckpointDriver;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use sim::dynamics::DynamicsPins;
 use sim::{SimConfig, VecEnv};
 
 /// The representation suite's result (`suite.json`'s `representation`).
@@ -160,76 +160,6 @@ pub struct GeometryReport {
     pub condition_number: f64,
 }
 
-/// The interventions' result (`suite.json`'s `interventions`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum InterventionsResult {
-    /// The clamped runs.
-    Run(Box<Interventions>),
-    /// Why there were none.
-    Skipped(Skipped),
-}
-
-/// Clamps of DynaMITE's factor subspaces against the unclamped run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Interventions {
-    /// Envs per run.
-    pub envs: usize,
-    /// Control steps per run.
-    pub steps: usize,
-    /// The unclamped run's reward per env step.
-    pub baseline_reward_per_step: f64,
-    /// The unclamped run's falls per 1000 env steps.
-    pub baseline_falls_per_1000_steps: f64,
-    /// What each clamp holds the subspace at.
-    pub clamped_to: String,
-    /// Per factor subspace.
-    pub factors: Vec<FactorIntervention>,
-}
-
-/// One run with a clamp.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ClampedRun {
-    /// Reward per env step.
-    pub reward_per_step: f64,
-    /// Its change against the unclamped run.
-    pub delta_reward_per_step: f64,
-    /// Falls per 1000 env steps.
-    pub falls_per_1000_steps: f64,
-    /// Its change against the unclamped run.
-    pub delta_falls_per_1000_steps: f64,
-    /// RMS change of the mean action on the same inputs.
-    pub action_change_rms: f64,
-}
-
-/// A factor subspace clamped to its mean, and to its mean at each end of its parameter's range.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FactorIntervention {
-    /// Subspace name.
-    pub factor: String,
-    /// Its latent dimensions, [start, end).
-    pub dims: [usize; 2],
-    /// Clamped to its mean over the unclamped run.
-    #[serde(flatten)]
-    pub to_mean: ClampedRun,
-    /// Clamped to its mean over runs with the parameter pinned at each end of its range.
-    pub clamped_to_level_means: Vec<LevelClamp>,
-}
-
-/// A clamp to the subspace's mean at one end of its parameter's range.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LevelClamp {
-    /// The parameter pinned.
-    pub parameter: String,
-    /// Its value.
-    pub pinned_at: f64,
-    /// RMS distance of the level's mean from the unclamped mean.
-    pub latent_shift_rms: f64,
-    /// The clamped run.
-    #[serde(flatten)]
-    pub run: ClampedRun,
-}
-
 /// A sample's episode id is `env * EPISODE_ID_STRIDE + that env's episode counter`: one u64
 /// that names the episode for the grouped folds, and splits back into its two parts.
 const EPISODE_ID_STRIDE: u64 = 1_000_000;
@@ -343,6 +273,263 @@ fn permutation(n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
     p
 }
 
+/// The samples a collection gathered: each sample's code (`z`, `n × dim`), its true factor
+/// targets (`v`, `n × N_TARGETS`) and its episode id (`groups`, see [`EPISODE_ID_STRIDE`]).
+struct Samples {
+    z: Vec<f64>,
+    v: Vec<f64>,
+    groups: Vec<u64>,
+    dim: usize,
+}
+
+impl Samples {
+    fn len(&self) -> usize {
+        self.groups.len()
+    }
+
+    /// Factor target `k` of every sample.
+    fn column(&self, k: usize) -> Vec<f64> {
+        let nt = sim::dynamics::N_TARGETS;
+        (0..self.len()).map(|i| self.v[i * nt + k]).collect()
+    }
+
+    /// The factor targets that vary across the samples (the others have nothing to find).
+    fn varying(&self) -> Vec<usize> {
+        (0..sim::dynamics::N_TARGETS)
+            .filter(|&k| {
+                let c = self.column(k);
+                c.iter().any(|x| (x - c[0]).abs() > 1e-9)
+            })
+            .collect()
+    }
+
+    /// The factor targets `cols` of the samples `rows`, row-major.
+    fn targets_of(&self, rows: &[usize], cols: &[usize]) -> Vec<f64> {
+        let nt = sim::dynamics::N_TARGETS;
+        rows.iter()
+            .flat_map(|&i| cols.iter().map(move |&k| self.v[i * nt + k]))
+            .collect()
+    }
+
+    /// The codes of the samples `rows`, row-major.
+    fn codes_of(&self, rows: &[usize]) -> Vec<f64> {
+        rows.iter()
+            .flat_map(|&i| self.z[i * self.dim..(i + 1) * self.dim].iter().copied())
+            .collect()
+    }
+}
+
+/// Runs the policy on `cfg` for the collection's steps, resetting each env when its window is
+/// over, and gathers every step's code and factor targets; `None` for a model without a code.
+fn collect(driver: &mut CheckpointDriver, cfg: &SimConfig, c: &Collection) -> anyhow::Result<Option<Samples>> {
+    let envs = c.envs;
+    let mut venv = VecEnv::new(cfg.clone(), envs, c.seed, 0, c.threads)?;
+    driver.reset(envs);
+    let (mut z, mut v, mut groups) = (Vec::new(), Vec::new(), Vec::new());
+    let mut dim = 0;
+    let mut episode_of = vec![0u64; envs];
+    let mut obs = venv.observations();
+    for _ in 0..c.steps {
+        let targets = venv.factor_targets();
+        let acted = driver.act_full(&obs)?;
+        let Some((features, d)) = acted.features.clone() else {
+            return Ok(None);
+        };
+        dim = d;
+        z.extend(features.iter().map(|&x| f64::from(x)));
+        v.extend(targets.iter().map(|&x| f64::from(x)));
+        groups.extend((0..envs).map(|e| e as u64 * EPISODE_ID_STRIDE + episode_of[e]));
+        let step = venv.step(&acted.actions);
+        let mut ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
+        obs = step.obs;
+        for (e, env) in venv.envs_mut().iter_mut().enumerate() {
+            // The window is over: a new episode with fresh factor draws.
+            if !ended[e] && env.step_in_episode() as usize >= c.window {
+                env.reset();
+                obs[e * sim::OBS_DIM..(e + 1) * sim::OBS_DIM].copy_from_slice(env.obs());
+                ended[e] = true;
+            }
+        }
+        for (e, done) in ended.iter().enumerate() {
+            episode_of[e] += u64::from(*done);
+        }
+        driver.after_step(&acted.actions, &ended);
+    }
+    Ok(Some(Samples { z, v, groups, dim }))
+}
+
+/// The episode-level view of the samples. KSG needs independent samples with distinct values:
+/// consecutive samples of an episode are near-copies with the same factor value (ties make the
+/// estimate meaningless), so MI and MIG are estimated at the episode level, each episode's mean
+/// code against its factor value.
+struct Episodes {
+    /// Each episode's mean code (`episodes × dim`), in episode-id order.
+    z: Vec<f64>,
+    /// Each episode's first sample (its factor values hold for the whole episode).
+    first_row: Vec<usize>,
+    /// Each sample's episode, as an index into the episodes (for the permutations).
+    row_episode: Vec<usize>,
+}
+
+impl Episodes {
+    fn of(s: &Samples) -> Self {
+        let dim = s.dim;
+        let mut episodes: BTreeMap<u64, (Vec<f64>, usize, usize)> = BTreeMap::new();
+        for (i, g) in s.groups.iter().enumerate() {
+            let e = episodes.entry(*g).or_insert_with(|| (vec![0.0; dim], 0, i));
+            for (acc, x) in e.0.iter_mut().zip(&s.z[i * dim..(i + 1) * dim]) {
+                *acc += x;
+            }
+            e.1 += 1;
+        }
+        let z = episodes
+            .values()
+            .flat_map(|(sum, count, _)| sum.iter().map(move |x| x / *count as f64))
+            .collect();
+        let first_row = episodes.values().map(|(_, _, first)| *first).collect();
+        let index: BTreeMap<u64, usize> = episodes.keys().enumerate().map(|(i, g)| (*g, i)).collect();
+        let row_episode = s.groups.iter().map(|g| index[g]).collect();
+        Self {
+            z,
+            first_row,
+            row_episode,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.first_row.len()
+    }
+}
+
+/// Per varying factor target: the ridge probe, the MLP probe, the KSG figures and their
+/// permutation nulls (`perms` permute the episodes). The per-target work runs on `threads`
+/// threads with the same result for any count.
+fn analyse_targets(
+    s: &Samples,
+    ep: &Episodes,
+    varying: &[usize],
+    perms: &[Vec<usize>],
+    (seed, threads): (u64, usize),
+) -> Vec<TargetResult> {
+    use crate::{mi, probe};
+    let dim = s.dim;
+    // The nonlinear probe: one MLP for all varying targets, same grouped folds.
+    let all_rows: Vec<usize> = (0..s.len()).collect();
+    let v_varying = s.targets_of(&all_rows, varying);
+    let samples = crate::mlp_probe::Samples {
+        x: &s.z,
+        d: dim,
+        y: &v_varying,
+        t: varying.len(),
+        groups: &s.groups,
+    };
+    let mlp_r2 = crate::mlp_probe::mlp_probe(&samples, 5, &crate::mlp_probe::MlpProbeConfig::default(), seed);
+    let best_dim = |y_ep: &[f64]| -> f64 {
+        mi::per_dimension(&ep.z, dim, y_ep, 5)
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    let ridge = probe::RidgeProbe::new(&s.z, dim, &s.groups, 5, seed);
+    // Each factor's episode-level values, with a 1e-9-relative jitter that breaks ties of
+    // discrete factors (the delay), drawn in the factors' order from one RNG stream, so that the
+    // per-factor work below can run on any number of threads with the same result.
+    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006b_7367);
+    let inputs: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = varying
+        .iter()
+        .enumerate()
+        .map(|(vi, &k)| {
+            let y = s.column(k);
+            let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
+            let y_ep: Vec<f64> = ep
+                .first_row
+                .iter()
+                .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
+                .collect();
+            (vi, k, y, y_ep)
+        })
+        .collect();
+    let analyse = |(vi, k, y, y_ep): &(usize, usize, Vec<f64>, Vec<f64>)| {
+        let (r2, alphas) = ridge.score(y);
+        let best = best_dim(y_ep);
+        let joint = mi::ksg(&ep.z, dim, y_ep, 1, 5);
+        let (mut null_r2, mut null_best, mut null_joint) = (Vec::new(), Vec::new(), Vec::new());
+        for perm in perms {
+            let y_perm_ep: Vec<f64> = perm.iter().map(|&j| y_ep[j]).collect();
+            let y_perm: Vec<f64> = ep.row_episode.iter().map(|&e| y[ep.first_row[perm[e]]]).collect();
+            null_r2.push(ridge.score(&y_perm).0);
+            null_best.push(best_dim(&y_perm_ep));
+            null_joint.extend(mi::ksg(&ep.z, dim, &y_perm_ep, 1, 5));
+        }
+        TargetResult {
+            target: sim::dynamics::TARGET_NAMES[*k].into(),
+            ridge_r2: r2,
+            ridge_alphas: alphas,
+            mlp_r2: mlp_r2[*vi],
+            ksg_mi_best_dim_nats: best,
+            ksg_mi_joint_nats: joint,
+            null: TargetNulls {
+                ridge_r2: against_null(r2, &null_r2),
+                ksg_mi_best_dim_nats: against_null(best, &null_best),
+                ksg_mi_joint_nats: joint.map(|j| against_null(j, &null_joint)),
+            },
+        }
+    };
+    map_on_threads(&inputs, threads, analyse)
+}
+
+/// MIG at the episode level (one code, the episode's mean, and one factor value per episode)
+/// with its permutation null, and DCI and SAP fitted on the even episodes and scored on the odd
+/// ones; `None` without a varying target or without both halves.
+fn disentanglement(s: &Samples, ep: &Episodes, varying: &[usize], perms: &[Vec<usize>]) -> Option<Disentanglement> {
+    use crate::disentangle;
+    let (dim, m) = (s.dim, varying.len());
+    let train: Vec<usize> = (0..s.len()).filter(|&i| s.groups[i].is_multiple_of(2)).collect();
+    let test: Vec<usize> = (0..s.len()).filter(|&i| !s.groups[i].is_multiple_of(2)).collect();
+    if m == 0 || train.is_empty() || test.is_empty() {
+        return None;
+    }
+    let (z_tr, z_te) = (s.codes_of(&train), s.codes_of(&test));
+    let (v_tr, v_te) = (s.targets_of(&train, varying), s.targets_of(&test, varying));
+    let v_ep = s.targets_of(&ep.first_row, varying);
+    let dci = disentangle::dci(&z_tr, &z_te, dim, &v_tr, &v_te, m, 1.0);
+    let mig = disentangle::mig(&ep.z, dim, &v_ep, m, 20);
+    let null_mig: Vec<f64> = perms
+        .iter()
+        .map(|perm| {
+            let shuffled: Vec<f64> = perm.iter().flat_map(|&j| v_ep[j * m..(j + 1) * m].to_vec()).collect();
+            disentangle::mig(&ep.z, dim, &shuffled, m, 20)
+        })
+        .collect();
+    Some(Disentanglement {
+        mig,
+        mig_episodes: ep.len(),
+        mig_null: against_null(mig, &null_mig),
+        dci_disentanglement: dci.disentanglement,
+        dci_completeness: dci.completeness,
+        dci_informativeness: dci.informativeness,
+        sap: disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
+    })
+}
+
+/// The Pearson correlation of each code dimension with each varying target.
+fn correlation(s: &Samples, varying: &[usize]) -> Correlation {
+    Correlation {
+        targets: varying
+            .iter()
+            .map(|&k| sim::dynamics::TARGET_NAMES[k].to_string())
+            .collect(),
+        matrix: varying
+            .iter()
+            .map(|&k| {
+                let y = s.column(k);
+                (0..s.dim).map(|j| pearson(&s.z, s.dim, j, &y)).collect()
+            })
+            .collect(),
+    }
+}
+
 /// Collects the policy's representation on `cfg` (domain randomization on) — z (DynaMITE),
 /// pooled features (Transformer) or h (LSTM) — with the true factor values and episode ids (see
 /// `Collection`), and analyses it: per factor target a ridge probe and an MLP probe (R², 5 folds
@@ -359,209 +546,31 @@ pub fn run_representation(
     c: Collection,
     dump: Option<&Path>,
 ) -> anyhow::Result<RepresentationResult> {
-    let Collection {
-        envs,
-        steps,
-        window,
-        permutations,
-        seed,
-        threads,
-    } = c;
-    use crate::{disentangle, geometry, mi, probe};
-    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
-    driver.reset(envs);
-    let (mut z, mut v, mut groups) = (Vec::new(), Vec::new(), Vec::new());
-    let mut dim = 0;
-    let mut episode_of = vec![0u64; envs];
-    let mut obs = venv.observations();
-    for _ in 0..steps {
-        let targets = venv.factor_targets();
-        let acted = driver.act_full(&obs)?;
-        let Some((features, d)) = acted.features.clone() else {
-            return Ok(RepresentationResult::Skipped(Skipped {
-                skipped: "this model has no representation to analyse (MLP)".into(),
-            }));
-        };
-        dim = d;
-        z.extend(features.iter().map(|&x| f64::from(x)));
-        v.extend(targets.iter().map(|&x| f64::from(x)));
-        groups.extend((0..envs).map(|e| e as u64 * EPISODE_ID_STRIDE + episode_of[e]));
-        let step = venv.step(&acted.actions);
-        let mut ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
-        obs = step.obs;
-        for (e, env) in venv.envs_mut().iter_mut().enumerate() {
-            // The window is over: a new episode with fresh factor draws.
-            if !ended[e] && env.step_in_episode() as usize >= window {
-                env.reset();
-                obs[e * sim::OBS_DIM..(e + 1) * sim::OBS_DIM].copy_from_slice(env.obs());
-                ended[e] = true;
-            }
-        }
-        for (e, done) in ended.iter().enumerate() {
-            episode_of[e] += u64::from(*done);
-        }
-        driver.after_step(&acted.actions, &ended);
-    }
-    let n = groups.len();
-    let nt = sim::dynamics::N_TARGETS;
+    let Some(s) = collect(driver, cfg, &c)? else {
+        return Ok(RepresentationResult::Skipped(Skipped {
+            skipped: "this model has no representation to analyse (MLP)".into(),
+        }));
+    };
     if let Some(path) = dump {
-        write_collection(path, &z, dim, &v, &groups)?;
+        write_collection(path, &s.z, s.dim, &s.v, &s.groups)?;
     }
-    let column = |k: usize| -> Vec<f64> { (0..n).map(|i| v[i * nt + k]).collect() };
-    let varying: Vec<usize> = (0..nt)
-        .filter(|&k| {
-            let c = column(k);
-            c.iter().any(|x| (x - c[0]).abs() > 1e-9)
-        })
+    let varying = s.varying();
+    let ep = Episodes::of(&s);
+    // One set of episode permutations behind every null, so that the nulls are comparable.
+    let mut shuffler = rand_chacha::ChaCha8Rng::seed_from_u64(c.seed ^ 0x7065_726d);
+    let perms: Vec<Vec<usize>> = (0..c.permutations)
+        .map(|_| permutation(ep.len(), &mut shuffler))
         .collect();
-    // KSG needs independent samples with distinct values: consecutive samples of an episode are
-    // near-copies with the same factor value (ties make the estimate meaningless), so MI is
-    // estimated at the episode level — each episode's mean representation against its factor
-    // value, with a 1e-9-relative jitter that breaks ties of discrete factors (the delay).
-    let mut episodes: BTreeMap<u64, (Vec<f64>, usize, usize)> = BTreeMap::new();
-    for i in 0..n {
-        let e = episodes.entry(groups[i]).or_insert_with(|| (vec![0.0; dim], 0, i));
-        for (acc, x) in e.0.iter_mut().zip(&z[i * dim..(i + 1) * dim]) {
-            *acc += x;
-        }
-        e.1 += 1;
-    }
-    let z_ep: Vec<f64> = episodes
-        .values()
-        .flat_map(|(sum, count, _)| sum.iter().map(move |x| x / *count as f64))
-        .collect();
-    let first_row: Vec<usize> = episodes.values().map(|(_, _, first)| *first).collect();
-    let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006b_7367);
-    // The nonlinear probe: one MLP for all varying targets, same grouped folds.
-    let v_varying: Vec<f64> = (0..n)
-        .flat_map(|i| varying.iter().map(|&k| v[i * nt + k]).collect::<Vec<_>>())
-        .collect();
-    let mlp_cfg = crate::mlp_probe::MlpProbeConfig::default();
-    let samples = crate::mlp_probe::Samples {
-        x: &z,
-        d: dim,
-        y: &v_varying,
-        t: varying.len(),
-        groups: &groups,
-    };
-    let mlp_r2 = crate::mlp_probe::mlp_probe(&samples, 5, &mlp_cfg, seed);
-    let correlation: Vec<Vec<f64>> = varying
-        .iter()
-        .map(|&k| (0..dim).map(|j| pearson(&z, dim, j, &column(k))).collect())
-        .collect();
-    // The episode of each sample, as an index into the episode list (for the permutations).
-    let episode_index: BTreeMap<u64, usize> = episodes.keys().enumerate().map(|(i, g)| (*g, i)).collect();
-    let row_episode: Vec<usize> = groups.iter().map(|g| episode_index[g]).collect();
-    let mut shuffler = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7065_726d);
-    let perms: Vec<Vec<usize>> = (0..permutations)
-        .map(|_| permutation(first_row.len(), &mut shuffler))
-        .collect();
-    let best_dim = |y_ep: &[f64]| -> f64 {
-        mi::per_dimension(&z_ep, dim, y_ep, 5)
-            .iter()
-            .flatten()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max)
-    };
-    let ridge = probe::RidgeProbe::new(&z, dim, &groups, 5, seed);
-    // Each factor's episode-level values, jittered in the factors' order (one RNG stream), so
-    // that the per-factor work below can run on any number of threads with the same result.
-    let inputs: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = varying
-        .iter()
-        .enumerate()
-        .map(|(vi, &k)| {
-            let y = column(k);
-            let scale = y.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
-            let y_ep: Vec<f64> = first_row
-                .iter()
-                .map(|&i| y[i] + scale * 1e-9 * jitter.random_range(-1.0..1.0))
-                .collect();
-            (vi, k, y, y_ep)
-        })
-        .collect();
-    let analyse = |(vi, k, y, y_ep): &(usize, usize, Vec<f64>, Vec<f64>)| {
-        let (r2, alphas) = ridge.score(y);
-        let best = best_dim(y_ep);
-        let joint = mi::ksg(&z_ep, dim, y_ep, 1, 5);
-        let (mut null_r2, mut null_best, mut null_joint) = (Vec::new(), Vec::new(), Vec::new());
-        for perm in &perms {
-            let y_perm_ep: Vec<f64> = perm.iter().map(|&j| y_ep[j]).collect();
-            let y_perm: Vec<f64> = row_episode.iter().map(|&e| y[first_row[perm[e]]]).collect();
-            null_r2.push(ridge.score(&y_perm).0);
-            null_best.push(best_dim(&y_perm_ep));
-            null_joint.extend(mi::ksg(&z_ep, dim, &y_perm_ep, 1, 5));
-        }
-        TargetResult {
-            target: sim::dynamics::TARGET_NAMES[*k].into(),
-            ridge_r2: r2,
-            ridge_alphas: alphas,
-            mlp_r2: mlp_r2[*vi],
-            ksg_mi_best_dim_nats: best,
-            ksg_mi_joint_nats: joint,
-            null: TargetNulls {
-                ridge_r2: against_null(r2, &null_r2),
-                ksg_mi_best_dim_nats: against_null(best, &null_best),
-                ksg_mi_joint_nats: joint.map(|j| against_null(j, &null_joint)),
-            },
-        }
-    };
-    let per_target = map_on_threads(&inputs, threads, analyse);
-    let train: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 0).collect();
-    let test: Vec<usize> = (0..n).filter(|&i| groups[i] % 2 == 1).collect();
-    let m = varying.len();
-    let take = |rows: &[usize], src: &[f64], w: usize, cols: Option<&[usize]>| -> Vec<f64> {
-        rows.iter()
-            .flat_map(|&i| match cols {
-                Some(c) => c.iter().map(|&k| src[i * w + k]).collect::<Vec<_>>(),
-                None => src[i * w..(i + 1) * w].to_vec(),
-            })
-            .collect()
-    };
-    let (z_tr, z_te) = (take(&train, &z, dim, None), take(&test, &z, dim, None));
-    let (v_tr, v_te) = (
-        take(&train, &v, nt, Some(&varying)),
-        take(&test, &v, nt, Some(&varying)),
-    );
-    // MIG at the episode level: one code (the episode's mean) and one factor value per episode.
-    let v_ep = take(&first_row, &v, nt, Some(&varying));
-    let disentanglement = if m > 0 && !train.is_empty() && !test.is_empty() {
-        let dci = disentangle::dci(&z_tr, &z_te, dim, &v_tr, &v_te, m, 1.0);
-        let mig = disentangle::mig(&z_ep, dim, &v_ep, m, 20);
-        let null_mig: Vec<f64> = perms
-            .iter()
-            .map(|perm| {
-                let shuffled: Vec<f64> = perm.iter().flat_map(|&j| v_ep[j * m..(j + 1) * m].to_vec()).collect();
-                disentangle::mig(&z_ep, dim, &shuffled, m, 20)
-            })
-            .collect();
-        Some(Disentanglement {
-            mig,
-            mig_episodes: first_row.len(),
-            mig_null: against_null(mig, &null_mig),
-            dci_disentanglement: dci.disentanglement,
-            dci_completeness: dci.completeness,
-            dci_informativeness: dci.informativeness,
-            sap: disentangle::sap(&z_tr, &z_te, dim, &v_tr, &v_te, m),
-        })
-    } else {
-        None
-    };
-    let g = geometry::geometry(&z, dim);
+    let g = crate::geometry::geometry(&s.z, s.dim);
     Ok(RepresentationResult::Analysed(Box::new(Representation {
-        samples: n,
-        episodes: groups.iter().collect::<std::collections::BTreeSet<_>>().len(),
-        dim,
-        window_steps: window,
-        permutations,
-        targets: per_target,
-        disentanglement,
-        latent_target_correlation: Correlation {
-            targets: varying
-                .iter()
-                .map(|&k| sim::dynamics::TARGET_NAMES[k].to_string())
-                .collect(),
-            matrix: correlation,
-        },
+        samples: s.len(),
+        episodes: ep.len(),
+        dim: s.dim,
+        window_steps: c.window,
+        permutations: c.permutations,
+        targets: analyse_targets(&s, &ep, &varying, &perms, (c.seed, c.threads)),
+        disentanglement: disentanglement(&s, &ep, &varying, &perms),
+        latent_target_correlation: correlation(&s, &varying),
         geometry: GeometryReport {
             effective_rank: g.effective_rank,
             study_rank_ratio: g.study_rank_ratio,
@@ -571,187 +580,6 @@ pub fn run_representation(
         collection: dump
             .and_then(|p| p.file_name())
             .map(|n| n.to_string_lossy().into_owned()),
-    })))
-}
-
-/// Runs the policy `steps` control steps on `envs` envs under `pins` with an optional latent
-/// clamp; returns (mean reward per step, falls per 1000 env steps, RMS change of the mean action
-/// against the unclamped model on the same inputs, mean latent).
-fn intervention_run(
-    driver: &mut CheckpointDriver,
-    cfg: &SimConfig,
-    pins: DynamicsPins,
-    clamp: Option<&policy::LatentClamp>,
-    (envs, steps, seed, threads): (usize, usize, u64, usize),
-) -> anyhow::Result<(f64, f64, f64, Vec<f64>)> {
-    let mut venv = VecEnv::new(cfg.clone(), envs, seed, 0, threads)?;
-    venv.set_pins(pins);
-    // Pins take effect at a reset.
-    venv.reset_all();
-    driver.reset(envs);
-    let (mut reward, mut falls, mut sq, mut count) = (0.0f64, 0usize, 0.0f64, 0usize);
-    let mut z_sum: Vec<f64> = Vec::new();
-    let mut obs = venv.observations();
-    for _ in 0..steps {
-        let (acted, free) = driver.act_intervened(&obs, clamp)?;
-        if let Some((z, d)) = &acted.features {
-            if z_sum.is_empty() {
-                z_sum = vec![0.0; *d];
-            }
-            for row in z.chunks_exact(*d) {
-                for (acc, x) in z_sum.iter_mut().zip(row) {
-                    *acc += f64::from(*x);
-                }
-            }
-        }
-        if let Some(free) = free {
-            sq += acted
-                .means
-                .iter()
-                .zip(&free)
-                .map(|(a, b)| f64::from(a - b).powi(2))
-                .sum::<f64>();
-            count += free.len();
-        }
-        let step = venv.step(&acted.actions);
-        reward += step.rewards.iter().map(|&r| f64::from(r)).sum::<f64>();
-        falls += step.terminated.iter().filter(|&&t| t).count();
-        let ended: Vec<bool> = (0..envs).map(|i| step.terminated[i] || step.truncated[i]).collect();
-        driver.after_step(&acted.actions, &ended);
-        obs = step.obs;
-    }
-    let samples = (envs * steps) as f64;
-    let z_mean = z_sum.iter().map(|s| s / samples).collect();
-    Ok((
-        reward / samples,
-        falls as f64 / samples * 1000.0,
-        (sq / count.max(1) as f64).sqrt(),
-        z_mean,
-    ))
-}
-
-/// The physics pins at the low and high ends of the task's range of the parameter that each
-/// DynaMITE factor subspace (friction, mass, motor, contact, delay) is trained to predict.
-pub(super) fn factor_level_pins(cfg: &SimConfig) -> [(&'static str, [(f64, DynamicsPins); 2]); 5] {
-    let r = &cfg.task.randomization;
-    let ends = |range: [f32; 2], pin: fn(&mut DynamicsPins, f32)| {
-        range.map(|v| {
-            let mut p = DynamicsPins::default();
-            pin(&mut p, v);
-            (f64::from(v), p)
-        })
-    };
-    [
-        ("friction", ends(r.friction, |p, v| p.friction = Some(v))),
-        ("added_mass", ends(r.added_mass, |p, v| p.added_mass = Some(v))),
-        (
-            "motor_strength",
-            ends(r.motor_strength, |p, v| p.motor_strength = Some(v)),
-        ),
-        (
-            "contact_stiffness_hz",
-            ends(r.contact_stiffness_hz, |p, v| p.contact_stiffness_hz = Some(v)),
-        ),
-        (
-            "delay_steps",
-            ends(r.delay_steps.map(|d| d as f32), |p, v| p.delay_steps = Some(v as u32)),
-        ),
-    ]
-}
-
-/// One clamped run on the task's own dynamics: the latent dimensions from `start` held at
-/// `values`; its reward, falls and action change, and their change against `base` (the
-/// unclamped run's reward per step and falls per 1000 steps).
-fn clamped_run(
-    driver: &mut CheckpointDriver,
-    cfg: &SimConfig,
-    start: usize,
-    values: &[f64],
-    (base_reward, base_falls): (f64, f64),
-    run: (usize, usize, u64, usize),
-) -> anyhow::Result<ClampedRun> {
-    let clamp = policy::LatentClamp {
-        start,
-        values: values.iter().map(|&x| x as f32).collect(),
-    };
-    let (reward, falls, action_rms, _) = intervention_run(driver, cfg, DynamicsPins::default(), Some(&clamp), run)?;
-    Ok(ClampedRun {
-        reward_per_step: reward,
-        delta_reward_per_step: reward - base_reward,
-        falls_per_1000_steps: falls,
-        delta_falls_per_1000_steps: falls - base_falls,
-        action_change_rms: action_rms,
-    })
-}
-
-/// Interventions on DynaMITE's factor subspaces, each run on the task's own dynamics: every
-/// subspace clamped (a) to its mean over the unclamped run, and (b) to its mean over a run with
-/// that subspace's physics parameter pinned at the low or the high end of its range ("values
-/// from other factor levels": the policy is told the dynamics are at that end while they are
-/// not). Reported per clamp: reward per step, falls per 1000 steps, their change against the
-/// unclamped run, and the RMS change of the mean action on the same inputs.
-pub fn run_interventions(
-    driver: &mut CheckpointDriver,
-    cfg: &SimConfig,
-    envs: usize,
-    steps: usize,
-    seed: u64,
-    threads: usize,
-) -> anyhow::Result<InterventionsResult> {
-    let pc = driver.config().clone();
-    if pc.kind != policy::ModelKind::Dynamite
-        || pc.latent != policy::LatentKind::Factorized
-        || !pc.head_input().reads_latent()
-    {
-        return Ok(InterventionsResult::Skipped(Skipped {
-            skipped: "interventions need DynaMITE heads conditioned on a factorized latent".into(),
-        }));
-    }
-    let run = (envs, steps, seed, threads);
-    let free = DynamicsPins::default();
-    let (base_reward, base_falls, _, z_mean) = intervention_run(driver, cfg, free, None, run)?;
-    let names = ["friction", "mass", "motor", "contact", "delay"];
-    let levels = factor_level_pins(cfg);
-    let mut start = 0;
-    let mut rows = Vec::new();
-    for ((name, &width), (parameter, ends)) in names.iter().zip(&pc.factor_latent_dims).zip(&levels) {
-        let base = (base_reward, base_falls);
-        let to_mean = clamped_run(driver, cfg, start, &z_mean[start..start + width], base, run)?;
-        let mut swaps = Vec::new();
-        for (value, pins) in ends {
-            let (_, _, _, z_level) = intervention_run(driver, cfg, *pins, None, run)?;
-            let level = &z_level[start..start + width];
-            let swap = clamped_run(driver, cfg, start, level, base, run)?;
-            // How far the level's mean lies from the unclamped mean (0: the subspace does not
-            // respond to this parameter, so the clamp cannot tell the policy anything new).
-            let shift = level
-                .iter()
-                .zip(&z_mean[start..start + width])
-                .map(|(a, b)| (a - b).powi(2))
-                .sum::<f64>()
-                / width as f64;
-            swaps.push(LevelClamp {
-                parameter: (*parameter).into(),
-                pinned_at: *value,
-                latent_shift_rms: shift.sqrt(),
-                run: swap,
-            });
-        }
-        rows.push(FactorIntervention {
-            factor: (*name).into(),
-            dims: [start, start + width],
-            to_mean,
-            clamped_to_level_means: swaps,
-        });
-        start += width;
-    }
-    Ok(InterventionsResult::Run(Box::new(Interventions {
-        envs,
-        steps,
-        baseline_reward_per_step: base_reward,
-        baseline_falls_per_1000_steps: base_falls,
-        clamped_to: "the subspace's mean over the unclamped run; clamped_to_level_means: its mean over a run with the parameter pinned at each end of its range".into(),
-        factors: rows,
     })))
 }
 
@@ -787,6 +615,69 @@ mod tests {
         assert_ne!(p, (0..50).collect::<Vec<_>>());
         p.sort_unstable();
         assert_eq!(p, (0..50).collect::<Vec<_>>(), "a permutation of 0..50");
+    }
+
+    /// A fresh DynaMITE policy's driver (the weights of `seed`, an identity normalizer).
+    fn dynamite_driver(seed: u64) -> anyhow::Result<CheckpointDriver> {
+        let cfg = policy::PolicyConfig {
+            kind: policy::ModelKind::Dynamite,
+            ..Default::default()
+        };
+        let model = policy::ActorCritic::new(&cfg, seed, &candle_core::Device::Cpu)?;
+        Ok(CheckpointDriver::new(
+            model,
+            policy::ObsNormalizer::new(sim::OBS_DIM),
+            0,
+            1,
+        ))
+    }
+
+    /// The collection resets every env at the end of each window, so that every window is an
+    /// episode of its own; every varying factor gets its figures with nulls; and the figures do
+    /// not depend on how many threads computed them.
+    #[test]
+    fn a_collection_has_an_episode_per_window_and_figures_independent_of_threads() -> anyhow::Result<()> {
+        let mut cfg = SimConfig::default();
+        cfg.task.randomization = spec::task_randomization("randomized")?;
+        cfg.task.pushes.enabled = false;
+        cfg.task.observation.noise = false;
+        let collection = |threads| Collection {
+            envs: 4,
+            steps: 40,
+            window: 10,
+            permutations: 3,
+            seed: 7,
+            threads,
+        };
+        let one = run_representation(&mut dynamite_driver(3)?, &cfg, collection(1), None)?;
+        let r = one.analysed().expect("DynaMITE has a latent to analyse");
+        assert_eq!((r.samples, r.dim), (4 * 40, 24));
+        // At least one episode per window of every env (a fall starts one more).
+        assert!(r.episodes >= 4 * 4, "{} episodes", r.episodes);
+        let names: Vec<&str> = r.targets.iter().map(|t| t.target.as_str()).collect();
+        assert_eq!(names, r.latent_target_correlation.targets);
+        assert!(
+            names.contains(&"friction") && names.contains(&"delay_steps"),
+            "{names:?}"
+        );
+        assert_eq!(r.latent_target_correlation.matrix.len(), names.len());
+        assert!(r.latent_target_correlation.matrix.iter().all(|row| row.len() == 24));
+        for t in &r.targets {
+            // Three permutations: p is one of 1/4 .. 4/4.
+            assert!(
+                [0.25, 0.5, 0.75, 1.0].contains(&t.null.ridge_r2.p),
+                "{}: {:?}",
+                t.target,
+                t.null
+            );
+        }
+        assert_eq!(
+            r.disentanglement.expect("both halves of the episodes").mig_episodes,
+            r.episodes
+        );
+        let two = run_representation(&mut dynamite_driver(3)?, &cfg, collection(2), None)?;
+        assert_eq!(spec::json::pretty(&one), spec::json::pretty(&two));
+        Ok(())
     }
 
     #[test]
