@@ -99,9 +99,11 @@ impl ModelMeta {
             ));
         }
         let mut meta: Self = serde_json::from_value(value).map_err(|e| e.to_string())?;
+        // As a config reads them: the study's heads spelled out are the keys' absence.
         if meta.policy.is_recurrent() {
-            // As a config reads them: the study's LSTM heads spelled out are the keys' absence.
             meta.policy.forget_study_lstm_heads();
+        } else {
+            meta.policy.forget_study_head_layers();
         }
         Ok(meta)
     }

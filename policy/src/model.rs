@@ -125,7 +125,8 @@ pub struct PolicyConfig {
     /// Encoder layers.
     pub n_layers: usize,
     /// Hidden width of the policy/value heads of the history models and the LSTM (one layer,
-    /// as in the study), unless `head_layers` is set (the `lstm` preset sets it).
+    /// as in the study), unless `head_layers` is set (the `lstm` and the history models' presets
+    /// set it, to the MLP's networks).
     pub head_hidden: usize,
     /// The heads' hidden sizes where they are not the study's one layer of `head_hidden`: e.g.
     /// the MLP's `[256, 256, 128]`, so that the LSTM's heads over `[o_t ; h_t]` are the MLP's
@@ -201,7 +202,14 @@ impl PolicyConfig {
         if self.heads == Some(HeadInput::Pooled) {
             self.heads = None;
         }
-        if self.head_layers.as_deref() == Some(&[self.head_hidden][..]) {
+        self.forget_study_head_layers();
+    }
+
+    /// Drops `head_layers` where it is the study's one layer of `head_hidden` (any kind but the
+    /// MLP, which has no such heads): runs started before the presets set the MLP's networks as
+    /// heads wrote no `head_layers`, and `--set 'model.head_layers=[128]'` resumes them.
+    pub fn forget_study_head_layers(&mut self) {
+        if self.kind != ModelKind::Mlp && self.head_layers.as_deref() == Some(&[self.head_hidden][..]) {
             self.head_layers = None;
         }
     }

@@ -260,6 +260,8 @@ impl RunConfig {
         }
         if model.is_recurrent() {
             model.forget_study_lstm_heads();
+        } else {
+            model.forget_study_head_layers();
         }
         let ppo: PpoConfig = take(&mut table, "ppo")
             .try_into()
@@ -912,6 +914,37 @@ mod tests {
         let typo = args("randomized", &["model.head_layer=[64]"]).resolve_run();
         let err = format!("{:#}", typo.expect_err("typo"));
         assert!(err.contains("\"head_layers\"") && err.contains("\"heads\""), "{err}");
+    }
+
+    /// Every history preset's heads are the MLP's networks, the LSTM's rule; the study's one
+    /// layer of `head_hidden` writes no `head_layers`, so the DynaMITE and Transformer runs started
+    /// before the presets set it resume with `--set 'model.head_layers=[128]'`.
+    #[test]
+    fn the_history_presets_heads_are_the_mlps_networks_and_the_studys_write_no_key() {
+        for name in [
+            "transformer",
+            "no_latent",
+            "dynamite",
+            "no_aux",
+            "aux_only",
+            "single_latent",
+        ]
+        .into_iter()
+        .chain(["depth_1", "depth_4", "seq_len_4", "seq_len_16"])
+        {
+            let resolve = |sets: &[&str]| {
+                let mut layers = args("randomized", sets);
+                layers.model = name.into();
+                layers.resolve_run()
+            };
+            let preset = resolve(&[]).expect("preset");
+            assert_eq!(preset.model.head_hidden_sizes(), [256, 256, 128], "{name}");
+            let study = resolve(&["model.head_layers=[128]"]).expect("the study's heads");
+            assert_eq!(study.model.head_hidden_sizes(), [128], "{name}");
+            let text = study.to_toml().expect("toml");
+            assert!(!text.contains("head_layers"), "{name}: {text}");
+            assert_eq!(RunConfig::from_toml(&text).expect("read back"), study, "{name}");
+        }
     }
 
     #[test]

@@ -603,8 +603,15 @@ mod tests {
                 cfg.sim.task.randomization_curriculum.enabled,
                 cfg.sim.task.randomization_curriculum.scale_pushes,
                 cfg.sim.task.pushes.late,
+                // The policy and value networks: the MLP's, or every other arm's heads.
+                if cfg.model.kind == policy::ModelKind::Mlp {
+                    cfg.model.hidden.clone()
+                } else {
+                    cfg.model.head_hidden_sizes()
+                },
             );
             assert_eq!(rule.0, [1e-5, 1e-3], "{}: the rate's bounds", cell.model);
+            assert_eq!(rule.6, [256, 256, 128], "{}: the heads", cell.model);
             assert!(rule.3 && rule.4, "{}: the curriculum", cell.model);
             let late = rule.5.expect("the late push regime");
             assert_eq!(
@@ -620,6 +627,30 @@ mod tests {
             seen.windows(2).all(|w| w[0].1 == w[1].1),
             "one rule for every arm: {seen:#?}"
         );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// The pilot's first LSTM and DynaMITE seeds are the gate runs trained by its protocol (the
+    /// ledger's `gate-lstm-mlpheads`, `gate-dynamite-mlpheads`): copied into the study directory,
+    /// the study resumes them, so each cell's configuration is the committed one.
+    #[test]
+    fn the_pilots_first_seeds_resume_the_gate_runs_they_continue() {
+        let dir = std::env::temp_dir().join(format!("dynamite-pilot-cells-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("protocol.toml");
+        std::fs::write(&path, GATE_PROTOCOL).expect("protocol");
+        let p = preset("pilot").expect("pilot");
+        let checkpoints = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/checkpoints");
+        for (model, run) in [("lstm", "gate-lstm-mlpheads"), ("dynamite", "gate-dynamite-mlpheads")] {
+            let cell = Cell {
+                task: "randomized",
+                model,
+                seed: 1,
+            };
+            let cfg = training_layers(&p, &cell, Some(&path)).resolve_run().expect("config");
+            cfg.check_resume(&checkpoints.join(run))
+                .unwrap_or_else(|e| panic!("{run}: {e:#}"));
+        }
         std::fs::remove_dir_all(&dir).ok();
     }
 
