@@ -586,12 +586,19 @@ mod tests {
         assert_eq!(p.protocol, GATE_PROTOCOL);
     }
 
-    #[test]
-    fn the_gate_protocol_trains_every_arm_by_one_rule() {
-        let dir = std::env::temp_dir().join(format!("dynamite-protocol-{}", std::process::id()));
+    /// The gate protocol written to `protocol.toml` in a fresh temporary directory (returned
+    /// with the file's path), as `write_protocol` writes it into a study directory.
+    fn gate_protocol_file(name: &str) -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("dynamite-{name}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
         let path = dir.join("protocol.toml");
         std::fs::write(&path, GATE_PROTOCOL).expect("protocol");
+        (dir, path)
+    }
+
+    #[test]
+    fn the_gate_protocol_trains_every_arm_by_one_rule() {
+        let (dir, path) = gate_protocol_file("protocol");
         let p = preset("paper").expect("paper");
         let mut seen = Vec::new();
         for cell in p.cells().into_iter().filter(|c| c.seed == 42) {
@@ -635,10 +642,7 @@ mod tests {
     /// the study resumes them, so each cell's configuration is the committed one.
     #[test]
     fn the_pilots_first_seeds_resume_the_gate_runs_they_continue() {
-        let dir = std::env::temp_dir().join(format!("dynamite-pilot-cells-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("temp dir");
-        let path = dir.join("protocol.toml");
-        std::fs::write(&path, GATE_PROTOCOL).expect("protocol");
+        let (dir, path) = gate_protocol_file("pilot-cells");
         let p = preset("pilot").expect("pilot");
         let checkpoints = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/checkpoints");
         for (model, run) in [("lstm", "gate-lstm-mlpheads"), ("dynamite", "gate-dynamite-mlpheads")] {
