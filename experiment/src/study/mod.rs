@@ -246,7 +246,10 @@ impl Preset {
 /// The LSTM's heads are the MLP's networks since: its figures are the MLP's times the ratios
 /// measured on one AMD EPYC machine in the same hour (medians of 300 iterations of
 /// `gate-lstm-mlpheads` and of the pilot's MLP: collection 1.47 s vs 1.29 s, update 1.12 s vs
-/// 0.53 s per 12,288 env steps).
+/// 0.53 s per 12,288 env steps). The attention models' heads are the MLP's networks too: their
+/// figures are the study-headed DynaMITE's times the ratios of the two head sizes measured on
+/// one machine in the same quarter hour (medians of iterations 3-7 of two interleaved 7-iteration
+/// runs each: collection 1.24 s vs 1.22 s, update 4.56 s vs 4.19 s per 12,288 env steps).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct StepCost {
     collect_s: f64,
@@ -264,8 +267,8 @@ fn step_cost(model: &str) -> StepCost {
             update_s: 0.111,
         },
         _ => StepCost {
-            collect_s: 0.234,
-            update_s: 0.838,
+            collect_s: 0.238,
+            update_s: 0.912,
         },
     }
 }
